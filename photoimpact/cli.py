@@ -1,0 +1,72 @@
+"""Command line: ``photoimpact COMMAND ...`` (SPEC.md, "Commands").
+
+This module only parses arguments and reports errors. Each command lives in
+``photoimpact.commands.<name>`` with two functions, ``add_arguments(parser)`` and
+``run(args) -> int``. Bad input raises :class:`~photoimpact.errors.InputError`,
+which is printed as one line on stderr with exit status 2 and no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+from .errors import InputError
+
+#: Command name -> one-line help. Modules are imported only when their command runs.
+COMMANDS = {
+    "model": "print the collisional model's predictions for an intruder",
+    "synth": "render a synthetic impact video with its ground truth",
+    "calibrate": "fit the G2-to-force calibration from frames of loaded grains",
+    "process": "frames of one impact in, trajectory.csv and run.json out",
+    "fit": "force law, drag coefficients and rotation over many processed runs",
+    "study": "the end-to-end study of a recipe: render, process, fit, report",
+    "bench": "run time against error on synthetic stacks",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every command's sub-parser."""
+    parser = argparse.ArgumentParser(
+        prog="photoimpact",
+        description="High-speed photoelastic video of granular impacts into physics.")
+    parser.add_argument("--version", action="version", version=f"photoimpact {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, help_text in COMMANDS.items():
+        try:
+            module = importlib.import_module(f"photoimpact.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"photoimpact.commands.{name}":
+                raise
+            continue  # command not built yet
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``photoimpact`` console script.
+
+    Returns
+    -------
+    int
+        0 on success, 2 on bad input, 130 when interrupted.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
