@@ -7,6 +7,31 @@ inward normal. Pointed noses get an extra *tip* force ``h_tip(s) v^2``, taken as
 vertical, with the paper's fit ``h_tip = a (1 - exp(-b s))``.
 
 All quantities here are "per v^2": forces in kg/m, torques in kg.
+
+On top of the load, this module gives the model's predictions for one intruder:
+
+* the shape factor ``I[C] = int dx / (1 + C'^2)`` (numerically for any nose,
+  :func:`shape_factor`; closed forms :func:`shape_factor_triangle` and
+  :func:`shape_factor_ellipse`), and the collisional drag ``h0 = B0 I + h_tip``;
+* the torque integral ``J[C(x, theta)]`` of the real tilted collision surface
+  (:func:`torque_integral_J`), its slope ``J1`` at zero tilt and the rotational
+  growth constant ``Gamma = B0 J1 / I_mom`` with and without the tip;
+* the growth rates ``lambda_pm``, the roots of ``lambda^2 - (h0/m) lambda - Gamma = 0``
+  (:func:`lambda_roots`);
+* :func:`predict`, the row of ``model.csv`` (SPEC.md) for a geometry and a set of
+  :class:`ModelParameters` (B0 and the tip law, measured by ``fit``).
+
+Examples
+--------
+>>> from photoimpact.scene import Intruder
+>>> from photoimpact.geometry import IntruderGeometry
+>>> g = IntruderGeometry(Intruder("triangle", 0.0965, 0.0107, 0.219, slope=1.0,
+...                               tip_radius_m=0.0015))
+>>> round(shape_factor_triangle(0.0965, 1.0), 5)
+0.04825
+>>> row = predict(g)
+>>> row["stable"]
+False
 """
 
 from __future__ import annotations
@@ -24,6 +49,25 @@ PAPER_B0_KG_M2 = 7.6
 PAPER_TIP_A_KG_M = 0.2
 #: Tip law rate b [-] of h_tip = a (1 - exp(-b s)), Clark et al. Eq. (tipforce).
 PAPER_TIP_B = 2.0
+
+#: Tilt step [rad] of the finite differences that give J1 = dJ/dtheta at 0. With the
+#: two-level Richardson extrapolation of :func:`J1` the error is ~1e-10 relative for
+#: the paper's triangles (truncation ~h^3, round-off ~1e-16 |J| / h).
+J1_STEP_RAD = 1.0e-3
+#: J1 is known to ~1e-10 of its natural scale (lever arm x leading length, see
+#: :func:`J1`); a computed |J1| below this fraction of that scale is round-off of an
+#: exact zero (a flat nose has J = 0 for every tilt) and is reported as 0.
+J1_RESOLUTION_REL = 1.0e-9
+#: |q| = |(a/b)^2 - 1| below which the ellipse shape factor uses its Taylor series
+#: (the closed form cancels there); 0.25^30 ~ 1e-18 bounds the truncated tail.
+ELLIPSE_SERIES_MAX_Q = 0.25
+#: Terms of that Taylor series.
+ELLIPSE_SERIES_TERMS = 30
+
+#: Columns of ``model.csv`` (SPEC.md), in order; :func:`predict` returns exactly these keys.
+MODEL_COLUMNS = ("shape", "slope", "nose_length_m", "I_m", "z_cm_m", "I_mom_kg_m2",
+                 "h0_model_kg_m", "J1_m2", "gamma_per_m2", "gamma_no_tip_per_m2",
+                 "lambda_plus_per_m", "lambda_minus_per_m", "stable")
 
 
 @dataclass(frozen=True)
@@ -129,3 +173,387 @@ def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,
         fz_tail_kg_m=float(fz_up[tail].sum()),
         f_tip_kg_m=h_tip,
     )
+
+
+# ---------------------------------------------------------------------------
+# shape factor I[C]
+
+def _check_positive(name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return value
+
+
+def shape_factor_triangle(width_m: float, slope: float) -> float:
+    """Shape factor of a triangular nose, ``I = W / (1 + s^2)`` [m] (Clark et al. Eq. 5).
+
+    Parameters
+    ----------
+    width_m : float
+        Width W of the nose [m].
+    slope : float
+        Side slope s = |C'| (0 for a flat bottom).
+
+    Returns
+    -------
+    float
+    """
+    width_m = _check_positive("width_m", width_m)
+    slope = float(slope)
+    if not (math.isfinite(slope) and slope >= 0):
+        raise ValueError(f"slope must be finite and >= 0, got {slope!r}")
+    return width_m / (1.0 + slope * slope)
+
+
+def _ellipse_series(q: float) -> float:
+    """``G(q) = 3 F(q) / 2 = sum_n 3 (-q)^n / ((2n+1)(2n+3))``, with ``G(0) = 1`` exactly.
+
+    ``F(q) = ((q+1) g(q) - 1) / q`` is the reduced ellipse shape factor; this
+    series converges for ``|q| < 1`` and is used near ``q = 0``, where the closed
+    form is 0/0.
+    """
+    total = 0.0
+    for n in range(ELLIPSE_SERIES_TERMS - 1, 0, -1):   # Horner, smallest terms first
+        total = 3.0 / ((2 * n + 1) * (2 * n + 3)) - q * total
+    return 1.0 - q * total
+
+
+def shape_factor_ellipse(half_width_m: float, nose_length_m: float) -> float:
+    """Shape factor of a half-elliptical nose, the paper's ``I(a, b)`` [m] (Eq. 6).
+
+    With ``a`` the vertical semi-axis (``nose_length_m``), ``b = W/2``
+    (``half_width_m``) and ``q = (a/b)^2 - 1``::
+
+        I = 2 b F(q),   F(q) = ((q + 1) g(q) - 1) / q,
+        g(q) = arctan(sqrt q) / sqrt q       (q > 0, a > b)
+             = artanh(sqrt -q) / sqrt -q     (q < 0, a < b)
+
+    ``I(R, R) = 4 R / 3`` for a circle.
+
+    Parameters
+    ----------
+    half_width_m : float
+        Horizontal semi-axis b = W/2 [m].
+    nose_length_m : float
+        Vertical semi-axis a [m].
+
+    Returns
+    -------
+    float
+        Shape factor [m], accurate to ~1e-15 relative for a/b from 1e-6 to 1e6.
+
+    Notes
+    -----
+    The formula is evaluated by hand (no library has it) in forms that do not
+    cancel: near ``a = b`` (``|q| < ELLIPSE_SERIES_MAX_Q``) by the Taylor series
+    ``F(q) = sum_{m>=1} (-1)^(m+1) 2 q^(m-1) / (4 m^2 - 1)``; for ``a < b`` with
+    ``y = sqrt(1 - (a/b)^2)`` computed as ``sqrt((1 - r)(1 + r))`` and
+    ``artanh y = log((1 + y) / r)`` (exact identity, since ``1 - y^2 = r^2``),
+    which stays accurate as ``y -> 1`` where ``atanh(y)`` of a rounded ``y``
+    would not; ``q = (r - 1)(r + 1)`` everywhere.
+    """
+    b = _check_positive("half_width_m", half_width_m)
+    a = _check_positive("nose_length_m", nose_length_m)
+    r = a / b
+    q = (r - 1.0) * (r + 1.0)
+    if abs(q) < ELLIPSE_SERIES_MAX_Q:
+        return (4.0 * b / 3.0) * _ellipse_series(q)
+    if q > 0:
+        root = math.sqrt(q)
+        g = math.atan(root) / root
+        f = (r * r * g - 1.0) / q
+    else:
+        y2 = (1.0 - r) * (1.0 + r)          # -q, without cancellation
+        y = math.sqrt(y2)
+        g = math.log((1.0 + y) / r) / y     # artanh(y) / y
+        f = (1.0 - r * r * g) / y2
+    return 2.0 * b * f
+
+
+def shape_factor_exact(geom: IntruderGeometry) -> float:
+    """Closed-form shape factor of the intruder's nose [m] (triangle or ellipse).
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+
+    Returns
+    -------
+    float
+        ``W / (1 + s^2)`` for a triangle, ``I(a = nose_length_m, b = W/2)`` for an ellipse.
+    """
+    it = geom.intruder
+    if it.shape == "triangle":
+        return shape_factor_triangle(it.width_m, it.slope)
+    return shape_factor_ellipse(it.width_m / 2.0, it.nose_length_m)
+
+
+def shape_factor(geom: IntruderGeometry, theta_rad: float = 0.0) -> float:
+    """Shape factor ``I = sum cos^3(phi) dl`` [m] of the collision surface, any nose.
+
+    This is the upward collisional force per ``B0 v^2`` at tilt ``theta_rad``
+    (:func:`collisional_load` with ``B0 = 1`` and no tip): at zero tilt it is
+    ``int dx / (1 + C'^2)`` of the paper's Eq. (4); tilted, it includes the tail
+    wall that then leads.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    theta_rad : float
+        Tilt (SPEC sign).
+
+    Returns
+    -------
+    float
+        Exact for triangles (straight sides); for an ellipse, the polygon's value
+        (relative error ~ (segment / radius)^2).
+    """
+    return collisional_load(geom, theta_rad, b0_kg_m2=1.0, tip=None).fz_up_kg_m
+
+
+# ---------------------------------------------------------------------------
+# torque integral J, J1 and Gamma
+
+def torque_integral_J(geom: IntruderGeometry, theta_rad: float, tip: TipLaw | None = None,
+                      b0_kg_m2: float = 1.0) -> float:
+    """Torque about the COM per ``B0 v^2`` of the tilted intruder, ``J[C(x, theta)]`` [m^2].
+
+    Integrates ``r x n cos^2(phi) dl`` over the real collision surface at tilt
+    ``theta_rad`` (Clark et al. Eq. torque-tot2, not its small-angle form):
+    positive when the torque increases ``theta``.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    theta_rad : float
+        Tilt (SPEC sign).
+    tip : TipLaw or None
+        Include the tip force ``h_tip v^2`` (vertical, at the tip point); ``None``
+        gives the pure geometric integral.
+    b0_kg_m2 : float
+        B0 [kg/m^2]; only matters with a tip (the tip's torque enters as ``tau_t / B0``).
+
+    Returns
+    -------
+    float
+    """
+    b0_kg_m2 = _check_positive("b0_kg_m2", b0_kg_m2)
+    load = collisional_load(geom, theta_rad, b0_kg_m2=b0_kg_m2, tip=tip)
+    return load.torque_kg / b0_kg_m2
+
+
+def J1(geom: IntruderGeometry, *, tip: TipLaw | None = None, b0_kg_m2: float = 1.0,
+       step_rad: float = J1_STEP_RAD) -> float:
+    """``J1 = dJ/dtheta`` at ``theta = 0`` [m^2] (Clark et al. Eq. J-expansion).
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    tip : TipLaw or None
+        As in :func:`torque_integral_J`.
+    b0_kg_m2 : float
+        As in :func:`torque_integral_J`.
+    step_rad : float
+        Largest tilt step of the finite differences [rad].
+
+    Returns
+    -------
+    float
+        ``J1 > 0``: the intruder is unstable to small tilts.
+
+    Notes
+    -----
+    ``J`` is odd in theta but not analytic at 0: the tail wall that leads when
+    tilted adds a term ``c theta |theta|``, so a plain central difference
+    ``D(h) = (J(h) - J(-h)) / 2h = J1 + c h + d h^2 + ...`` is only first order.
+    Two Richardson steps on ``D(h), D(h/2), D(h/4)`` remove the ``h`` and ``h^2``
+    terms. A result below ``J1_RESOLUTION_REL`` times the torque scale
+    ``max|r| (leading length + h_tip / B0)`` is round-off and returned as 0.0, so
+    that a marginal shape (flat nose) is not called unstable by the sign of noise.
+    For an ellipse, ``J1`` is that of the polygon (relative error ~1e-5 at the
+    default 0.1 mm segments).
+    """
+    step_rad = _check_positive("step_rad", step_rad)
+    b0_kg_m2 = _check_positive("b0_kg_m2", b0_kg_m2)
+
+    def central(h: float) -> float:
+        return (torque_integral_J(geom, h, tip, b0_kg_m2)
+                - torque_integral_J(geom, -h, tip, b0_kg_m2)) / (2.0 * h)
+
+    d1, d2, d4 = central(step_rad), central(step_rad / 2.0), central(step_rad / 4.0)
+    r1, r2 = 2.0 * d2 - d1, 2.0 * d4 - d2        # O(h^2)
+    j1 = (4.0 * r2 - r1) / 3.0                    # O(h^3)
+    lead = geom.surface(0.0)
+    h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
+    r_max = float(np.max(np.hypot(lead.midpoints[:, 0], lead.midpoints[:, 1])))
+    scale_m2 = r_max * (float(lead.lengths_m.sum()) + h_tip / b0_kg_m2)
+    return 0.0 if abs(j1) <= J1_RESOLUTION_REL * scale_m2 else float(j1)
+
+
+def gamma_per_m2(geom: IntruderGeometry, b0_kg_m2: float = PAPER_B0_KG_M2,
+                 tip: TipLaw | None = TipLaw()) -> float:
+    """Rotational growth constant ``Gamma = B0 J1 / I_mom`` [1/m^2] (Eq. theta-dynamics).
+
+    With a tip law, ``J1`` includes the tip's torque ``F_t x_tip(theta) / B0``
+    (Eqs. tip-torque and GammaSqr), with ``x_tip`` the lateral position of the
+    real (rounded) tip; ``tip=None`` gives the paper's "without tip" curve.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    b0_kg_m2 : float
+        Collisional constant B0 [kg/m^2].
+    tip : TipLaw or None
+
+    Returns
+    -------
+    float
+        ``Gamma > 0`` is a rotational instability; ``theta'' = Gamma v^2 theta``.
+    """
+    b0_kg_m2 = _check_positive("b0_kg_m2", b0_kg_m2)
+    return b0_kg_m2 * J1(geom, tip=tip, b0_kg_m2=b0_kg_m2) / float(geom.moment_of_inertia_kg_m2)
+
+
+def h0_model(geom: IntruderGeometry, b0_kg_m2: float = PAPER_B0_KG_M2,
+             tip: TipLaw | None = TipLaw()) -> float:
+    """Model collisional drag coefficient ``h0 = B0 I + h_tip`` [kg/m].
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    b0_kg_m2 : float
+        Collisional constant B0 [kg/m^2].
+    tip : TipLaw or None
+        Tip law (only pointed noses have a tip); ``None`` for the sides alone.
+
+    Returns
+    -------
+    float
+        Uses the closed-form shape factor (:func:`shape_factor_exact`).
+    """
+    b0_kg_m2 = _check_positive("b0_kg_m2", b0_kg_m2)
+    h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
+    return b0_kg_m2 * shape_factor_exact(geom) + h_tip
+
+
+def lambda_roots(h0_kg_m: float, mass_kg: float, gamma_per_m2: float
+                 ) -> tuple[float, float, bool]:
+    """Growth rates of the tilt with depth, ``theta(z) ~ exp(lambda z)`` (Eq. lambda).
+
+    Roots of ``lambda^2 - (h0/m) lambda - Gamma = 0``:
+    ``lambda_pm = h0/2m +- sqrt((h0/2m)^2 + Gamma)``.
+
+    Parameters
+    ----------
+    h0_kg_m : float
+        Collisional drag coefficient h0 [kg/m].
+    mass_kg : float
+        Intruder mass m [kg].
+    gamma_per_m2 : float
+        Gamma [1/m^2].
+
+    Returns
+    -------
+    lambda_plus_per_m, lambda_minus_per_m : float
+        The roots [1/m], ``lambda_plus >= lambda_minus``; complex roots
+        (``Gamma < -(h0/2m)^2``) are reported by their common real part h0/2m.
+    stable : bool
+        True when ``Gamma <= 0`` (SPEC.md ``model.csv``).
+
+    Notes
+    -----
+    The root of larger magnitude comes from the formula and the other from the
+    product of the roots, ``lambda_+ lambda_- = -Gamma``, so that ``lambda_-``
+    keeps full precision when ``|Gamma| << (h0/2m)^2``; the square root is taken
+    as ``hypot`` or a product of factors so that nothing overflows for huge
+    ``Gamma`` or cancels when ``Gamma ~ -(h0/2m)^2``.
+    """
+    mass_kg = _check_positive("mass_kg", mass_kg)
+    h0, gamma = float(h0_kg_m), float(gamma_per_m2)
+    if not (math.isfinite(h0) and math.isfinite(gamma)):
+        raise ValueError(f"h0_kg_m and gamma_per_m2 must be finite, got {h0!r}, {gamma!r}")
+    beta = h0 / (2.0 * mass_kg)
+    stable = gamma <= 0.0
+    if gamma >= 0.0:
+        root = math.hypot(beta, math.sqrt(gamma))          # sqrt(beta^2 + Gamma)
+    else:
+        g = math.sqrt(-gamma)
+        if g > abs(beta):                                   # complex pair
+            return beta, beta, True
+        root = math.sqrt((abs(beta) - g) * (abs(beta) + g))
+    big = beta + math.copysign(root, beta)                  # no cancellation
+    if big == 0.0:                                          # beta = Gamma = 0
+        return 0.0, 0.0, stable
+    small = -gamma / big + 0.0                              # + 0.0: no "-0.0"
+    lam_plus, lam_minus = (big, small) if big >= small else (small, big)
+    return lam_plus, lam_minus, stable
+
+
+# ---------------------------------------------------------------------------
+# the row of model.csv
+
+@dataclass(frozen=True)
+class ModelParameters:
+    """Parameters of the collisional model: measured by ``fit``, paper values by default.
+
+    Attributes
+    ----------
+    b0_kg_m2 : float
+        Collisional constant B0 [kg/m^2] (paper: 7.6, Fig. 8b).
+    tip : TipLaw or None
+        Tip drag law (paper: 0.2 (1 - exp(-2 s)) kg/m); ``None`` for no tip force.
+    """
+
+    b0_kg_m2: float = PAPER_B0_KG_M2
+    tip: TipLaw | None = TipLaw()
+
+
+def predict(geom: IntruderGeometry, params: ModelParameters = ModelParameters()) -> dict:
+    """The model's predictions for one intruder: one row of ``model.csv`` (SPEC.md).
+
+    Parameters
+    ----------
+    geom : IntruderGeometry or Intruder
+        The intruder (an :class:`~photoimpact.scene.Intruder` is wrapped).
+    params : ModelParameters
+        B0 and the tip law.
+
+    Returns
+    -------
+    dict
+        Keys :data:`MODEL_COLUMNS`, in order: ``shape``, ``slope`` (None for an
+        ellipse), ``nose_length_m`` (None for a triangle), ``I_m`` (closed form),
+        ``z_cm_m``, ``I_mom_kg_m2``, ``h0_model_kg_m`` (``B0 I + h_tip``), ``J1_m2``
+        (geometry only), ``gamma_per_m2`` (with the tip law of ``params``),
+        ``gamma_no_tip_per_m2``, ``lambda_plus_per_m``, ``lambda_minus_per_m``
+        (from ``h0_model`` and ``gamma``) and ``stable``.
+    """
+    if not isinstance(geom, IntruderGeometry):
+        geom = IntruderGeometry(geom)
+    it = geom.intruder
+    b0 = _check_positive("b0_kg_m2", params.b0_kg_m2)
+    h0 = h0_model(geom, b0, params.tip)
+    j1 = J1(geom)
+    i_mom = float(geom.moment_of_inertia_kg_m2)
+    gamma_no_tip = b0 * j1 / i_mom
+    gamma = gamma_per_m2(geom, b0, params.tip) if (params.tip is not None and geom.has_tip) \
+        else gamma_no_tip
+    lam_plus, lam_minus, stable = lambda_roots(h0, geom.mass_kg, gamma)
+    row = {
+        "shape": it.shape,
+        "slope": it.slope,
+        "nose_length_m": it.nose_length_m,
+        "I_m": shape_factor_exact(geom),
+        "z_cm_m": float(geom.z_cm_m),
+        "I_mom_kg_m2": float(i_mom),
+        "h0_model_kg_m": h0,
+        "J1_m2": j1,
+        "gamma_per_m2": gamma,
+        "gamma_no_tip_per_m2": gamma_no_tip,
+        "lambda_plus_per_m": lam_plus,
+        "lambda_minus_per_m": lam_minus,
+        "stable": stable,
+    }
+    assert tuple(row) == MODEL_COLUMNS
+    return row
