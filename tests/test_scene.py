@@ -190,8 +190,10 @@ PIPELINE_SCENES = tuple(f"triangle_s{s:g}.toml" for s in PAPER_SLOPES) + (
 
 def test_pipeline_scenes_load(repo_root):
     folder = repo_root / "pipelines"
-    # every TOML there with an [intruder] table is a scene (study recipes may sit beside them)
-    names = {p.name for p in folder.glob("*.toml") if "intruder" in tomllib.loads(p.read_text())}
+    # every TOML there with an [intruder] table is a scene (study recipes, which may sit
+    # beside them, have a [study] table and an array [[intruder]] instead)
+    names = {p.name for p in folder.glob("*.toml")
+             if isinstance(tomllib.loads(p.read_text()).get("intruder"), dict)}
     assert set(PIPELINE_SCENES) <= names
     scenes = {name: load_scene(folder / name) for name in sorted(names)}
     triangles = [s for s in scenes.values() if s.intruder.shape == "triangle"]
