@@ -83,11 +83,7 @@ REFERENCE_M_PER_PX = 5.0e-4
 #: at 1.73 F_sigma (4.3 mm) and 4.5 F_sigma (6 mm; flat above ~2 F_sigma), then
 #: falls to ~0.6 of its peak, the fully saturated grain. With 4 N: rising over
 #: 0.05-5 N for both sizes, saturated above ~7-8 N.
-F_SIGMA_N = 4.0 N`` (``R_px`` = 4.3 and 6) that leaves the rise over the
-#: impact's 0.05-5 N per chain (``B0 v^2 ~ 76 N/m`` at ``v^2 = 10 m^2/s^2`` shared by
-#: a few simultaneous chains per side) and saturation above ~8-15 N;
-#: ``grain_g2_curve`` measures the actual curve (README, tests).
-F_SIGMA_N = 0.25
+F_SIGMA_N = 4.0
 
 #: Weights of the G^2 stencil: horizontal, vertical, and the two diagonal central
 #: differences (the labs' gradient-squared codes).
@@ -453,7 +449,7 @@ def g2_image(img: np.ndarray) -> np.ndarray:
 
 
 #: Number of (load angle, sub-pixel offset) poses over which ``grain_g2_curve`` averages.
-G2_CURVE_POSES = 8
+G2_CURVE_POSES = 16
 
 
 def grain_g2_curve(optics, radius_px: float, forces_N, *, patch_px: int | None = None,
