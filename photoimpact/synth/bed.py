@@ -38,7 +38,7 @@ LARGE_FRACTION = 0.5
 #: slightly below keeps overlaps removable while most grains stay in contact.
 TARGET_PACKING_FRACTION = 0.82
 #: Lattice jitter as a fraction of the lattice spacing (breaks the crystal order).
-LATTICE_JITTER_FRACTION = 0.3
+LATTICE_JITTER_FRACTION = 0.6
 #: Relaxation stops once the largest overlap is below this fraction of the small radius
 #: (5 % of 4.3 mm / 2 is 0.1 mm, a fifth of a pixel at 0.5 mm/px).
 OVERLAP_TOLERANCE_FRACTION = 0.05

@@ -108,9 +108,13 @@ class WorldParameters:
         Longest trajectory after impact [s] (a world that never stops is cut here).
     collisions_per_diameter : float
         beta: mean number of simultaneously active collisions per grain diameter
-        of leading surface (the paper's ``dn = beta dl / d``).
+        of leading surface (the paper's ``dn = beta dl / d``). 0.15 gives two or
+        three chains per side, whose mean force ``B0 v^2 cos^2(phi) d / beta`` (1 N
+        for s = 1.5 and 3.3 N for a flat nose at 3.55 m/s) lies where a grain's G^2
+        rises with load (:data:`photoimpact.synth.photoelastic.F_SIGMA_N`).
     tip_active_collisions : float
-        Mean number of simultaneously active collisions at the tip.
+        Mean number of simultaneously active collisions at the tip (1: a tip
+        chain's mean force ``h_tip v^2`` is 2.4 N at 3.55 m/s).
     collision_gamma : float
         gamma: a collision lasts ``gamma d / (v cos phi)``, i.e. while the surface
         advances ``gamma d`` along its normal (0.5: half a grain).
@@ -141,7 +145,7 @@ class WorldParameters:
     pre_impact_s: float = 2.5e-3
     rest_margin_s: float = 5.0e-3
     max_duration_s: float = 0.5
-    collisions_per_diameter: float = 0.2
+    collisions_per_diameter: float = 0.15
     tip_active_collisions: float = 1.0
     collision_gamma: float = 0.5
     collision_strength_shape: float = 4.0
