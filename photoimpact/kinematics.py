@@ -1,0 +1,445 @@
+"""Low-pass differentiation of a tracked pose: velocity, acceleration, angular velocity.
+
+A zero-phase Butterworth low-pass (``scipy.signal.sosfiltfilt``) is applied to the
+position, and the derivatives are central differences of the smoothed series. The
+cutoff far below the frame rate makes central differences exact to
+``(2 pi f_c / fps)^2 / 6`` (below 1e-4 for the defaults).
+
+Ends (impact, rest, gaps)
+-------------------------
+Zero-phase filters ring at the ends of a series: they see a step or a kink where
+the data stop. Each contiguous piece of finite samples (and each piece between
+the ``breaks`` the caller gives, e.g. the impact and the stop, where the
+acceleration jumps) is therefore extended beyond both ends with a *local
+polynomial* (degree :data:`END_POLY_DEGREE`) fitted by least squares to the
+samples within :data:`END_WINDOW_PERIODS` cutoff periods of the end. The filter then
+sees a series that continues with the value, slope and curvature it had at the
+end, so it neither rings nor forces the acceleration to zero there (as odd,
+point-reflective padding does). Filtering a polynomial of degree < 2N (N the
+Butterworth order) leaves it unchanged, so the extension itself is not distorted.
+
+Default cutoff
+--------------
+:func:`default_cutoff_hz` balances noise against signal: it is the cutoff at
+which the white position noise (measured from the high-frequency residual by
+:func:`estimate_noise`), differentiated twice through the filter, has an RMS of
+:data:`DEFAULT_ACCEL_NOISE_FRACTION` of the signal's acceleration scale (the
+largest smoothed acceleration). Because the noise power of the second
+derivative grows as ``f_c^5``, the cutoff depends only on the fifth root of the
+noise and the scale: a factor 2 error in the noise moves it by 15 %. For
+0.1 px of pose noise at 0.5 mm/px, 40 kHz and a peak deceleration of 150 m/s^2
+this gives about 200 Hz.
+
+Examples
+--------
+>>> import numpy as np
+>>> fps = 40000.0
+>>> t = np.arange(4000) / fps
+>>> z = 3.0 * t - 20.0 * t ** 2
+>>> zs, vz, az = differentiate(t, z, fps)
+>>> bool(np.allclose(vz, 3.0 - 40.0 * t, atol=1e-6))
+True
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import signal
+
+#: Order N of the Butterworth low-pass; ``sosfiltfilt`` applies it twice, so the
+#: zero-phase magnitude response is ``1 / (1 + (f/f_c)^(2N))`` (order 4: flat to
+#: degree-7 polynomials, -80 dB per decade).
+BUTTER_ORDER = 4
+#: Target RMS of the noise part of the second derivative, as a fraction of the
+#: signal's acceleration scale (choice: 2 %, well inside the 5 % az target of issue 4).
+DEFAULT_ACCEL_NOISE_FRACTION = 0.02
+#: Lowest cutoff, as a fraction of the frame rate (keeps the filter design well
+#: conditioned for series that are pure noise).
+MIN_CUTOFF_FRACTION = 2.0e-4
+#: Highest cutoff, as a fraction of the frame rate (well below Nyquist, so central
+#: differences of the smoothed series stay exact).
+MAX_CUTOFF_FRACTION = 0.1
+#: Degree of the local polynomial that extends each piece beyond its ends.
+END_POLY_DEGREE = 2
+#: Degree of the joint polynomial on each side of a break (value and slope shared):
+#: cubic, so the jerk just after an impact does not bias the impact speed.
+KNOT_POLY_DEGREE = 3
+#: Length of the joint fit on each side of a break, in cutoff periods (with the
+#: cubic model: impact-speed noise 0.16 % of v0 and bias < 0.1 % for 0.1 px pose
+#: noise at 0.5 mm/px, 40 kHz, 3.5 m/s; measured in tests/test_kinematics.py).
+KNOT_WINDOW_PERIODS = 2.0
+#: Length of the end fit in cutoff periods (1/f_c): the filter's own memory.
+END_WINDOW_PERIODS = 1.0
+#: Length of the polynomial extension in cutoff periods (the Butterworth's impulse
+#: response has decayed to < 1e-4 of its peak after 4 periods).
+PAD_PERIODS = 4.0
+#: Fewest samples in an end fit.
+MIN_END_SAMPLES = 8
+#: Iterations of the cutoff <-> acceleration-scale fixed point (converges fast:
+#: the cutoff moves with the fifth root of the scale).
+CUTOFF_ITERATIONS = 3
+#: Normal-consistent MAD factor (1 / Phi^-1(3/4)).
+MAD_TO_SIGMA = 1.482602218505602
+#: Sum of squares of the third-difference stencil (1, -3, 3, -1): var(D^3 e) = 20 var(e).
+THIRD_DIFF_VAR = 20.0
+
+
+def _runs(finite: np.ndarray, breaks) -> list[tuple[int, int, float]]:
+    """Pieces ``(a, b, knot)``: index ranges [a, b) of finite samples, also cut at ``breaks``.
+
+    ``knot`` is the (fractional) break position where a piece starts after a
+    break, else ``a``.
+    """
+    n = len(finite)
+    edges = np.diff(np.concatenate([[0], finite.astype(np.int8), [0]]))
+    runs = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+    cuts = {}
+    if breaks is not None:
+        for brk in np.atleast_1d(np.asarray(breaks, float)):
+            if np.isfinite(brk) and 0 < math.ceil(brk) < n:
+                cuts[int(math.ceil(brk))] = float(brk)
+    out = []
+    for a, b in runs:
+        inner = sorted(k for k in cuts if a < k < b)
+        bounds = [int(a)] + inner + [int(b)]
+        for i in range(len(bounds) - 1):
+            lo = bounds[i]
+            out.append((lo, bounds[i + 1], cuts.get(lo, float(lo)) if i > 0 else float(lo)))
+    return out
+
+
+def estimate_noise(y, breaks=None) -> float:
+    """Standard deviation of white noise on a smooth series, from its third differences.
+
+    The third difference of a smooth signal sampled far above its bandwidth is
+    negligible, and that of white noise of variance ``s^2`` has variance ``20 s^2``;
+    a median absolute deviation makes the estimate robust to the few samples where
+    the signal itself jumps (impact, stop).
+
+    Parameters
+    ----------
+    y : array_like
+        The series (NaN where missing; pieces are taken separately).
+    breaks : array_like of float, optional
+        Sample positions where the signal may be discontinuous (see :func:`differentiate`).
+
+    Returns
+    -------
+    float
+        Noise standard deviation in the units of ``y`` (NaN with fewer than 8 samples).
+    """
+    y = np.asarray(y, float)
+    parts = []
+    for a, b, _ in _runs(np.isfinite(y), breaks):
+        if b - a >= 4:
+            seg = y[a:b]
+            parts.append(seg[3:] - 3.0 * seg[2:-1] + 3.0 * seg[1:-2] - seg[:-3])
+    if not parts:
+        return float("nan")
+    d3 = np.concatenate(parts)
+    if len(d3) < 5:
+        return float("nan")
+    mad = np.median(np.abs(d3 - np.median(d3)))
+    return float(MAD_TO_SIGMA * mad / math.sqrt(THIRD_DIFF_VAR))
+
+
+def _noise_gain(power: int, order: int) -> float:
+    """``int_0^inf x^power / (1 + x^(2 order))^2 dx`` (zero-phase Butterworth, twice).
+
+    Closed form: with ``p = (power + 1) / (2 order)``,
+    ``(1 - p) pi / (2 order sin(pi p))`` (a Beta integral).
+    """
+    p = (power + 1) / (2.0 * order)
+    return (1.0 - p) * math.pi / (2.0 * order * math.sin(math.pi * p))
+
+
+def derivative_noise(noise, cutoff_hz, fps, deriv=2, order=BUTTER_ORDER) -> float:
+    """RMS of the noise part of the ``deriv``-th derivative after the low-pass.
+
+    Parameters
+    ----------
+    noise : float
+        White noise standard deviation of the samples (units of y).
+    cutoff_hz, fps : float
+        Cutoff and sampling rate [Hz].
+    deriv : int
+        0 (value), 1 (velocity) or 2 (acceleration).
+    order : int
+        Butterworth order.
+
+    Returns
+    -------
+    float
+        Units of y / s^deriv.
+    """
+    gain = _noise_gain(2 * deriv, order)
+    var = noise ** 2 * (2.0 / fps) * (2 * math.pi) ** (2 * deriv) * cutoff_hz ** (2 * deriv + 1) * gain
+    return math.sqrt(var)
+
+
+def default_cutoff_hz(fps, noise, accel_scale, *,
+                      accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
+                      order=BUTTER_ORDER) -> float:
+    """Default low-pass cutoff from the frame rate, the noise and the signal's scale.
+
+    The cutoff at which the noise part of the smoothed second derivative has an
+    RMS of ``accel_noise_fraction * accel_scale``::
+
+        f_c = [ (eps A)^2 fps / (2 (2 pi)^4 s^2 G) ]^(1/5)
+
+    with ``G = int x^4 / (1 + x^(2N))^2 dx`` for the zero-phase Butterworth of
+    order N, clipped to ``[MIN_CUTOFF_FRACTION, MAX_CUTOFF_FRACTION] * fps``.
+
+    Parameters
+    ----------
+    fps : float
+        Frame rate [Hz].
+    noise : float
+        White noise standard deviation of the samples (e.g. px or m), from
+        :func:`estimate_noise`.
+    accel_scale : float
+        Acceleration scale of the signal in the same length unit per s^2 (e.g. the
+        peak deceleration).
+    accel_noise_fraction : float
+        Target noise-to-scale ratio of the second derivative.
+    order : int
+        Butterworth order.
+
+    Returns
+    -------
+    float
+        Cutoff [Hz].
+    """
+    fps = float(fps)
+    lo, hi = MIN_CUTOFF_FRACTION * fps, MAX_CUTOFF_FRACTION * fps
+    if not (np.isfinite(noise) and np.isfinite(accel_scale)):
+        return lo
+    if noise <= 0:
+        return hi
+    if accel_scale <= 0:
+        return lo
+    target = accel_noise_fraction * accel_scale
+    fc5 = target ** 2 * fps / (2.0 * (2 * math.pi) ** 4 * noise ** 2 * _noise_gain(4, order))
+    fc = fc5 ** 0.2
+    return float(min(max(fc, lo), hi))
+
+
+def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
+    """Local polynomial at one free end of the piece ``y[a:b]``.
+
+    Returns ``(origin, scale, coeffs)``: the extension is
+    ``polyval((i - origin) / scale, coeffs)`` at absolute sample index ``i``.
+    """
+    m = min(n_fit, b - a)
+    deg = min(END_POLY_DEGREE, m - 1)
+    idx = np.arange(a, a + m) if at_start else np.arange(b - m, b)
+    origin = float(a if at_start else b - 1)
+    c = np.polynomial.polynomial.polyfit((idx - origin) / n_fit, y[idx], deg)
+    return origin, n_fit, c
+
+
+def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot: float,
+              n_fit: int, degree: int):
+    """Joint fit across a break where only the second derivative may jump (C1 knot).
+
+    Model, with ``x = (i - knot) / n_fit``: ``c0 + c1 x + sum_k cL_k x^k`` left of the
+    knot and ``c0 + c1 x + sum_k cR_k x^k`` right of it (k = 2..degree; value and
+    slope shared), fitted to up to ``n_fit`` samples on each side. Sharing the value
+    and slope halves the noise of the velocity at the break (the impact speed)
+    compared with one-sided fits.
+
+    Returns
+    -------
+    (origin, scale, coeffs_left), (origin, scale, coeffs_right)
+        The extensions of the left piece beyond its end and of the right piece
+        before its start.
+    """
+    il = np.arange(max(left[0], left[1] - n_fit), left[1])
+    ir = np.arange(right[0], min(right[1], right[0] + n_fit))
+    x = (np.concatenate([il, ir]) - knot) / n_fit
+    isl = np.concatenate([np.ones(len(il), bool), np.zeros(len(ir), bool)])
+    cols, slots = [np.ones_like(x), x], [(0, 0), (0, 1)]
+    for side, n_side in ((True, len(il)), (False, len(ir))):
+        for k in range(2, min(degree, n_side - 1) + 1):
+            cols.append(np.where(isl == side, x ** k, 0.0))
+            slots.append((0 if side else 1, k))
+    coef, *_ = np.linalg.lstsq(np.stack(cols, axis=1), y[np.concatenate([il, ir])], rcond=None)
+    out = np.zeros((2, degree + 1))
+    for (side, k), c in zip(slots, coef):
+        if k < 2:
+            out[:, k] = c
+        else:
+            out[side, k] = c
+    return (knot, n_fit, out[0]), (knot, n_fit, out[1])
+
+
+def _short_piece(seg: np.ndarray, dt: float):
+    """One least-squares polynomial over a piece too short for the filter."""
+    n = len(seg)
+    deg = min(END_POLY_DEGREE, n - 1)
+    if deg < 1:
+        return seg.copy(), np.full(n, np.nan), np.full(n, np.nan)
+    x = (np.arange(n) - 0.5 * (n - 1)) / max(n - 1, 1)
+    poly = np.polynomial.polynomial
+    c = poly.polyfit(x, seg, deg)
+    scale = 1.0 / (max(n - 1, 1) * dt)
+    c1 = poly.polyder(c)
+    d2 = poly.polyval(x, poly.polyder(c1)) * scale ** 2 if deg >= 2 else np.full(n, np.nan)
+    return poly.polyval(x, c), poly.polyval(x, c1) * scale, d2
+
+
+def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, head, tail):
+    """Filter and differentiate ``y[a:b]`` extended by the polynomials ``head``/``tail``."""
+    poly = np.polynomial.polynomial
+    n = b - a
+    i_head = np.arange(a - n_pad, a, dtype=float)
+    i_tail = np.arange(b, b + n_pad, dtype=float)
+    padded = np.concatenate([poly.polyval((i_head - head[0]) / head[1], head[2]), y[a:b],
+                             poly.polyval((i_tail - tail[0]) / tail[1], tail[2])])
+    smooth = signal.sosfiltfilt(sos, padded)
+    d1 = np.gradient(smooth, dt)
+    d2 = np.gradient(d1, dt)
+    sl = slice(n_pad, n_pad + n)
+    return smooth[sl], d1[sl], d2[sl]
+
+
+def _apply(y, dt, fps, cutoff_hz, runs, order):
+    """Filter every piece; returns the smoothed series, derivatives and the end window."""
+    sos = signal.butter(order, cutoff_hz, fs=fps, output="sos")
+    period = fps / cutoff_hz
+    n_fit = max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * period)))
+    n_knot = max(MIN_END_SAMPLES, int(round(KNOT_WINDOW_PERIODS * period)))
+    n_pad = max(n_fit, int(math.ceil(PAD_PERIODS * period)))
+    n = len(y)
+    ys, d1, d2 = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    long = [b - a >= MIN_END_SAMPLES for a, b, _ in runs]
+    heads = [None] * len(runs)
+    tails = [None] * len(runs)
+    for j in range(len(runs) - 1):
+        (a0, b0, knot), (a1, b1) = runs[j], runs[j + 1][:2]
+        if b0 == a1 and long[j] and long[j + 1]:   # a break, not a gap: C1 knot
+            tails[j], heads[j + 1] = _knot_fit(y, (a0, b0), (a1, b1), runs[j + 1][2], n_knot,
+                                                  KNOT_POLY_DEGREE)
+    for j, run in enumerate(runs):
+        a, b = run[:2]
+        if not long[j]:
+            ys[a:b], d1[a:b], d2[a:b] = _short_piece(y[a:b], dt)
+            continue
+        head = heads[j] or _end_fit(y, a, b, n_fit, True)
+        tail = tails[j] or _end_fit(y, a, b, n_fit, False)
+        ys[a:b], d1[a:b], d2[a:b] = _smooth_piece(y, a, b, dt, sos, n_pad, head, tail)
+    return ys, d1, d2, n_fit
+
+
+def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
+                  accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
+                  order=BUTTER_ORDER, return_info=False):
+    """Smoothed series and its first two time derivatives, zero-phase low-passed.
+
+    Parameters
+    ----------
+    t_s : array_like, shape (n,)
+        Sample times [s], uniformly spaced by ``1 / fps`` (used to check the
+        spacing and, without ``fps``, to infer it).
+    y : array_like, shape (n,)
+        Samples (e.g. z in m, or theta in rad). NaN marks missing samples: each
+        contiguous piece of finite samples is processed on its own and the
+        outputs are NaN where ``y`` is.
+    fps : float, optional
+        Sampling rate [Hz]; default ``1 / median(diff(t_s))``.
+    cutoff_hz : float, optional
+        Low-pass cutoff [Hz]; default :func:`default_cutoff_hz` from the noise
+        measured with :func:`estimate_noise` and the acceleration scale of the
+        series (iterated to a fixed point).
+    breaks : array_like of float, optional
+        Sample positions (fractional indices) where the derivative or second
+        derivative may jump, e.g. the impact frame and the stop frame: the series is
+        cut before the first sample at or after each break, and each piece gets its
+        own polynomial end extensions, so the filter does not smear the jump.
+    accel_noise_fraction : float
+        See :func:`default_cutoff_hz`.
+    order : int
+        Butterworth order (the zero-phase response is of order 2N).
+    return_info : bool
+        Also return a dict with ``cutoff_hz``, ``noise`` (white noise std of y),
+        ``accel_scale`` and ``end_window`` (samples in each end fit).
+
+    Returns
+    -------
+    y_smooth, dy, d2y : ndarray, shape (n,)
+        Smoothed series, dy/dt and d2y/dt2 (units of y per s and per s^2); NaN
+        where ``y`` is NaN (and the derivatives of pieces of 1 or 2 samples).
+    info : dict
+        Only with ``return_info``.
+
+    Raises
+    ------
+    ValueError
+        When ``t_s`` and ``y`` differ in length or the samples are not uniformly
+        spaced at ``1 / fps``.
+    """
+    y = np.asarray(y, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    if y.ndim != 1 or t.shape != y.shape:
+        raise ValueError(f"t_s and y must be 1-D of the same length, got {t.shape} and {y.shape}")
+    n = len(y)
+    if fps is None:
+        dts = np.diff(t[np.isfinite(t)])
+        if len(dts) == 0:
+            raise ValueError("fps is needed for a single sample")
+        fps = 1.0 / float(np.median(dts))
+    fps = float(fps)
+    dt = 1.0 / fps
+    ft = np.isfinite(t)
+    if ft.sum() >= 2:
+        k = np.flatnonzero(ft)
+        dev = np.abs((t[k] - t[k[0]]) - (k - k[0]) * dt)
+        # allow 0.1 % of a frame of jitter (and float rounding) in the time stamps
+        if dev.max() > 1e-3 * dt + 4 * np.finfo(float).eps * np.abs(t[k]).max():
+            raise ValueError("t_s is not uniformly spaced at 1/fps")
+    runs = _runs(np.isfinite(y), breaks)
+    if runs:
+        # precision: filter deviations from an offset, not large absolute values
+        offset = float(np.median(y[np.isfinite(y)]))
+        y = y - offset
+    info = {"cutoff_hz": None, "noise": float("nan"), "accel_scale": float("nan"),
+            "end_window": 0}
+    if n == 0 or not runs:
+        out = (np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan))
+        return (*out, info) if return_info else out
+    if cutoff_hz is None:
+        noise = estimate_noise(y, breaks)
+        info["noise"] = noise
+        fc = 0.005 * fps  # pilot: 200 Hz at 40 kHz
+        scale = float("nan")
+        for _ in range(CUTOFF_ITERATIONS):
+            _, _, a2, n_fit = _apply(y, dt, fps, fc, runs, order)
+            interior = np.zeros(n, bool)
+            for a, b, _ in runs:
+                h = n_fit // 2
+                if b - a > 2 * h + 1:
+                    interior[a + h:b - h] = True
+                else:
+                    interior[a:b] = True
+            vals = np.abs(a2[interior & np.isfinite(a2)])
+            scale = float(vals.max()) if len(vals) else float("nan")
+            fc_new = default_cutoff_hz(fps, noise, scale,
+                                       accel_noise_fraction=accel_noise_fraction, order=order)
+            if abs(fc_new - fc) <= 0.01 * fc:
+                fc = fc_new
+                break
+            fc = fc_new
+        cutoff_hz = fc
+        info["accel_scale"] = scale
+    cutoff_hz = float(cutoff_hz)
+    if not (0 < cutoff_hz < 0.5 * fps):
+        raise ValueError(f"cutoff_hz must be in (0, fps/2), got {cutoff_hz:g}")
+    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order)
+    ys += offset
+    info["cutoff_hz"] = cutoff_hz
+    info["end_window"] = n_fit
+    if return_info:
+        return ys, d1, d2, info
+    return ys, d1, d2
