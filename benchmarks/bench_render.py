@@ -63,15 +63,17 @@ def main() -> None:
     geom = IntruderGeometry(Intruder("triangle", 0.0965, 0.0107, 0.219, slope=1.5,
                                      tip_radius_m=0.0015, appearance="dark"))
     body_px = geom.outline_body / M_PER_PX
-    # the intruder half submerged, moving down at 3.5 m/s (0.175 px per 1/10 exposure)
-    com = np.array([WIDTH_PX / 2 + 0.3, SURFACE_ROW + 40.0])
+    # the nose submerged, moving down at 3.5 m/s (0.175 px per 1/10 exposure)
+    com = np.array([WIDTH_PX / 2 + 0.3, SURFACE_ROW + 20.0])
     step = 3.5 / FPS / M_PER_PX / BLUR_SAMPLES
     outlines = [body_px @ rotation_matrix(0.03).T + com + [0.0, k * step]
                 for k in range(BLUR_SAMPLES)]
     # loaded grains: the ones nearest below the nose, loads 0.05-5 N
     tip = com + rotation_matrix(0.03) @ geom.tip_body / M_PER_PX
-    below = np.flatnonzero(packing.centers_px[:, 1] > tip[1] - 30)
+    below = np.flatnonzero(packing.centers_px[:, 1] > tip[1] - 40)
     near = below[np.argsort(np.hypot(*(packing.centers_px[below] - tip).T))][:args.chains]
+    # a few grains on two chains at once (drawn once, under both loads)
+    near = np.concatenate([near, near[:len(near) // 10]])
     forces = np.exp(rng.uniform(np.log(0.05), np.log(5.0), len(near)))
     angles = rng.uniform(0, np.pi, len(near))
 
@@ -82,13 +84,16 @@ def main() -> None:
     noise_rng = np.random.default_rng(11)
 
     def chains():
+        renderer._sprites.draw(img, forces, angles, near, renderer.optics.photo_dn)
+
+    def chains_direct():
         add_loaded_grains(img, 0, 0, renderer._centers, renderer._radii, forces, angles,
-                          near.astype(np.int64), renderer.optics.f_sigma_N,
-                          renderer.optics.photo_dn)
+                          near, renderer.optics.f_sigma_N, renderer.optics.photo_dn)
 
     parts = {
         "static bed (copy per frame)": lambda: np.copyto(img, renderer.bed),
-        f"chains ({len(near)} loaded grains)": chains,
+        f"chains ({len(near)} loads on {len(np.unique(near))} grains)": chains,
+        "  the same without the sprite cache": chains_direct,
         f"intruder ({BLUR_SAMPLES} blur samples, {len(body_px)} vertices)":
             lambda: renderer._draw_intruder(img, outlines),
         "camera (blur + light + noise + 12 bit)": lambda: renderer.camera(img, noise_rng),

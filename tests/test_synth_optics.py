@@ -11,7 +11,8 @@ import tifffile
 from photoimpact.geometry import IntruderGeometry, _polygon_mass_properties, rotation_matrix
 from photoimpact.scene import Intruder
 from photoimpact.synth.bed import Packing, make_packing
-from photoimpact.synth.photoelastic import (F_SIGMA_N, add_loaded_grains, f_sigma_for_scale,
+from photoimpact.synth.photoelastic import (F_SIGMA_N, SPRITE_ANGLE_STEPS, FringeSprites,
+                                            add_loaded_grains, f_sigma_for_scale,
                                             fringe_intensity, g2_image, grain_g2_curve,
                                             pixel_average_intensity, stress_difference)
 from photoimpact.synth.render import (Optics, Renderer, illumination_field, polygon_coverage,
@@ -117,6 +118,27 @@ def test_loads_on_one_grain_superpose():
     add_loaded_grains(cross, 0, 0, centers, radii, [5.0, 5.0], [0.0, math.pi / 2], [0, 0],
                       F_SIGMA_N, 1.0)
     assert cross.max() <= 1.0
+
+
+def test_cached_sprites_draw_what_the_direct_kernel_draws():
+    packing = make_packing(120, 80, 10.0, M_PER_PX, np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    sprites = FringeSprites(packing.centers_px, packing.radii_px, F_SIGMA_N, slots=40)
+    frames = [np.arange(0, 30), np.arange(20, 50), np.arange(0, 30)]  # 2nd frame overflows
+    for k, grains in enumerate(frames):
+        idx = np.concatenate([grains, grains[:3]])  # three grains under two loads
+        steps = rng.integers(0, SPRITE_ANGLE_STEPS, len(idx))
+        # on the cache's angle grid, either way along the axis
+        angles = steps * math.pi / SPRITE_ANGLE_STEPS + math.pi * rng.integers(0, 2, len(idx))
+        forces = rng.uniform(0.1, 8.0, len(idx))
+        direct = np.zeros((80, 120), np.float32)
+        add_loaded_grains(direct, 0, 0, packing.centers_px, packing.radii_px, forces, angles,
+                          idx, F_SIGMA_N, 1000.0)
+        img = np.zeros((80, 120), np.float32)
+        sprites.draw(img, forces, angles, idx, 1000.0)
+        np.testing.assert_allclose(img, direct, atol=0.05)
+        assert direct.max() > 500.0
+    assert len(sprites._slot) <= 40
 
 
 def test_f_sigma_scales_with_pixel_size():

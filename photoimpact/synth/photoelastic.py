@@ -128,7 +128,7 @@ _CORE2 = CONTACT_CORE_PX * CONTACT_CORE_PX
 #: Smallest r^2 in the exact field (avoids 0/0 exactly at a load point).
 _TINY2 = 1e-24
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _s_point(x, y, cu, cr, radius, ca, sa, core2):
     """S at (x, y) for a disk centred (cu, cr), load axis (ca, sa), core radius^2 core2."""
     # load points A = c - R e and B = c + R e; the loads push inward (A along +e, B along -e)
@@ -150,7 +150,7 @@ def _s_point(x, y, cu, cr, radius, ca, sa, core2):
 @njit(cache=True)
 def _s_field(x, y, cu, cr, radius, ca, sa, core2, out):
     for i in range(x.size):
-        out.flat[i] = _s_point(x.flat[i], y.flat[i], cu, cr, radius, ca, sa, core2)
+        out[i] = _s_point(x[i], y[i], cu, cr, radius, ca, sa, core2)
 
 
 def stress_difference(x, y, radius: float, load_angle_rad: float = 0.0,
@@ -183,11 +183,11 @@ def stress_difference(x, y, radius: float, load_angle_rad: float = 0.0,
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     x, y = np.broadcast_arrays(x, y)
-    out = np.empty(x.shape, dtype=np.float64)
-    _s_field(np.ascontiguousarray(x), np.ascontiguousarray(y), float(center[0]),
-             float(center[1]), float(radius), math.cos(load_angle_rad),
+    out = np.empty(x.size, dtype=np.float64)
+    _s_field(np.ascontiguousarray(x).ravel(), np.ascontiguousarray(y).ravel(),
+             float(center[0]), float(center[1]), float(radius), math.cos(load_angle_rad),
              math.sin(load_angle_rad), max(core_px * core_px, _TINY2), out)
-    return out
+    return out.reshape(x.shape)
 
 
 def fringe_intensity(force_N, s, f_sigma_N: float = F_SIGMA_N) -> np.ndarray:
@@ -213,14 +213,14 @@ def fringe_intensity(force_N, s, f_sigma_N: float = F_SIGMA_N) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # pixels
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _sinc(x):
     if abs(x) < 1e-4:
         return 1.0 - x * x / 6.0
     return math.sin(x) / x
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def disk_coverage(du, dr, radius):
     """Fraction of the pixel at offset (du, dr) from a disk's centre covered by the disk.
 
@@ -237,7 +237,7 @@ def disk_coverage(du, dr, radius):
     return c
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _phase(x, y, cu, cr, radius, lf, lc, ls, k0, k1, coef, core2):
     """Fringe phase ``pi N`` at (x, y) of a disk under the loads ``k0:k1``.
 
@@ -267,7 +267,7 @@ def _phase(x, y, cu, cr, radius, lf, lc, ls, k0, k1, coef, core2):
     return coef * math.sqrt(dxy * dxy + 4.0 * sxy * sxy)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _pixel_fringe(u, r, cu, cr, radius, lf, lc, ls, k0, k1, coef):
     """Pixel-averaged ``sin^2(phase)`` over the unit pixel centred (u, r)."""
     p0 = _phase(u, r, cu, cr, radius, lf, lc, ls, k0, k1, coef, _CORE2)
@@ -347,6 +347,181 @@ def add_loaded_grains(img, row0, col0, centers, radii, forces, angles, idx, f_si
     _add_sorted_loads(img, int(row0), int(col0), centers, radii, idx[order], forces[order],
                       np.cos(angles[order]), np.sin(angles[order]), 2.0 / float(f_sigma),
                       float(amplitude))
+
+
+#: Load axes are quantised to this many steps over pi for the sprite cache
+#: (0.18 deg: far below what a 10 px grain shows).
+SPRITE_ANGLE_STEPS = 1024
+#: Sprites kept by :class:`FringeSprites` before it starts afresh (4 kB each).
+SPRITE_CACHE_SLOTS = 4096
+
+
+@njit(cache=True)
+def _build_sprites(slots, grains, cos_a, sin_a, centers, radii, coef, p1, dx, dy, cov,
+                   origin):
+    """Unit-force fringe phase, its secants across each pixel, and disk coverage."""
+    size = p1.shape[1]
+    lf = np.ones(1)
+    lc = np.empty(1)
+    ls = np.empty(1)
+    for k in range(slots.size):
+        sl = slots[k]
+        g = grains[k]
+        cu = centers[g, 0]
+        cr = centers[g, 1]
+        rad = radii[g]
+        lc[0] = cos_a[k]
+        ls[0] = sin_a[k]
+        r0 = int(math.floor(cr - rad - 0.5))
+        c0 = int(math.floor(cu - rad - 0.5))
+        origin[sl, 0] = r0
+        origin[sl, 1] = c0
+        for i in range(size):
+            r = float(r0 + i)
+            for j in range(size):
+                u = float(c0 + j)
+                c = disk_coverage(u - cu, r - cr, rad)
+                cov[sl, i, j] = c
+                if c == 0.0:
+                    continue
+                p1[sl, i, j] = _phase(u, r, cu, cr, rad, lf, lc, ls, 0, 1, coef, _CORE2)
+                dx[sl, i, j] = (_phase(u + 0.5, r, cu, cr, rad, lf, lc, ls, 0, 1, coef, _CORE2)
+                                - _phase(u - 0.5, r, cu, cr, rad, lf, lc, ls, 0, 1, coef,
+                                         _CORE2))
+                dy[sl, i, j] = (_phase(u, r + 0.5, cu, cr, rad, lf, lc, ls, 0, 1, coef, _CORE2)
+                                - _phase(u, r - 0.5, cu, cr, rad, lf, lc, ls, 0, 1, coef,
+                                         _CORE2))
+
+
+@njit(cache=True)
+def _draw_sprites(img, row0, col0, slots, forces, p1, dx, dy, cov, origin, amplitude):
+    """Add ``amplitude * cov * <sin^2(F phase_1)>`` of cached sprites to ``img``.
+
+    A single load's phase is proportional to its force, so the pixel average of
+    :func:`_pixel_fringe` is ``1/2 (1 - cos(2 F p1) sinc(F dx) sinc(F dy))``.
+    """
+    h, w = img.shape
+    size = p1.shape[1]
+    for k in range(slots.size):
+        sl = slots[k]
+        f = forces[k]
+        i_off = origin[sl, 0] - row0
+        j_off = origin[sl, 1] - col0
+        for i in range(size):
+            ii = i + i_off
+            if ii < 0 or ii >= h:
+                continue
+            for j in range(size):
+                jj = j + j_off
+                if jj < 0 or jj >= w:
+                    continue
+                c = cov[sl, i, j]
+                if c == 0.0:
+                    continue
+                mean_cos = (math.cos(2.0 * f * p1[sl, i, j]) * _sinc(f * dx[sl, i, j])
+                            * _sinc(f * dy[sl, i, j]))
+                img[ii, jj] += amplitude * c * 0.5 * (1.0 - mean_cos)
+
+
+class FringeSprites:
+    """Loaded grains drawn from cached unit-force sprites (the renderer's fast path).
+
+    A chain keeps its grains and their load axes while its force rises and falls
+    over many frames, so the geometry of each (grain, load axis) pair - the
+    unit-force phase, its secants across every pixel and the disk coverage - is
+    computed once and each frame only evaluates the pixel average for its force.
+    Grains under several loads at once (on two chains) are computed directly
+    (:func:`add_loaded_grains`), their stresses superposed. The drawn image is the
+    same as :func:`add_loaded_grains` up to the quantised load axis
+    (:data:`SPRITE_ANGLE_STEPS`).
+
+    Parameters
+    ----------
+    centers : ndarray, shape (N, 2)
+        Grain centres (u, r) [px].
+    radii : ndarray, shape (N,)
+        Grain radii [px].
+    f_sigma : float
+        Fringe force [N].
+    slots : int
+        Cache capacity (sprites); the cache starts afresh when full.
+    """
+
+    def __init__(self, centers, radii, f_sigma: float, slots: int = SPRITE_CACHE_SLOTS):
+        self.centers = np.ascontiguousarray(centers, dtype=np.float64).reshape(-1, 2)
+        self.radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
+        self.f_sigma = float(f_sigma)
+        self.coef = 2.0 / self.f_sigma
+        rmax = float(self.radii.max()) if self.radii.size else 1.0
+        size = 2 * int(math.ceil(rmax)) + 4
+        self.slots = int(slots)
+        self.p1 = np.zeros((self.slots, size, size), np.float32)
+        self.dx = np.zeros_like(self.p1)
+        self.dy = np.zeros_like(self.p1)
+        self.cov = np.zeros_like(self.p1)
+        self.origin = np.zeros((self.slots, 2), np.int64)
+        self._slot: dict[tuple[int, int], int] = {}
+
+    def _slots_for(self, grains: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        if len(self._slot) + len(grains) > self.slots:
+            self._slot.clear()
+        out = np.empty(len(grains), np.int64)
+        new_k = []
+        table = self._slot
+        for k, key in enumerate(zip(grains.tolist(), steps.tolist())):
+            sl = table.get(key)
+            if sl is None:
+                sl = len(table)
+                table[key] = sl
+                new_k.append(k)
+            out[k] = sl
+        if new_k:
+            new_k = np.array(new_k)
+            ang = steps[new_k] * (math.pi / SPRITE_ANGLE_STEPS)
+            _build_sprites(out[new_k], grains[new_k], np.cos(ang), np.sin(ang), self.centers,
+                           self.radii, self.coef, self.p1, self.dx, self.dy, self.cov,
+                           self.origin)
+        return out
+
+    def draw(self, img, forces, angles, idx, amplitude, row0: int = 0, col0: int = 0) -> None:
+        """Add the light of loaded grains to ``img`` (as :func:`add_loaded_grains`).
+
+        Parameters
+        ----------
+        img : ndarray of float32, shape (H, W)
+        forces, angles, idx : ndarray, shape (K,)
+            Load [N], load axis [rad] and grain of each load.
+        amplitude : float
+            Light of a fully transmitting pixel.
+        row0, col0 : int
+            Frame position of ``img``'s first pixel.
+        """
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        forces = np.asarray(forces, dtype=np.float64).reshape(-1)
+        angles = np.asarray(angles, dtype=np.float64).reshape(-1)
+        keep = forces > 0
+        if not keep.all():
+            idx, forces, angles = idx[keep], forces[keep], angles[keep]
+        if idx.size == 0:
+            return
+        counts = np.bincount(idx, minlength=len(self.radii))
+        multi = counts[idx] > 1
+        if multi.any():
+            add_loaded_grains(img, row0, col0, self.centers, self.radii, forces[multi],
+                              angles[multi], idx[multi], self.f_sigma, amplitude)
+            single = ~multi
+            idx, forces, angles = idx[single], forces[single], angles[single]
+        if idx.size == 0:
+            return
+        if idx.size > self.slots:  # more loads than the cache holds: compute them directly
+            add_loaded_grains(img, row0, col0, self.centers, self.radii, forces, angles, idx,
+                              self.f_sigma, amplitude)
+            return
+        steps = np.round(np.mod(angles, math.pi) * (SPRITE_ANGLE_STEPS / math.pi)
+                         ).astype(np.int64) % SPRITE_ANGLE_STEPS
+        slots = self._slots_for(idx, steps)
+        _draw_sprites(img, int(row0), int(col0), slots, forces, self.p1, self.dx, self.dy,
+                      self.cov, self.origin, float(amplitude))
 
 
 @njit(cache=True)

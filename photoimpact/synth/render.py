@@ -52,7 +52,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from .photoelastic import (F_SIGMA_N, REFERENCE_M_PER_PX, add_loaded_grains, draw_disks,
+from .photoelastic import (F_SIGMA_N, REFERENCE_M_PER_PX, FringeSprites, draw_disks,
                            f_sigma_for_scale, grain_g2_curve)
 
 __all__ = ["Optics", "Renderer", "polygon_coverage", "write_tiff_stack", "grain_g2_curve",
@@ -219,22 +219,25 @@ def _line(acc, x0, y0, x1, y1, weight):
 def _clipped_line(acc, x0, y0, x1, y1, weight, width):
     """:func:`_line` for an edge split where it crosses x = 0 and x = width, each
     piece clamped into [0, width] (the winding inside the strip is unchanged)."""
-    ts = np.empty(4)
-    n = 0
-    ts[n] = 0.0
-    n += 1
+    # parameters of the (at most two) crossings, in increasing order
+    ta = 2.0
+    tb = 2.0
     for b in (0.0, float(width)):
         if (x0 - b) * (x1 - b) < 0.0:
-            ts[n] = (b - x0) / (x1 - x0)
-            n += 1
-    ts[n] = 1.0
-    n += 1
-    ts[:n].sort()
-    for k in range(n - 1):
-        ta, tb = ts[k], ts[k + 1]
-        xa = min(max(x0 + ta * (x1 - x0), 0.0), float(width))
-        xb = min(max(x0 + tb * (x1 - x0), 0.0), float(width))
-        _line(acc, xa, y0 + ta * (y1 - y0), xb, y0 + tb * (y1 - y0), weight)
+            t = (b - x0) / (x1 - x0)
+            if t < ta:
+                tb = ta
+                ta = t
+            else:
+                tb = t
+    t_prev = 0.0
+    for t_next in (ta, tb, 1.0):
+        if t_next > 1.0:
+            continue
+        xa = min(max(x0 + t_prev * (x1 - x0), 0.0), float(width))
+        xb = min(max(x0 + t_next * (x1 - x0), 0.0), float(width))
+        _line(acc, xa, y0 + t_prev * (y1 - y0), xb, y0 + t_next * (y1 - y0), weight)
+        t_prev = t_next
 
 
 @njit(cache=True)
@@ -396,7 +399,7 @@ def _normal_table(bits: int = NORMAL_TABLE_BITS) -> np.ndarray:
 _NORMAL_TABLE = _normal_table()
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def _camera(radiance, illum, offset, inv_e_per_dn, read_var, max_dn, raw, table, out):
     """Illumination, offset, Poisson-Gaussian noise and quantisation (in place).
 
@@ -484,6 +487,7 @@ class Renderer:
         self.illumination = illumination_field(self.height_px, self.width_px,
                                                optics.illumination_variation, rng)
         self.bed = self._static_bed()
+        self._sprites = FringeSprites(self._centers, self._radii, optics.f_sigma_N)
         self._work = np.empty_like(self.bed)
         self._blurred = np.empty_like(self.bed)
 
@@ -520,8 +524,7 @@ class Renderer:
             if not (forces.size == angles.size == idx.size):
                 raise ValueError("grain_idx, force_N and load_angle_rad must have the same "
                                  f"length, got {idx.size}, {forces.size}, {angles.size}")
-            add_loaded_grains(img, 0, 0, self._centers, self._radii, forces, angles, idx,
-                              float(self.optics.f_sigma_N), float(self.optics.photo_dn))
+            self._sprites.draw(img, forces, angles, idx, float(self.optics.photo_dn))
         self._draw_intruder(img, outlines_px)
         return img
 
