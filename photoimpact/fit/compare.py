@@ -1,0 +1,543 @@
+"""From many processed trajectories to the measured constants and the model comparison.
+
+:func:`fit_runs` does the whole analysis of ``photoimpact fit``:
+
+1. group the runs by intruder;
+2. per group, the force law f(z), h(z), h0 (:mod:`.forcelaw`) and the
+   photoelastic drag of the nose, its sides and its tip (:mod:`.photodrag`);
+3. across groups, the model constants *measured*: B0 from h0 against the shape
+   factor I through the origin (the sides' photoelastic drag for triangles, the
+   whole h0 for smooth noses, as in Clark et al. Fig. 8b), and the tip law
+   ``h_tip = a (1 - exp(-b s))`` fitted to the tip drag;
+4. per group, the model with those constants (:func:`photoimpact.model.predict`):
+   h0, Gamma, and lambda+ from the *measured* h0 and the model's Gamma — no free
+   parameter;
+5. per trajectory, lambda+ from ln|theta| against z (:mod:`.rotation`), with the
+   paper's error estimate computed from the measured h0, f(z) and the model's Gamma.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import OptimizeWarning, curve_fit
+
+from ..model import (PAPER_TIP_B, ModelParameters, TipLaw, lambda_roots, predict,
+                     shape_factor_exact)
+from .forcelaw import (DEFAULT_BIN_WIDTH_M, DEFAULT_H0_MARGIN_GRAINS, DEFAULT_MIN_BIN_COVERAGE,
+                       DEFAULT_MIN_TRAJECTORIES, DEFAULT_MIN_V2_RANGE_M2_S2, ForceLaw,
+                       TrajectorySamples, fit_force_law)
+from .io import Group, Run, group_runs
+from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_PHOTO_MIN_POINTS,
+                        PAPER_PHOTO_MIN_SPEED_M_S, PhotoDragGroup, PhotoDragRun, SideModel,
+                        photo_drag_group, photo_drag_run)
+from .rotation import RotationFit, RotationParams, fit_rotation, group_lambda
+
+#: Fewest tip groups for fitting both a and b of the tip law; with fewer, b is fixed to
+#: the paper's value (two parameters from two points leave no error estimate).
+MIN_TIP_GROUPS_FREE_B = 3
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """Parameters of the fit (defaults documented in the modules that use them).
+
+    Attributes
+    ----------
+    bin_width_m, min_trajectories, min_v2_range_m2_s2, min_coverage : see
+        :func:`.forcelaw.fit_force_law`.
+    h0_margin_grains : float
+        h0 plateau and photoelastic fits start at the nose's submersion depth plus
+        this many grain diameters.
+    photo_min_speed_m_s, lowpass_hz, photo_min_points, tilt_correction : see
+        :func:`.photodrag.photo_drag_run`.
+    rotation : RotationParams
+    """
+
+    bin_width_m: float = DEFAULT_BIN_WIDTH_M
+    min_trajectories: int = DEFAULT_MIN_TRAJECTORIES
+    min_v2_range_m2_s2: float = DEFAULT_MIN_V2_RANGE_M2_S2
+    min_coverage: float = DEFAULT_MIN_BIN_COVERAGE
+    h0_margin_grains: float = DEFAULT_H0_MARGIN_GRAINS
+    photo_min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S
+    lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ
+    photo_min_points: int = DEFAULT_PHOTO_MIN_POINTS
+    tilt_correction: bool = True
+    rotation: RotationParams = RotationParams()
+
+
+@dataclass
+class B0Fit:
+    """B0 from h0 against I through the origin.
+
+    Attributes
+    ----------
+    value, stderr : float
+        B0 [kg/m^2] and its standard error (NaN when no group qualifies).
+    n_groups : int
+    groups : list of str
+        Names of the groups used.
+    """
+
+    value: float = math.nan
+    stderr: float = math.nan
+    n_groups: int = 0
+    groups: list = field(default_factory=list)
+
+
+@dataclass
+class TipFit:
+    """The tip law ``h_tip = a (1 - exp(-b s))`` fitted to the groups' tip drag.
+
+    Attributes
+    ----------
+    a, b : float
+        [kg/m] and [-].
+    a_stderr, b_stderr : float
+        Standard errors (``b_stderr`` NaN when ``b`` was fixed).
+    b_fixed : bool
+        True when ``b`` was fixed to the paper's 2.
+    n_groups : int
+    """
+
+    a: float
+    b: float
+    a_stderr: float
+    b_stderr: float
+    b_fixed: bool
+    n_groups: int
+
+    @property
+    def law(self) -> TipLaw:
+        return TipLaw(a_kg_m=self.a, b=self.b)
+
+
+@dataclass
+class GroupResult:
+    """Everything measured and predicted for one intruder.
+
+    Attributes
+    ----------
+    group : Group
+    I_m : float
+        Shape factor (closed form) [m].
+    z_submerged_m : float
+        Depth at which the nose is submerged [m] (tip-to-junction height).
+    force_law : ForceLaw
+    photo_runs : dict of str to PhotoDragRun
+    photo : PhotoDragGroup
+    b0_input_kg_m, b0_input_err_kg_m : float
+        The drag used for B0 (sides' photoelastic drag for triangles, h0 for smooth
+        noses) and its error; NaN when the group cannot enter the B0 fit.
+    b0_input_source : str
+    model : dict
+        :func:`photoimpact.model.predict` with the measured constants (empty when B0
+        was not measured).
+    lambda_model_per_m, lambda_model_no_tip_per_m : float
+        lambda+ from the measured h0 (the model's h0 if not measured) and the model's
+        Gamma with and without tip.
+    rotation : dict of str to RotationFit
+    lambda_plus_per_m, lambda_plus_err_per_m, lambda_plus_spread_per_m : float
+    n_lambda : int
+    cluster_size_mean : float
+    messages : list of str
+    """
+
+    group: Group
+    I_m: float
+    z_submerged_m: float
+    force_law: ForceLaw
+    photo_runs: dict
+    photo: PhotoDragGroup
+    b0_input_kg_m: float = math.nan
+    b0_input_err_kg_m: float = math.nan
+    b0_input_source: str = ""
+    model: dict = field(default_factory=dict)
+    lambda_model_per_m: float = math.nan
+    lambda_model_no_tip_per_m: float = math.nan
+    rotation: dict = field(default_factory=dict)
+    lambda_plus_per_m: float = math.nan
+    lambda_plus_err_per_m: float = math.nan
+    lambda_plus_spread_per_m: float = math.nan
+    n_lambda: int = 0
+    cluster_size_mean: float = math.nan
+    messages: list = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.group.name
+
+
+@dataclass
+class FitResult:
+    """The result of :func:`fit_runs`.
+
+    Attributes
+    ----------
+    groups : list of GroupResult
+    b0 : B0Fit
+    tip : TipFit or None
+        ``None`` when no group has a tip (or no tip drag was measured).
+    params : FitParams
+    messages : list of str
+        Study-wide notes (what was fixed, what could not be measured).
+    """
+
+    groups: list
+    b0: B0Fit
+    tip: TipFit | None
+    params: FitParams
+    messages: list = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------
+# pieces
+
+def submerged_depth_m(group: Group) -> float:
+    """COM depth at which the nose is just submerged [m]: lowest point to the junction."""
+    g = group.geometry
+    return float(g.tip_body[1] - g.junction_body[1])
+
+
+def _moving_columns(run: Run, names) -> dict:
+    m = run.moving()
+    return {n: (run.columns[n][m] if n in run.columns else None) for n in names}
+
+
+def group_force_law(group: Group, params: FitParams) -> ForceLaw:
+    """f(z), h(z) and h0 of one group (see :func:`.forcelaw.fit_force_law`)."""
+    samples = []
+    for run in group.runs:
+        c = _moving_columns(run, ("z_m", "vz_m_s", "az_m_s2"))
+        samples.append(TrajectorySamples(c["z_m"], c["vz_m_s"], c["az_m_s2"]))
+    z_plateau = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
+    return fit_force_law(samples, group.mass_kg, group.gravity_m_s2,
+                         bin_width_m=params.bin_width_m,
+                         min_trajectories=params.min_trajectories,
+                         min_v2_range_m2_s2=params.min_v2_range_m2_s2,
+                         min_coverage=params.min_coverage, z_plateau_m=z_plateau)
+
+
+def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = None) -> dict:
+    """Per-run photoelastic drag of one group (runs without force columns are noted).
+
+    The fit window starts where the force law's h0 plateau starts (``law``), at
+    least at the nose's submersion depth plus the margin.
+    """
+    out = {}
+    z_min = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
+    if law is not None and math.isfinite(law.z_plateau_m):
+        z_min = max(z_min, law.z_plateau_m)    # the forces carry h's transient too
+    side_model = SideModel(group.geometry)
+    for run in group.runs:
+        c = _moving_columns(run, ("t_s", "z_m", "vz_m_s", "theta_rad", "F_z_N", "F_tip_N",
+                                  "F_left_N", "F_right_N"))
+        present = {k: (v if (v is not None and np.isfinite(v).any()) else None)
+                   for k, v in c.items()}
+        out[run.name] = photo_drag_run(
+            c["t_s"], c["z_m"], c["vz_m_s"], f_z_N=present["F_z_N"],
+            f_tip_N=present["F_tip_N"], f_left_N=present["F_left_N"],
+            f_right_N=present["F_right_N"], theta_rad=c["theta_rad"], side_model=side_model,
+            has_tip=group.intruder.has_tip, z_min_m=z_min, tilt_correction=params.tilt_correction,
+            min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
+            min_points=params.photo_min_points)
+    return out
+
+
+def b0_input(res: GroupResult) -> tuple[float, float, str]:
+    """The drag that enters the B0 fit for a group, its error and where it comes from.
+
+    Triangles: the sides' photoelastic drag (the tip excluded); a flat-bottomed
+    triangle without photoelastic data falls back to h0. Smooth noses: h0 from the
+    trajectories (Clark et al. Fig. 8b).
+    """
+    it = res.group.intruder
+    if it.shape == "triangle":
+        if math.isfinite(res.photo.h_side_kg_m):
+            return res.photo.h_side_kg_m, res.photo.h_side_err_kg_m, "h_side_photo"
+        if not it.has_tip and math.isfinite(res.force_law.h0_kg_m):
+            return res.force_law.h0_kg_m, res.force_law.h0_err_kg_m, "h0"
+        return math.nan, math.nan, ""
+    if math.isfinite(res.force_law.h0_kg_m):
+        return res.force_law.h0_kg_m, res.force_law.h0_err_kg_m, "h0"
+    return math.nan, math.nan, ""
+
+
+def fit_b0(I_m, h_kg_m, h_err_kg_m) -> tuple[float, float]:
+    """B0 from ``h = B0 I`` through the origin (ordinary least squares, as the paper).
+
+    Parameters
+    ----------
+    I_m, h_kg_m, h_err_kg_m : array_like
+        Shape factors [m], drag coefficients [kg/m] and their errors (NaN if unknown).
+
+    Returns
+    -------
+    b0, stderr : float
+        The error is the larger of the residual scatter's and the one propagated
+        from the groups' own errors (the only one for a single group).
+    """
+    x = np.asarray(I_m, float)
+    y = np.asarray(h_kg_m, float)
+    e = np.asarray(h_err_kg_m, float)
+    sxx = float(np.dot(x, x))
+    b0 = float(np.dot(x, y)) / sxx
+    propagated = math.sqrt(float(np.dot(x * x, e * e))) / sxx if np.all(np.isfinite(e)) \
+        else math.nan
+    if len(x) > 1:
+        resid = y - b0 * x
+        scatter = math.sqrt(float(np.dot(resid, resid)) / (len(x) - 1) / sxx)
+        err = scatter if not math.isfinite(propagated) else max(scatter, propagated)
+    else:
+        err = propagated
+    return b0, err
+
+
+def _tip_model(s, a, b):
+    return a * -np.expm1(-b * s)
+
+
+def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
+    """Fit ``h_tip = a (1 - exp(-b s))`` to the tip drag of the groups with a tip.
+
+    With fewer than :data:`MIN_TIP_GROUPS_FREE_B` groups, or when the two-parameter
+    fit does not converge, ``b`` is fixed to the paper's 2 and only ``a`` is fitted.
+
+    Parameters
+    ----------
+    slopes, h_tip_kg_m, h_tip_err_kg_m : array_like
+        Slopes s, tip drag [kg/m] and its errors (NaN if unknown) per group.
+
+    Returns
+    -------
+    TipFit, str
+        The fit and a note (empty, or why b was fixed).
+    """
+    s = np.asarray(slopes, float)
+    h = np.asarray(h_tip_kg_m, float)
+    e = np.asarray(h_tip_err_kg_m, float)
+    sigma = e if (np.all(np.isfinite(e)) and np.all(e > 0)) else None
+    n = len(s)
+    note = ""
+    if n >= MIN_TIP_GROUPS_FREE_B:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", OptimizeWarning)
+                p, cov = curve_fit(_tip_model, s, h, p0=(max(float(h.max()), 1e-6), PAPER_TIP_B),
+                                   sigma=sigma, absolute_sigma=False,
+                                   bounds=([0.0, 0.0], [np.inf, np.inf]))
+            errs = np.sqrt(np.diag(cov))
+            if np.all(np.isfinite(p)) and np.all(np.isfinite(errs)):
+                return TipFit(float(p[0]), float(p[1]), float(errs[0]), float(errs[1]),
+                              False, n), note
+            note = "the two-parameter tip fit is undetermined"
+        except (RuntimeError, ValueError, OptimizeWarning) as exc:
+            note = f"the two-parameter tip fit failed ({str(exc).splitlines()[0]})"
+    else:
+        note = f"only {n} group(s) with a tip"
+    note += f": b fixed to the paper's {PAPER_TIP_B:g}, a fitted alone"
+    b = PAPER_TIP_B
+    basis = -np.expm1(-b * s)
+    if n == 1:
+        a = float(h[0] / basis[0])
+        a_err = float(e[0] / basis[0]) if math.isfinite(e[0]) else math.nan
+    else:
+        p, cov = curve_fit(lambda x, a_: _tip_model(x, a_, b), s, h, p0=(float(h.mean()),),
+                           sigma=sigma, absolute_sigma=False)
+        a, a_err = float(p[0]), float(math.sqrt(cov[0, 0]))
+    return TipFit(a, b, a_err, math.nan, True, n), note
+
+
+# ---------------------------------------------------------------------------
+# the whole analysis
+
+def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
+    """Fit the force law, the drag coefficients and the rotation over many runs.
+
+    Parameters
+    ----------
+    runs : list of Run
+        Usable runs (see :func:`.io.load_runs`); they are grouped by intruder.
+    params : FitParams
+
+    Returns
+    -------
+    FitResult
+    """
+    groups = group_runs(runs)
+    results: list[GroupResult] = []
+    messages: list[str] = []
+    for g in groups:
+        law = group_force_law(g, params)
+        photo_runs = group_photo_drag(g, params, law)
+        res = GroupResult(group=g, I_m=shape_factor_exact(g.geometry),
+                          z_submerged_m=submerged_depth_m(g), force_law=law,
+                          photo_runs=photo_runs, photo=photo_drag_group(list(photo_runs.values())))
+        res.messages.extend(law.messages)
+        unmeasured = {name: r.reason for name, r in photo_runs.items() if r.reason}
+        if unmeasured:
+            reasons = sorted(set(unmeasured.values()))
+            res.messages.append(f"photoelastic drag not measured for {len(unmeasured)} of "
+                                f"{len(photo_runs)} run(s): " + "; ".join(reasons))
+        sizes = []
+        for run in g.runs:
+            if "cluster_size" in run.columns:
+                cs = run.columns["cluster_size"][run.moving()]
+                cs = cs[np.isfinite(cs)]
+                if len(cs):
+                    sizes.append(float(cs.mean()))
+        res.cluster_size_mean = float(np.mean(sizes)) if sizes else math.nan
+        res.b0_input_kg_m, res.b0_input_err_kg_m, res.b0_input_source = b0_input(res)
+        if not res.b0_input_source:
+            res.messages.append("left out of the B0 fit: "
+                                + ("no photoelastic side drag measured (the tip cannot be "
+                                   "separated)" if g.intruder.has_tip else "h0 not measured"))
+        results.append(res)
+
+    # B0 across groups
+    use = [r for r in results if r.b0_input_source]
+    b0 = B0Fit()
+    if use:
+        b0.value, b0.stderr = fit_b0([r.I_m for r in use], [r.b0_input_kg_m for r in use],
+                                     [r.b0_input_err_kg_m for r in use])
+        b0.n_groups, b0.groups = len(use), [r.name for r in use]
+    else:
+        messages.append("B0 not measured: no group has a side drag (triangles) or h0 "
+                        "(smooth noses); the model columns are left empty")
+
+    # tip law
+    tip_groups = [r for r in results if r.group.intruder.has_tip
+                  and math.isfinite(r.photo.h_tip_kg_m)]
+    tip: TipFit | None = None
+    if tip_groups:
+        tip, note = fit_tip_law([r.group.slope for r in tip_groups],
+                                [r.photo.h_tip_kg_m for r in tip_groups],
+                                [r.photo.h_tip_err_kg_m for r in tip_groups])
+        if note:
+            messages.append(f"tip law: {note}")
+    elif any(r.group.intruder.has_tip for r in results):
+        messages.append("tip law not measured: no tip drag (F_tip_N) in any run; the model "
+                        "is evaluated without a tip")
+
+    # model with the measured constants, then rotation
+    for res in results:
+        g = res.group
+        gamma = None
+        h0_meas = res.force_law.h0_kg_m
+        if math.isfinite(b0.value) and b0.value > 0:
+            tip_law = tip.law if tip is not None else None
+            res.model = predict(g.geometry, ModelParameters(b0_kg_m2=b0.value, tip=tip_law))
+            gamma = res.model["gamma_per_m2"]
+            h_for_lambda = h0_meas if math.isfinite(h0_meas) else res.model["h0_model_kg_m"]
+            res.lambda_model_per_m = lambda_roots(h_for_lambda, g.mass_kg, gamma)[0]
+            res.lambda_model_no_tip_per_m = lambda_roots(h_for_lambda, g.mass_kg,
+                                                         res.model["gamma_no_tip_per_m2"])[0]
+        law = res.force_law
+        z_min = submerged_depth_m(g) + params.h0_margin_grains * g.grain_diameter_m
+        if math.isfinite(law.z_plateau_m):
+            z_min = max(z_min, law.z_plateau_m)
+        for run in g.runs:
+            c = _moving_columns(run, ("t_s", "z_m", "theta_rad", "vz_m_s"))
+            f_n = law.f_of_z(c["z_m"]) if len(law.z_m) else None
+            res.rotation[run.name] = fit_rotation(
+                c["t_s"], c["z_m"], c["theta_rad"], c["vz_m_s"], v0_m_s=run.v0_m_s,
+                params=params.rotation, h0_kg_m=h0_meas, mass_kg=g.mass_kg,
+                gravity_m_s2=run.gravity_m_s2, gamma_per_m2=gamma, f_N=f_n, z_min_m=z_min)
+        (res.lambda_plus_per_m, res.lambda_plus_err_per_m, res.lambda_plus_spread_per_m,
+         res.n_lambda) = group_lambda(list(res.rotation.values()))
+        if res.n_lambda == 0:
+            kinds: dict[str, int] = {}
+            for f in res.rotation.values():
+                kinds[f.kind] = kinds.get(f.kind, 0) + 1
+            res.messages.append("lambda+ not measured: no trajectory rotates enough ("
+                                + "; ".join(f"{n} run(s): {k}" for k, n in kinds.items())
+                                + ")")
+        if not math.isfinite(h0_meas):
+            res.messages.append("the rotation fits ran without the error cut (h0 unknown)")
+    return FitResult(groups=results, b0=b0, tip=tip, params=params, messages=messages)
+
+
+# ---------------------------------------------------------------------------
+# tables (SPEC.md "Outputs of fit")
+
+FORCELAW_COLUMNS = ("group", "z_m", "f_N", "h_kg_m", "f_err_N", "h_err_kg_m", "n")
+ROTATION_COLUMNS = ("run", "group", "v0_m_s", "lambda_plus_per_m", "lambda_err_per_m",
+                    "n_points")
+SUMMARY_COLUMNS = ("group", "shape", "slope", "nose_length_m", "I_m", "n_runs", "h0_kg_m",
+                   "h0_err_kg_m", "h0_model_kg_m", "h_side_photo_kg_m", "h_tip_photo_kg_m",
+                   "lambda_plus_per_m", "lambda_plus_err_per_m", "lambda_plus_model_per_m",
+                   "gamma_model_per_m2", "cluster_size_mean")
+
+
+def _num(x):
+    """A finite float, or None (an empty CSV cell / JSON null)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def forcelaw_rows(result: FitResult) -> list[dict]:
+    rows = []
+    for res in result.groups:
+        law = res.force_law
+        for i in range(len(law.z_m)):
+            rows.append({"group": res.name, "z_m": law.z_m[i], "f_N": law.f_N[i],
+                         "h_kg_m": law.h_kg_m[i], "f_err_N": law.f_err_N[i],
+                         "h_err_kg_m": law.h_err_kg_m[i], "n": int(law.n[i])})
+    return rows
+
+
+def rotation_rows(result: FitResult) -> list[dict]:
+    rows = []
+    for res in result.groups:
+        for run in res.group.runs:
+            fit = res.rotation[run.name]
+            if fit.measured:
+                rows.append({"run": run.name, "group": res.name, "v0_m_s": run.v0_m_s,
+                             "lambda_plus_per_m": fit.lambda_plus_per_m,
+                             "lambda_err_per_m": fit.lambda_err_per_m,
+                             "n_points": fit.n_points})
+    return rows
+
+
+def summary_rows(result: FitResult) -> list[dict]:
+    rows = []
+    for res in result.groups:
+        it = res.group.intruder
+        model = res.model
+        rows.append({
+            "group": res.name,
+            "shape": it.shape,
+            "slope": it.slope if it.shape == "triangle" else None,
+            "nose_length_m": it.nose_length_m if it.shape == "ellipse" else None,
+            "I_m": res.I_m,
+            "n_runs": len(res.group.runs),
+            "h0_kg_m": _num(res.force_law.h0_kg_m),
+            "h0_err_kg_m": _num(res.force_law.h0_err_kg_m),
+            "h0_model_kg_m": _num(model.get("h0_model_kg_m")),
+            "h_side_photo_kg_m": _num(res.photo.h_side_kg_m),
+            "h_tip_photo_kg_m": _num(res.photo.h_tip_kg_m) if it.has_tip else None,
+            "lambda_plus_per_m": _num(res.lambda_plus_per_m),
+            "lambda_plus_err_per_m": _num(res.lambda_plus_err_per_m),
+            "lambda_plus_model_per_m": _num(res.lambda_model_per_m),
+            "gamma_model_per_m2": _num(model.get("gamma_per_m2")),
+            "cluster_size_mean": _num(res.cluster_size_mean),
+        })
+    return rows
+
+
+def model_fit_json(result: FitResult) -> dict:
+    """The content of ``model_fit.json`` (SPEC.md)."""
+    b0 = result.b0
+    out = {"B0": {"value": _num(b0.value), "stderr": _num(b0.stderr), "n_groups": b0.n_groups},
+           "tip": None}
+    if result.tip is not None:
+        t = result.tip
+        out["tip"] = {"a": _num(t.a), "b": _num(t.b), "a_stderr": _num(t.a_stderr),
+                      "b_stderr": _num(t.b_stderr)}
+    return out
+

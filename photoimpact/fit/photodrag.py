@@ -1,0 +1,303 @@
+"""Collisional drag measured from the photoelastic forces (Clark et al. Sec. III C, Fig. 5).
+
+Per trajectory, the strongly fluctuating force time series is low-passed and
+fitted against ``v^2`` through the origin for the fast part of the impact
+(``v > 2.5 m/s``, where collisional drag dominates), after the nose is
+submerged. The slopes are the drag coefficients of the whole nose
+(``F_z``), of its sides (their vertical part) and of its tip (``F_tip``);
+they are averaged over a group's trajectories.
+
+The sides' vertical part is ``F_z - F_tip`` when the run has ``F_z_N`` (SPEC:
+the upward component of the total photoelastic force on the nose, the tip's
+vertical force included). A run with only ``F_left_N``/``F_right_N`` gets it
+from the normal forces and the model's ratio of vertical to normal force of
+each half at the measured tilt (:func:`photoimpact.model.collisional_load`),
+which for a triangle is the up-component of the side's inward normal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from ..geometry import IntruderGeometry
+from ..model import collisional_load
+
+#: Only samples faster than this enter the photoelastic drag fit [m/s] (Clark et al.
+#: Sec. III C: "for large velocities (v > 2.5 m/s) where collisional drag dominates").
+PAPER_PHOTO_MIN_SPEED_M_S = 2.5
+#: Low-pass cut-off for the force time series [Hz]: 500 Hz keeps the slow variation
+#: with v^2 (a trajectory lasts 30-100 ms) and removes the grain-scale fluctuations
+#: (collision times d / v ~ 1-2 ms and faster); a zero-phase filter has no lag.
+DEFAULT_FORCE_LOWPASS_HZ = 500.0
+#: Butterworth order of the low-pass filter.
+FORCE_LOWPASS_ORDER = 4
+#: Fewest samples in a trajectory's fit window.
+DEFAULT_PHOTO_MIN_POINTS = 10
+#: Tilt grid [rad] on which the model's vertical-to-normal ratio of each half is tabulated
+#: (used only for runs without F_z_N); tilts beyond it use its end values.
+RATIO_GRID_HALF_RAD = math.radians(60.0)
+RATIO_GRID_POINTS = 61
+
+
+@dataclass
+class PhotoDragRun:
+    """Photoelastic drag coefficients of one trajectory [kg/m] (NaN when not measured).
+
+    Attributes
+    ----------
+    h_total_kg_m, h_side_kg_m, h_tip_kg_m : float
+        Slopes through the origin of low-passed F_z, sides' vertical part and F_tip
+        against v^2.
+    h_side_err_kg_m, h_tip_err_kg_m, h_total_err_kg_m : float
+        Their standard errors (from the residuals).
+    n_points : int
+        Samples in the fit window.
+    reason : str
+        Why nothing was measured (empty when measured).
+    """
+
+    h_total_kg_m: float = math.nan
+    h_side_kg_m: float = math.nan
+    h_tip_kg_m: float = math.nan
+    h_total_err_kg_m: float = math.nan
+    h_side_err_kg_m: float = math.nan
+    h_tip_err_kg_m: float = math.nan
+    n_points: int = 0
+    reason: str = ""
+    v2_m2_s2: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    f_side_N: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    f_tip_N: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+
+
+@dataclass
+class PhotoDragGroup:
+    """Group means of the photoelastic drag coefficients [kg/m].
+
+    Attributes
+    ----------
+    h_total_kg_m, h_side_kg_m, h_tip_kg_m : float
+        Means over the trajectories that were measured (NaN if none).
+    h_total_err_kg_m, h_side_err_kg_m, h_tip_err_kg_m : float
+        Standard errors of the means (spread / sqrt(n); the fit's own error for one run).
+    n_runs : int
+        Trajectories measured.
+    """
+
+    h_total_kg_m: float = math.nan
+    h_side_kg_m: float = math.nan
+    h_tip_kg_m: float = math.nan
+    h_total_err_kg_m: float = math.nan
+    h_side_err_kg_m: float = math.nan
+    h_tip_err_kg_m: float = math.nan
+    n_runs: int = 0
+
+
+def lowpass(t_s: np.ndarray, y: np.ndarray, cutoff_hz: float,
+            order: int = FORCE_LOWPASS_ORDER) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of a uniformly sampled series.
+
+    Parameters
+    ----------
+    t_s : ndarray
+        Sample times [s] (uniform spacing assumed; the median step is used).
+    y : ndarray
+        Series; NaNs are filled by linear interpolation first.
+    cutoff_hz : float
+        Cut-off [Hz]; at or above 0.9 Nyquist, or for series too short for the
+        filter, ``y`` is returned unfiltered (interpolated).
+    order : int
+
+    Returns
+    -------
+    ndarray
+    """
+    y = np.asarray(y, float).copy()
+    t_s = np.asarray(t_s, float)
+    ok = np.isfinite(y)
+    if ok.sum() == 0:
+        return y
+    if not ok.all():
+        idx = np.arange(len(y))
+        y = np.interp(idx, idx[ok], y[ok])
+    if len(y) < 3:
+        return y
+    dt = float(np.median(np.diff(t_s)))
+    if not (dt > 0):
+        return y
+    nyquist = 0.5 / dt
+    if cutoff_hz >= 0.9 * nyquist:
+        return y
+    sos = signal.butter(order, cutoff_hz / nyquist, output="sos")
+    # sosfiltfilt's default odd-extension padding needs more than 3 * (2 * sections) samples
+    if len(y) <= 3 * (2 * len(sos) + 1):
+        return y
+    return signal.sosfiltfilt(sos, y)
+
+
+def slope_through_origin(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope of ``y = k x`` and its standard error."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    sxx = float(np.dot(x, x))
+    if len(x) == 0 or sxx <= 0:
+        return math.nan, math.nan
+    k = float(np.dot(x, y)) / sxx
+    if len(x) < 2:
+        return k, math.nan
+    resid = y - k * x
+    return k, math.sqrt(float(np.dot(resid, resid)) / (len(x) - 1) / sxx)
+
+
+class SideModel:
+    """The collisional model's forces on the two nose halves against tilt, per unit B0 v^2.
+
+    Tabulated once per intruder from :func:`photoimpact.model.collisional_load`
+    (none of the ratios depends on B0):
+
+    * the ratio of vertical to normal force of each half, to get the sides'
+      vertical force from ``F_left_N``/``F_right_N``;
+    * the sides' vertical force at tilt theta relative to theta = 0,
+      ``I_sides(theta) / I_sides(0)``: the paper's correction of the vertical force
+      for rotation, "recalculating I based on C(x, theta)" (Clark et al. Sec. II C).
+    """
+
+    def __init__(self, geom: IntruderGeometry):
+        self.theta = np.linspace(-RATIO_GRID_HALF_RAD, RATIO_GRID_HALF_RAD, RATIO_GRID_POINTS)
+        left, right, vert = [], [], []
+        for th in self.theta:
+            load = collisional_load(geom, float(th), b0_kg_m2=1.0, tip=None)
+            left.append(load.fz_left_kg_m / load.fn_left_kg_m if load.fn_left_kg_m > 0 else 0.0)
+            right.append(load.fz_right_kg_m / load.fn_right_kg_m
+                         if load.fn_right_kg_m > 0 else 0.0)
+            vert.append(load.fz_left_kg_m + load.fz_right_kg_m)
+        self.left, self.right = np.array(left), np.array(right)
+        vert = np.array(vert)
+        zero = float(np.interp(0.0, self.theta, vert))
+        self.relative = vert / zero if zero > 0 else np.ones_like(vert)
+
+    def vertical(self, theta_rad, f_left_N, f_right_N) -> np.ndarray:
+        """Upward force of the two halves [N] from their normal forces at tilt ``theta_rad``."""
+        th = np.nan_to_num(np.asarray(theta_rad, float))
+        return (np.interp(th, self.theta, self.left) * f_left_N
+                + np.interp(th, self.theta, self.right) * f_right_N)
+
+    def relative_side_drag(self, theta_rad) -> np.ndarray:
+        """``I_sides(theta) / I_sides(0)`` of the model (1 at zero tilt)."""
+        return np.interp(np.nan_to_num(np.asarray(theta_rad, float)), self.theta,
+                         self.relative)
+
+
+def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
+                   f_right_N=None, theta_rad=None, side_model: SideModel | None = None,
+                   has_tip: bool, z_min_m: float = 0.0, tilt_correction: bool = True,
+                   min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S,
+                   lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ,
+                   min_points: int = DEFAULT_PHOTO_MIN_POINTS) -> PhotoDragRun:
+    """Photoelastic drag coefficients of one trajectory.
+
+    Parameters
+    ----------
+    t_s, z_m, vz_m_s : ndarray
+        Time [s], depth [m] and downward speed [m/s] of the samples between impact
+        and stop.
+    f_z_N, f_tip_N, f_left_N, f_right_N : ndarray or None
+        Photoelastic forces [N] (SPEC columns); ``None`` when absent.
+    theta_rad : ndarray or None
+        Tilt [rad], for the sides' vertical force from ``f_left_N``/``f_right_N`` when
+        ``f_z_N`` is absent, and for the tilt correction.
+    side_model : SideModel or None
+        The intruder's model ratios (needed for both).
+    has_tip : bool
+        The intruder has a tip; otherwise F_tip is taken as 0.
+    tilt_correction : bool
+        Fit the sides' vertical force against ``v^2 I_sides(theta) / I_sides(0)``
+        instead of ``v^2``, so that the slope is the drag of the upright nose, as
+        the model's ``B0 I`` (tilts of a few degrees change the vertical force of
+        a pointed nose by tens of per cent).
+    z_min_m : float
+        Only samples deeper than this enter the fit (the nose's submersion depth).
+    min_speed_m_s : float
+        Only samples faster than this enter the fit.
+    lowpass_hz : float
+        Cut-off of the zero-phase low-pass applied to the forces before the fit.
+    min_points : int
+        Fewest samples in the fit window.
+
+    Returns
+    -------
+    PhotoDragRun
+    """
+    t_s = np.asarray(t_s, float)
+    tip = None
+    if has_tip and f_tip_N is not None:
+        tip = lowpass(t_s, f_tip_N, lowpass_hz)
+    elif not has_tip:
+        tip = np.zeros_like(t_s)
+    total = lowpass(t_s, f_z_N, lowpass_hz) if f_z_N is not None else None
+    if total is not None and tip is not None:
+        side = total - tip
+    elif f_left_N is not None and f_right_N is not None and theta_rad is not None \
+            and side_model is not None:
+        side = side_model.vertical(theta_rad, lowpass(t_s, f_left_N, lowpass_hz),
+                                   lowpass(t_s, f_right_N, lowpass_hz))
+        if total is None and tip is not None:
+            total = side + tip
+    else:
+        side = None
+    if total is None and side is None and tip is None:
+        return PhotoDragRun(reason="no photoelastic force columns")
+    window = (np.isfinite(vz_m_s) & (vz_m_s > min_speed_m_s) & np.isfinite(z_m)
+              & (z_m >= z_min_m))
+    n = int(window.sum())
+    if n < min_points:
+        return PhotoDragRun(n_points=n, reason=(
+            f"only {n} samples faster than {min_speed_m_s:g} m/s with the nose submerged "
+            f"(z > {z_min_m:.3g} m), need {min_points}"))
+    v2 = np.asarray(vz_m_s, float)[window] ** 2
+    rel = np.ones_like(v2)
+    if tilt_correction and side_model is not None and theta_rad is not None:
+        rel = side_model.relative_side_drag(np.asarray(theta_rad, float)[window])
+    out = PhotoDragRun(n_points=n, v2_m2_s2=v2)
+    if side is not None:
+        out.f_side_N = side[window]
+        out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(v2 * rel, side[window])
+    if tip is not None:
+        out.f_tip_N = tip[window]
+        if has_tip:
+            out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(v2, tip[window])
+        else:
+            out.h_tip_kg_m, out.h_tip_err_kg_m = 0.0, 0.0
+    if side is not None and tip is not None:
+        # the whole nose of the upright intruder: the two parts' sum
+        out.h_total_kg_m = out.h_side_kg_m + out.h_tip_kg_m
+        out.h_total_err_kg_m = math.hypot(out.h_side_err_kg_m, out.h_tip_err_kg_m)
+    elif total is not None:
+        out.h_total_kg_m, out.h_total_err_kg_m = slope_through_origin(v2, total[window])
+    return out
+
+
+def _mean_err(values: list[float], errors: list[float]) -> tuple[float, float]:
+    v = np.array([x for x in values if math.isfinite(x)])
+    e = np.array([y for x, y in zip(values, errors) if math.isfinite(x)])
+    if len(v) == 0:
+        return math.nan, math.nan
+    if len(v) == 1:
+        return float(v[0]), float(e[0])
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def photo_drag_group(runs: list[PhotoDragRun]) -> PhotoDragGroup:
+    """Average the per-trajectory coefficients of a group (plain mean, as the paper does)."""
+    measured = [r for r in runs if not r.reason]
+    g = PhotoDragGroup(n_runs=len(measured))
+    g.h_total_kg_m, g.h_total_err_kg_m = _mean_err([r.h_total_kg_m for r in measured],
+                                                   [r.h_total_err_kg_m for r in measured])
+    g.h_side_kg_m, g.h_side_err_kg_m = _mean_err([r.h_side_kg_m for r in measured],
+                                                 [r.h_side_err_kg_m for r in measured])
+    g.h_tip_kg_m, g.h_tip_err_kg_m = _mean_err([r.h_tip_kg_m for r in measured],
+                                               [r.h_tip_err_kg_m for r in measured])
+    return g

@@ -1,0 +1,346 @@
+"""Rotation growth rate lambda+ from ln|theta| against depth (Clark et al. Sec. IV B).
+
+With the right-hand side of Eq. (theta-dynamics2) neglected and ``h = h0``, the
+tilt grows as ``theta(z) ~ exp(lambda+ z)``; ``lambda+`` is the slope of
+``ln|theta|`` against ``z`` over the exponential part of a trajectory.
+
+The fit window of a trajectory is the longest stretch of samples between impact
+and stop that
+
+* lies deeper than ``z_min_m``: the fit passes the nose's entry, where neither
+  ``h = h0`` nor the torque of the whole nose holds yet (the caller passes the
+  start of the h0 plateau);
+* lies after the last change of sign of theta (so that ``ln|theta|`` never
+  meets ``theta = 0``: no NaN or infinity, and only the monotone part is fitted);
+* has ``|theta|`` above its noise floor (the larger of ``theta_floor_rad`` and
+  ``noise_factor`` times the tilt noise estimated from second differences);
+* has the paper's error estimate ``|lambda'+ / lambda+ - 1|`` below
+  ``max_lambda_error``: ``lambda'+`` is the root with the neglected term put back,
+  ``c' = h0/m + (f(z)/m - g) / v^2`` in place of ``h0/m``, at the instantaneous
+  speed and depth (Fig. 11a); this removes the late part where the intruder slows
+  down.
+
+A trajectory is kept when ``v0 > min_v0_m_s`` (the paper's 3.5 m/s) and it spends
+at least ``min_tilted_duration_s`` with ``|theta| > min_tilt_rad``, and its window
+has at least ``min_points`` samples over which ``|theta|`` grows by ``min_growth``
+or more. The paper's pair is 75 ms (3000 frames at 40 kHz) above 10 deg
+(:data:`PAPER_MIN_TILTED_DURATION_S`, :data:`PAPER_MIN_TILT_RAD`); the defaults ask
+only that the tilt exceeds 3 deg once, because synthetic and short runs (stop
+times of 60-90 ms) can never spend 75 ms above 10 deg, and let the window's point
+count and growth factor guard the fit's quality.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .forcelaw import linear_fit
+
+#: Paper's selection (Clark et al. Sec. IV B): v0 > 3.5 m/s.
+PAPER_MIN_V0_M_S = 3.5
+#: Paper's selection: theta > 10 deg ...
+PAPER_MIN_TILT_RAD = math.radians(10.0)
+#: ... for at least 3000 frames at 40 kHz, i.e. 75 ms.
+PAPER_MIN_TILTED_DURATION_S = 3000 / 40000.0
+#: Default tilt threshold [rad]: 3 deg, 30x the pose tracker's tilt noise (~0.1 deg).
+DEFAULT_MIN_TILT_RAD = math.radians(3.0)
+#: Default duration above the tilt threshold: none (see the module notes).
+DEFAULT_MIN_TILTED_DURATION_S = 0.0
+#: Smallest |theta| fitted [rad]: 0.5 deg, ~10x the pose tracker's tilt noise on a
+#: 96.5 mm intruder at 0.5 mm/px (0.1 px over the half-width, ~1e-3 rad).
+DEFAULT_THETA_FLOOR_RAD = math.radians(0.5)
+#: The floor is also at least this many times the tilt noise measured on the run.
+DEFAULT_NOISE_FACTOR = 5.0
+#: Largest |lambda'+/lambda+ - 1| inside the fit window (Fig. 11a: the error stays
+#: small for 80-90 % of the trajectory, then grows as the intruder slows down). 0.3 at
+#: the window's end is ~0.1 on average over it; tighter cuts leave windows too short on
+#: beds whose static force outgrows m g quickly.
+DEFAULT_MAX_LAMBDA_ERROR = 0.30
+#: Fewest samples in the fit window.
+DEFAULT_MIN_POINTS = 20
+#: Smallest growth of |theta| across the window: 1.5 (0.4 in ln|theta|), four times
+#: the ln-noise of a 0.5 deg tilt measured to 0.1 deg, and more once averaged over
+#: the window's points.
+DEFAULT_MIN_GROWTH = 1.5
+
+
+@dataclass(frozen=True)
+class RotationParams:
+    """Selection and fit-window parameters (see the module notes).
+
+    Attributes
+    ----------
+    min_v0_m_s : float
+        Keep trajectories with v0 above this [m/s].
+    min_tilt_rad : float
+        The tilt threshold of the paper's selection [rad]; a trajectory must reach it.
+    min_tilted_duration_s : float
+        Time [s] the trajectory must spend with ``|theta| > min_tilt_rad``.
+    theta_floor_rad : float
+        Smallest |theta| in the window [rad].
+    noise_factor : float
+        The floor is at least this many times the measured tilt noise.
+    max_lambda_error : float
+        Largest ``|lambda'+/lambda+ - 1|`` in the window.
+    min_points : int
+        Fewest samples in the window.
+    min_growth : float
+        Smallest ``max|theta| / min|theta|`` across the window.
+    """
+
+    min_v0_m_s: float = PAPER_MIN_V0_M_S
+    min_tilt_rad: float = DEFAULT_MIN_TILT_RAD
+    min_tilted_duration_s: float = DEFAULT_MIN_TILTED_DURATION_S
+    theta_floor_rad: float = DEFAULT_THETA_FLOOR_RAD
+    noise_factor: float = DEFAULT_NOISE_FACTOR
+    max_lambda_error: float = DEFAULT_MAX_LAMBDA_ERROR
+    min_points: int = DEFAULT_MIN_POINTS
+    min_growth: float = DEFAULT_MIN_GROWTH
+
+
+@dataclass
+class RotationFit:
+    """The lambda+ fit of one trajectory.
+
+    Attributes
+    ----------
+    lambda_plus_per_m, lambda_err_per_m : float
+        Slope of ln|theta| against z [1/m] and its standard error (NaN if rejected).
+    n_points : int
+        Samples in the fit window.
+    reason : str
+        Why the trajectory was not measured (empty when measured).
+    kind : str
+        Short class of ``reason`` without the run's numbers, for summaries.
+    z_m, ln_theta : ndarray
+        Depth and ln|theta| of all samples after the last sign change with |theta|
+        above the floor (for the figure).
+    error_z_m, error : ndarray
+        The error estimate lambda'+/lambda+ - 1 along the trajectory.
+    window : slice
+        Indices of ``z_m`` / ``ln_theta`` inside the fit window.
+    theta_noise_rad, floor_rad : float
+        Measured tilt noise and the floor used.
+    """
+
+    lambda_plus_per_m: float = math.nan
+    lambda_err_per_m: float = math.nan
+    n_points: int = 0
+    reason: str = ""
+    z_m: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    ln_theta: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    error_z_m: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    error: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    window: slice = field(default_factory=lambda: slice(0, 0))
+    kind: str = ""
+    theta_noise_rad: float = math.nan
+    floor_rad: float = math.nan
+    intercept: float = math.nan
+
+    @property
+    def measured(self) -> bool:
+        return not self.reason
+
+
+def tilt_noise_rad(theta_rad: np.ndarray) -> float:
+    """Noise of a tilt series from its second differences (robust, MAD based).
+
+    For white noise of deviation sigma, second differences have deviation
+    ``sqrt(6) sigma``; the smooth rotation contributes ``theta'' dt^2``, negligible
+    at camera rates. Returns 0 for fewer than 3 finite samples.
+    """
+    th = np.asarray(theta_rad, float)
+    th = th[np.isfinite(th)]
+    if len(th) < 3:
+        return 0.0
+    d2 = th[2:] - 2.0 * th[1:-1] + th[:-2]
+    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    return 1.4826 * mad / math.sqrt(6.0)
+
+
+def lambda_error(z_m, vz_m_s, *, h0_kg_m: float, mass_kg: float, gravity_m_s2: float,
+                 gamma_per_m2: float, f_N) -> np.ndarray:
+    """The paper's error estimate ``lambda'+ / lambda+ - 1`` along a trajectory (Fig. 11a).
+
+    ``lambda+`` is the root of ``lambda^2 - (h0/m) lambda - Gamma = 0``;
+    ``lambda'+`` the root with ``h0/m`` replaced by ``h0/m + (f(z)/m - g) / v^2``, the
+    right-hand side of Eq. (theta-dynamics2) moved to the left.
+
+    Parameters
+    ----------
+    z_m, vz_m_s : ndarray
+        Depth [m] and downward speed [m/s].
+    h0_kg_m, mass_kg, gravity_m_s2, gamma_per_m2 : float
+    f_N : ndarray
+        f(z) at the samples [N].
+
+    Returns
+    -------
+    ndarray
+        ``+inf`` where ``v = 0`` or where ``lambda'+`` is not real.
+    """
+    from ..model import lambda_roots
+
+    v = np.asarray(vz_m_s, float)
+    lam0 = lambda_roots(h0_kg_m, mass_kg, gamma_per_m2)[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = h0_kg_m / mass_kg + (np.asarray(f_N, float) / mass_kg - gravity_m_s2) / (v * v)
+        rad = (0.5 * c) ** 2 + gamma_per_m2
+        lam = 0.5 * c + np.sqrt(rad)
+        err = lam / lam0 - 1.0
+    err[~np.isfinite(err) | (rad < 0)] = np.inf
+    return err
+
+
+def _longest_run(mask: np.ndarray) -> slice:
+    """The longest stretch of consecutive True values (the first of equal ones)."""
+    if not mask.any():
+        return slice(0, 0)
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    k = int(np.argmax(stops - starts))
+    return slice(int(starts[k]), int(stops[k]))
+
+
+def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: RotationParams =
+                 RotationParams(), h0_kg_m: float = math.nan, mass_kg: float = math.nan,
+                 gravity_m_s2: float = 9.81, gamma_per_m2: float | None = None,
+                 f_N=None, z_min_m: float = 0.0) -> RotationFit:
+    """lambda+ of one trajectory from ln|theta| against z.
+
+    Parameters
+    ----------
+    t_s, z_m, theta_rad, vz_m_s : ndarray
+        Samples between impact and stop (time [s], depth [m], tilt [rad], downward
+        speed [m/s]).
+    v0_m_s : float
+        Impact speed [m/s].
+    params : RotationParams
+    h0_kg_m, mass_kg, gravity_m_s2 : float
+        For the error estimate; with ``h0_kg_m`` NaN the error cut is not applied.
+    gamma_per_m2 : float or None
+        Gamma of the model [1/m^2] for the error estimate; ``None`` takes the Gamma
+        implied by a first fit without the cut, ``lambda^2 - (h0/m) lambda``.
+    f_N : ndarray or None
+        Measured f(z) at the samples [N]; ``None`` (no force law) uses ``f = m g``
+        (the paper's "f(z) ~ mg for much of the trajectory"), so the cut is not applied.
+    z_min_m : float
+        The window lies deeper than this [m] (the nose submerged).
+
+    Returns
+    -------
+    RotationFit
+    """
+    t = np.asarray(t_s, float)
+    z = np.asarray(z_m, float)
+    th = np.asarray(theta_rad, float)
+    v = np.asarray(vz_m_s, float)
+    ok = np.isfinite(t) & np.isfinite(z) & np.isfinite(th) & np.isfinite(v)
+    t, z, th, v = t[ok], z[ok], th[ok], v[ok]
+    f = None if f_N is None else np.asarray(f_N, float)[ok]
+    p = params
+    out = RotationFit()
+    if not (v0_m_s > p.min_v0_m_s):
+        out.kind = f"v0 not above {p.min_v0_m_s:g} m/s"
+        out.reason = f"v0 = {v0_m_s:.3g} m/s is not above {p.min_v0_m_s:g} m/s"
+        return out
+    if len(th) < 3:
+        out.kind = out.reason = "fewer than 3 samples after impact"
+        return out
+    abs_th = np.abs(th)
+    peak = float(abs_th.max())
+    if peak <= p.min_tilt_rad:
+        out.kind = f"does not rotate (|theta| < {math.degrees(p.min_tilt_rad):.3g} deg)"
+        out.reason = (f"does not rotate: |theta| stays below {math.degrees(p.min_tilt_rad):.3g}"
+                      f" deg (max {math.degrees(peak):.3g} deg)")
+        return out
+    if p.min_tilted_duration_s > 0:
+        dt = np.diff(t, append=t[-1])
+        tilted = float(dt[abs_th > p.min_tilt_rad].sum())
+        if tilted < p.min_tilted_duration_s:
+            out.kind = "tilted too briefly"
+            out.reason = (f"only {1e3 * tilted:.3g} ms with |theta| > "
+                          f"{math.degrees(p.min_tilt_rad):.3g} deg, need "
+                          f"{1e3 * p.min_tilted_duration_s:.3g} ms")
+            return out
+    noise = tilt_noise_rad(th)
+    floor = max(p.theta_floor_rad, p.noise_factor * noise)
+    out.theta_noise_rad, out.floor_rad = noise, floor
+    # the last sign change: theta exactly 0 counts as one
+    sign = np.sign(th)
+    change = np.flatnonzero((sign[1:] != sign[:-1]) | (sign[1:] == 0))
+    start = int(change[-1]) + 1 if len(change) else 0
+    if sign[start] == 0:
+        start += 1
+    seg = slice(start, len(th))
+    above = (abs_th[seg] > floor) & (z[seg] >= z_min_m)
+    zs, ths, vs = z[seg][above], abs_th[seg][above], v[seg][above]
+    fs = None if f is None else f[seg][above]
+    if len(zs) < 2:
+        out.kind = "never above the noise floor"
+        out.reason = (f"|theta| never rises above its floor {math.degrees(floor):.3g} deg "
+                      f"after its last sign change and deeper than {z_min_m:.3g} m")
+        return out
+    ln_th = np.log(ths)        # ths > floor > 0: finite
+    out.z_m, out.ln_theta = zs, ln_th
+    moving = vs > 0
+    cut_ok = math.isfinite(h0_kg_m) and math.isfinite(mass_kg) and fs is not None \
+        and np.isfinite(fs).any()
+    if cut_ok:
+        gamma = gamma_per_m2
+        if gamma is None or not math.isfinite(gamma):
+            lam_first = linear_fit(zs, ln_th)[1]
+            gamma = lam_first ** 2 - (h0_kg_m / mass_kg) * lam_first
+        err = lambda_error(zs, vs, h0_kg_m=h0_kg_m, mass_kg=mass_kg,
+                           gravity_m_s2=gravity_m_s2, gamma_per_m2=gamma,
+                           f_N=np.nan_to_num(fs, nan=mass_kg * gravity_m_s2))
+        out.error_z_m, out.error = zs, err
+        good = moving & (np.abs(err) <= p.max_lambda_error)
+    else:
+        good = moving
+    win = _longest_run(good)
+    n = win.stop - win.start
+    out.window, out.n_points = win, n
+    if n < max(p.min_points, 3):
+        out.kind = "too few points in the exponential part"
+        out.reason = (f"only {n} samples in the exponential part (|theta| above "
+                      f"{math.degrees(floor):.3g} deg"
+                      + (f", |lambda'/lambda - 1| <= {p.max_lambda_error:g}" if cut_ok else "")
+                      + f"), need {max(p.min_points, 3)}")
+        return out
+    growth = float(np.exp(np.ptp(ln_th[win])))
+    if growth < p.min_growth:
+        out.kind = "too little growth in the exponential part"
+        out.reason = (f"|theta| grows only by a factor {growth:.3g} over the exponential part, "
+                      f"need {p.min_growth:.3g}")
+        return out
+    if float(np.ptp(zs[win])) <= 0:
+        out.kind = out.reason = "no depth change over the exponential part"
+        return out
+    a, lam, _, lam_err = linear_fit(zs[win], ln_th[win])
+    out.lambda_plus_per_m, out.lambda_err_per_m, out.intercept = lam, lam_err, a
+    return out
+
+
+def group_lambda(fits: list[RotationFit]) -> tuple[float, float, float, int]:
+    """Group mean of lambda+, its standard error and the spread (standard deviation).
+
+    Returns
+    -------
+    mean, err, spread : float
+        NaN when no trajectory was measured; for one trajectory ``err`` is its fit
+        error and ``spread`` NaN.
+    n : int
+    """
+    lam = np.array([f.lambda_plus_per_m for f in fits if f.measured])
+    if len(lam) == 0:
+        return math.nan, math.nan, math.nan, 0
+    if len(lam) == 1:
+        one = [f for f in fits if f.measured][0]
+        return float(lam[0]), float(one.lambda_err_per_m), math.nan, 1
+    sd = float(lam.std(ddof=1))
+    return float(lam.mean()), sd / math.sqrt(len(lam)), sd, len(lam)
