@@ -288,16 +288,19 @@ class _MappedStack(FrameStack):
             raise InputError(f"{file_path}: empty file")
         with open(file_path, "rb") as fh:
             self._mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        # every view is built on this byte array, which holds a buffer export of the
+        # map: the map cannot be closed under an array still in use
+        self._bytes = np.frombuffer(self._mm, np.uint8)
         self._frame_bytes = frame_bytes
         self._offsets = offsets
         steps = np.diff(offsets)
         self._stride = int(steps[0]) if len(steps) else frame_bytes
         if (len(steps) and not np.all(steps == self._stride)) or self._stride <= 0:
             self._stride = None          # scattered pages: one view per frame
-            self._views = [np.ndarray(shape, self.dtype, self._mm, int(o)) for o in offsets]
+            self._views = [np.ndarray(shape, self.dtype, self._bytes, int(o)) for o in offsets]
         else:
             # a regularly spaced run of pages is one strided (N, H, W) view, no copy
-            self._array = np.ndarray((self.n_frames,) + self.shape, self.dtype, self._mm,
+            self._array = np.ndarray((self.n_frames,) + self.shape, self.dtype, self._bytes,
                                      int(offsets[0]) if len(offsets) else 0,
                                      (self._stride, shape[1] * self.dtype.itemsize,
                                       self.dtype.itemsize))
@@ -326,7 +329,7 @@ class _MappedStack(FrameStack):
 
     def close(self):
         super().close()
-        self._array = self._views = None
+        self._array = self._views = self._bytes = None
         try:
             self._mm.close()
         except BufferError:
@@ -582,6 +585,17 @@ def _tiff_stack(path: Path, tif, log: _TiffLog) -> FrameStack:
         if offset + n_frames * frame_bytes > size:
             n_ok = max(0, (size - offset) // frame_bytes)
             raise InputError(f"{path}: truncated TIFF: holds {n_ok} of {n_frames} frames")
+        # the pixel data are complete; the page directories must be too (ImageJ
+        # writes a single directory for stacks beyond 4 GB)
+        try:
+            n_pages = len(tif.pages)
+        except Exception as exc:
+            raise InputError(f"{path}: corrupt TIFF ({_short(exc)})") from None
+        if log.messages:
+            raise InputError(f"{path}: truncated or corrupt TIFF ({_tifffile_message(log)})")
+        if n_pages != n_frames and not (series.kind == "imagej" and n_pages == 1):
+            raise InputError(f"{path}: truncated or corrupt TIFF: {n_pages} page directories "
+                             f"for {n_frames} frames")
         stack = _MappedStack(path, path, offset + np.arange(n_frames, dtype=np.int64)
                              * frame_bytes, frame_shape, dtype)
         stack._set_full_scale(_tiff_bits(page0))
