@@ -19,8 +19,8 @@ per pixel and the *fringe force* ``F_sigma = f_sigma * m_per_px`` [N] is the for
 that gives one fringe order per unit of ``S`` measured per pixel (see
 :data:`F_SIGMA_N`).
 
-The closed form of ``S`` (Frocht, *Photoelasticity* vol. II, 1948; Timoshenko &
-Goodier, *Theory of Elasticity*, Sec. 41) is the superposition of two Flamant
+The closed form of ``S`` (Frocht, *Photoelasticity*, vol. II, 1948; Timoshenko &
+Goodier, *Theory of Elasticity*, the disk in diametral compression) is the superposition of two Flamant
 (Boussinesq) point-load solutions, one from each loaded point, and a uniform
 isotropic tension ``F / (pi t R)``. The isotropic part does not change
 ``sigma_1 - sigma_2``, and each Flamant stress is purely radial from its load
@@ -46,11 +46,18 @@ far from linear, the fringes are so fine that both this and the exact average
 are 1/2; :func:`pixel_average_intensity` is compared against brute-force
 supersampling in the tests.
 
-**G^2.** :func:`g2_image` is the labs' gradient-squared stencil (Howell, Behringer &
-Veje 1999; Clark et al. 2012): four central differences across the pixel
-(horizontal, vertical, both diagonals), squared and weighted 1/4, 1/4, 1/8, 1/8.
-:func:`grain_g2_curve` gives the per-grain summed G^2 of one rendered grain
-against its load.
+**G^2.** :func:`g2_image` is the photoelastic labs' gradient-squared stencil: four
+central differences across the pixel (horizontal, vertical, both diagonals),
+squared and weighted 1/4, 1/4, 1/8, 1/8. :func:`grain_g2_curve` gives the per-grain
+summed G^2 of one rendered grain against its load. At ~10 px per grain the fringes
+are not resolved, and the per-grain G^2 grows about as ``F^2`` (not linearly) up to
+about one fringe force, then saturates (:data:`F_SIGMA_N`): a calibration must
+use the curve, not one factor, over a wide range of loads.
+
+**Speed.** A chain keeps its grains and load axes over many frames, so the
+renderer draws chain grains from cached unit-force sprites (:class:`FringeSprites`);
+grains under several loads at once are computed directly with their stresses
+superposed.
 """
 
 from __future__ import annotations
@@ -634,9 +641,16 @@ def grain_g2_curve(optics, radius_px: float, forces_N, *, patch_px: int | None =
     The grain is drawn as the renderer draws a bed grain (dim disk on the dark gap
     level, plus the pixel-averaged photoelastic light), blurred by the optics, without
     noise and with uniform illumination, in *flattened units* (the image divided by
-    the lit background level ``optics.lit_dn``). G^2 (:func:`g2_image`) is summed over
-    a square patch around the grain and averaged over ``poses`` load angles and
-    sub-pixel positions (fixed, evenly spread).
+    the illumination and the lit background level ``optics.lit_dn``). G^2
+    (:func:`g2_image`) is summed over a square patch around the grain and averaged
+    over ``poses`` load angles and sub-pixel positions (fixed, evenly spread).
+
+    The grain is isolated on the gap level. A grain inside the bed, whose load
+    points touch its neighbours, shows less G^2 at small loads (its rim has less
+    contrast there): about 0.4-0.7 of this curve below 1 N and 0.85-0.92 above
+    2 N with the default optics. The calibration frames of
+    :meth:`~photoimpact.synth.render.Renderer.render_calibration` load grains inside
+    the bed for that reason.
 
     Parameters
     ----------

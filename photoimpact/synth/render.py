@@ -101,8 +101,8 @@ class Optics:
         A bright intruder [DN], 1.5 x the lit background.
     illumination_variation : float
         Half peak-to-peak variation of the multiplicative illumination field around
-        its mid value (0.25: the light ranges over 0.75-1.25, a typical LED panel
-        behind a 1 m bed without a diffuser's full correction).
+        its mid value (0.25: the light ranges over 0.75-1.25 across the frame, the
+        kind of inhomogeneity background flattening must remove).
     offset_dn : float
         Dark offset (black level) [DN].
     electrons_per_dn : float
