@@ -1,5 +1,8 @@
 """Time the synthetic renderer on the paper's frame: 256 x 584 px at 0.5 mm/px.
 
+The frame is portrait (584 rows x 256 columns), as ``photoimpact synth`` renders it,
+with the bed surface at row 120 as in the paper's scenes.
+
 Prints ms/frame for each part of a frame (static bed, force chains, intruder with
 motion blur, camera = blur + light + noise) and for the whole ``Renderer.render``,
 single-threaded. Each figure is the best of several batches (the machine is shared;
@@ -30,8 +33,8 @@ from photoimpact.synth.photoelastic import add_loaded_grains  # noqa: E402
 from photoimpact.synth.render import Optics, Renderer  # noqa: E402
 
 #: The paper's camera (Clark, Petersen & Behringer, Sec. III A).
-HEIGHT_PX, WIDTH_PX, M_PER_PX, FPS = 256, 584, 5.0e-4, 40000.0
-SURFACE_ROW = 60.0
+HEIGHT_PX, WIDTH_PX, M_PER_PX, FPS = 584, 256, 5.0e-4, 40000.0
+SURFACE_ROW = 120.0
 #: Sub-exposure outlines per frame (motion blur samples).
 BLUR_SAMPLES = 10
 
@@ -64,7 +67,7 @@ def main() -> None:
                                      tip_radius_m=0.0015, appearance="dark"))
     body_px = geom.outline_body / M_PER_PX
     # the nose submerged, moving down at 3.5 m/s (0.175 px per 1/10 exposure)
-    com = np.array([WIDTH_PX / 2 + 0.3, SURFACE_ROW + 20.0])
+    com = np.array([WIDTH_PX / 2 + 0.3, SURFACE_ROW + 60.0])
     step = 3.5 / FPS / M_PER_PX / BLUR_SAMPLES
     outlines = [body_px @ rotation_matrix(0.03).T + com + [0.0, k * step]
                 for k in range(BLUR_SAMPLES)]
