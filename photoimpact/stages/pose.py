@@ -1,0 +1,1007 @@
+"""Stage 3: pose of the intruder in every frame, the impact instant and the stop.
+
+The pose is the centre of mass ``(u, r)`` [px] of the scene's outline (not of the
+dark or bright pixels) and the tilt ``theta`` [rad] (SPEC.md sign). It is found by
+fitting the known outline (:class:`~photoimpact.geometry.IntruderGeometry`) to the
+intensity edges of the frame:
+
+1. **Outline probes.** Points are spread at equal arc length along the outline
+   (``point_spacing_px`` apart), leaving out corners and the rounded tip, where the
+   edge has no single normal. Each carries its outward normal.
+2. **Edge profiles.** For a trial pose, the frame is sampled (bilinear,
+   :func:`cv2.remap`) along each probe's normal at whole-pixel offsets
+   ``-K..K``. The two innermost samples give the intruder's level ``a``, the two
+   outermost the local outside level ``b``; both are local, so a smooth uneven
+   illumination cancels. The sub-pixel edge offset is the *area* estimate
+   ``e = (K - 1.5) - sum_j (p_j - a) / (b - a)`` over the central samples: for a
+   straight edge it is exactly the position where the (anti-aliased, optically or
+   motion blurred) profile is half way between the two levels, i.e. the 50 % point,
+   and, unlike a threshold crossing, it has no bias that depends on where the edge
+   falls between two pixel centres. The 50 % crossing of the same profile is also
+   located; a probe whose two estimates disagree, whose contrast has the wrong sign
+   for the scene's ``appearance`` or is far below the frame's typical contrast (a dark
+   gap between grains next to a dark intruder, a bright loaded grain next to a bright
+   one), is dropped.
+3. **Robust Gauss-Newton.** The offsets are the residuals of the outline's rigid
+   motion: ``e_i = n_i . (du, dr) + dtheta * n_i . d p_i / d theta``. The 3 x 3
+   normal equations are solved with Huber weights re-estimated from the residuals'
+   median absolute deviation (IRLS), which takes out probes dragged by grain
+   texture or by force chains touching the nose; each probe is weighted by its
+   contrast squared (its edge noise goes as 1 / contrast), so the low-contrast
+   probes next to grains count less than those against the lit background. The
+   frame is re-sampled at the new pose and the fit repeated.
+4. **Tracking.** Each frame starts from the extrapolation of the previous frames;
+   frames are processed in batches, all numpy work vectorised over the batch. The
+   first frame (or the first after the intruder was lost) is found by a coarse
+   search: the largest dark (bright) blob of a downsampled frame is matched to the
+   outline by point-to-line ICP, and only that initial guess comes from the blob.
+5. **Visibility.** Probes whose profile leaves the frame are not used; a frame in
+   which part of the outline lies outside the image is flagged ``partly_out``. A
+   frame where no blob of at least ``min_visible_fraction`` of the intruder's area
+   is found, or where the fit does not hold (too few consistent probes, a pose that
+   the visible probes do not fix), has a NaN pose and ``visible = False``.
+
+:func:`find_impact` gives the impact instant (``t_s = 0``): the lowest point of
+the tilted outline reaches ``bed.surface_row``; :func:`find_stop` the instant after
+which the intruder stays at rest.
+
+Examples
+--------
+>>> from photoimpact.geometry import IntruderGeometry
+>>> track = track_pose(frames, IntruderGeometry(scene.intruder),     # doctest: +SKIP
+...                    scene.camera.m_per_px, scene.intruder.appearance)
+>>> impact_frame, t_s = find_impact(track, geom, m_per_px, scene.bed.surface_row,
+...                                 scene.camera.fps)                 # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from ..geometry import IntruderGeometry, rotation_matrix
+
+# ---------------------------------------------------------------------------
+# parameters (every one can be overridden through ``track_pose(**params)``)
+
+#: Number of outline probes aimed at: enough to average the per-probe edge noise
+#: (~0.05 px on the synthetic stacks) and the grain texture's scatter (~0.2 px in the
+#: bed) down to a few 0.01 px, few enough to cost little (``benchmarks/bench_pose.py``
+#: shows the trade-off).
+DEFAULT_N_PROBES = 120
+#: Bounds on the arc length between probes [px] (denser probes are not independent).
+MIN_POINT_SPACING_PX = 1.5
+MAX_POINT_SPACING_PX = 8.0
+#: Probes closer than this to a corner (or on the rounded tip) are left out [px]:
+#: the optics' blur (~1 px) makes the edge there depart from a straight step.
+DEFAULT_CORNER_MARGIN_PX = 3.0
+#: A stretch of outline that turns by more than this within +-corner margin is a corner [deg].
+CORNER_TURN_DEG = 15.0
+#: Half length K of a fine edge profile [px]: 2 level samples on each side plus a
+#: central window of 5 that holds an edge blurred by up to ~1.5 px (optics + motion).
+FINE_HALF_WIDTH_PX = 3
+#: Half length of the capture profiles used while the pose may still be off by
+#: several pixels (first iteration of a batch, first detection) [px].
+CAPTURE_HALF_WIDTH_PX = 7
+#: Half length of the profiles of the first refinement after a coarse detection [px].
+DETECT_HALF_WIDTH_PX = 11
+#: Samples at each end of a profile that give the inside / outside levels.
+LEVEL_SAMPLES = 2
+#: A probe is used when its contrast is at least this many times the image noise
+#: (measured on the frame from the intruder's uniform interior): below that the edge
+#: offset is noise, or the outside is a dark gap as dark as a dark intruder.
+MIN_CONTRAST_SIGMAS = 8.0
+#: Largest disagreement between the area and the 50 %-crossing edge estimates [px].
+MAX_ESTIMATE_DISAGREEMENT_PX = 0.5
+#: Huber tuning constant (95 % efficiency for Gaussian residuals; Huber 1964).
+HUBER_K = 1.345
+#: Residuals beyond this many robust standard deviations get zero weight.
+REJECT_SIGMAS = 4.0
+#: Floor of the robust residual scale [px] (keeps the weights sane on noiseless frames).
+MIN_RESIDUAL_SCALE_PX = 0.02
+#: IRLS re-weightings per sampling of the frame.
+IRLS_ROUNDS = 2
+#: Fine Gauss-Newton iterations per batch (each one re-samples the frame).
+FINE_ITERATIONS = 2
+#: A frame is converged when the last pose step is below this [px] (and the same
+#: displacement at the outline's extremity for theta); otherwise it is redone.
+CONVERGED_STEP_PX = 0.05
+#: Least number of consistent probes for a pose.
+MIN_PROBES = 12
+#: Least fraction of the in-frame probes that must be consistent for a pose.
+MIN_INLIER_FRACTION = 0.4
+#: Largest standard error of u, r (and of theta times the half width) with which a
+#: frame still carries the track forward [px].
+MAX_TRACK_SIGMA_PX = 1.0
+#: Largest standard errors of a reported pose: u, r [px] and theta [rad]. Frames the
+#: visible part of the outline does not pin down better (e.g. only a circular nose in
+#: view, whose rotation about its centre is invisible) are reported as NaN.
+MAX_POSE_SIGMA_PX = 0.1
+MAX_THETA_SIGMA_RAD = math.radians(0.1)
+#: Most frames tracked together in one vectorised batch.
+DEFAULT_BATCH_FRAMES = 32
+#: Bound on the intruder's acceleration used to size batches [m/s^2]: the synthetic and
+#: the lab's impacts stop from 2-6 m/s within 5-25 cm (mean deceleration <= ~200 m/s^2,
+#: Clark et al. 2015 Fig. 2); peaks at impact are a few times larger.
+DEFAULT_MAX_ACCEL_M_S2 = 800.0
+#: Largest prediction error allowed when sizing a batch [px] (well inside the capture window).
+MAX_PREDICTION_ERROR_PX = 1.5
+#: Frames of history used to extrapolate the pose.
+PREDICTION_HISTORY_FRAMES = 8
+#: Coarse detection works on frames downsampled so the intruder is about this wide [px].
+DETECT_WIDTH_PX = 40.0
+#: Least visible area, as a fraction of the intruder's, for a detection.
+DEFAULT_MIN_VISIBLE_FRACTION = 0.05
+#: A blob larger than this many intruder areas is not the intruder (a dim patch of bed).
+DETECT_MAX_AREA_FACTOR = 1.6
+#: Detection thresholds, as fractions of the way from the frame's extreme level (the
+#: intruder's) to its typical level: several, because without a background the light
+#: may vary across the frame by more than the contrast of the intruder's surroundings.
+DETECT_THRESHOLD_FRACTIONS = (0.5, 0.3, 0.15)
+#: Largest blobs examined per threshold.
+DETECT_BLOBS_PER_THRESHOLD = 2
+#: Candidates of a detection refined before giving up on the frame.
+DETECT_MAX_CANDIDATES = 4
+#: Tilts tried as starting points of the coarse ICP when theta = 0 does not fit [rad].
+DETECT_THETAS_RAD = (0.0, math.radians(15.0), math.radians(-15.0), math.radians(30.0),
+                     math.radians(-30.0))
+#: ICP iterations of the coarse detection.
+ICP_ITERATIONS = 30
+
+
+def _ceil_int(x: float) -> int:
+    return int(math.ceil(x))
+
+
+# ---------------------------------------------------------------------------
+# result
+
+
+@dataclass
+class PoseTrack:
+    """Pose of the intruder in every frame.
+
+    Attributes
+    ----------
+    u_px, r_px : ndarray of float64
+        Column and row of the centre of mass of the outline [px]; NaN where not found.
+    theta_rad : ndarray of float64
+        Tilt (SPEC.md sign) [rad]; NaN where not found.
+    residual : ndarray of float64
+        RMS of the edge residuals of the consistent probes [px] (NaN where not found).
+    partly_out : ndarray of bool
+        Part of the outline lies outside the frame (only the visible probes were used).
+    visible : ndarray of bool
+        The pose was measured in this frame.
+    n_probes : ndarray of int
+        Probes that carried the fit.
+    sigma_u_px, sigma_r_px, sigma_theta_rad : ndarray of float64
+        Standard errors of the pose from the fit's normal equations.
+    """
+
+    u_px: np.ndarray
+    r_px: np.ndarray
+    theta_rad: np.ndarray
+    residual: np.ndarray
+    partly_out: np.ndarray
+    visible: np.ndarray
+    n_probes: np.ndarray
+    sigma_u_px: np.ndarray
+    sigma_r_px: np.ndarray
+    sigma_theta_rad: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> "PoseTrack":
+        """A track of ``n`` frames with nothing found."""
+        nan = lambda: np.full(n, np.nan)  # noqa: E731
+        return cls(nan(), nan(), nan(), nan(), np.zeros(n, bool), np.zeros(n, bool),
+                   np.zeros(n, np.int64), nan(), nan(), nan())
+
+    @classmethod
+    def concatenate(cls, parts: list["PoseTrack"]) -> "PoseTrack":
+        """Join tracks of consecutive frame ranges."""
+        if not parts:
+            return cls.empty(0)
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                      for f in fields(cls)})
+
+    def __len__(self) -> int:
+        return len(self.u_px)
+
+    def __getitem__(self, index) -> "PoseTrack":
+        return PoseTrack(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+
+# ---------------------------------------------------------------------------
+# outline probes
+
+
+@dataclass(frozen=True)
+class OutlineProbes:
+    """Probe points on the outline, body frame, pixels.
+
+    Attributes
+    ----------
+    points : ndarray, shape (N, 2)
+        (x, z) of each probe relative to the centre of mass [px].
+    normals : ndarray, shape (N, 2)
+        Outward unit normals.
+    vertices : ndarray, shape (V, 2)
+        The outline polygon [px] (for the partly-out test and the coarse search).
+    dense_points, dense_normals : ndarray
+        Probes about every pixel with no corner exclusion (coarse ICP).
+    half_width_px : float
+        Half the intruder's width [px], the lever arm that scales theta.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    vertices: np.ndarray
+    dense_points: np.ndarray
+    dense_normals: np.ndarray
+    half_width_px: float
+
+
+def _resample_outline(poly: np.ndarray, spacing: float, margin: float | None,
+                      corner_turn_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points at equal arc length on a closed polygon, with outward normals.
+
+    Points within ``margin`` (arc length) of a stretch that turns by more than
+    ``corner_turn_rad`` are left out (no exclusion when ``margin`` is None).
+    """
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    t = b - a
+    seg_len = np.hypot(t[:, 0], t[:, 1])
+    keep = seg_len > 1e-12
+    a, t, seg_len = a[keep], t[keep], seg_len[keep]
+    normal = np.stack([-t[:, 1], t[:, 0]], axis=1) / seg_len[:, None]
+    mids = a + 0.5 * t
+    centroid = poly.mean(axis=0)
+    if np.sum(np.einsum("ij,ij->i", normal, mids - centroid) * seg_len) < 0:
+        normal = -normal
+    s_start = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
+    perimeter = float(seg_len.sum())
+    n = max(8, int(round(perimeter / spacing)))
+    s = (np.arange(n) + 0.5) * perimeter / n
+    seg = np.searchsorted(s_start, s, side="right") - 1
+    pts = a[seg] + ((s - s_start[seg]) / seg_len[seg])[:, None] * t[seg]
+    nrm = normal[seg]
+    if margin is not None:
+        # turning angle at each vertex (from segment k-1 to k), at arc position s_start[k]
+        ang = np.arctan2(t[:, 1], t[:, 0])
+        turn = np.abs(np.angle(np.exp(1j * (ang - np.roll(ang, 1)))))
+        # total turning within +-margin of each point (periodic arc distance)
+        d = np.abs(s[:, None] - s_start[None, :])
+        d = np.minimum(d, perimeter - d)
+        local_turn = (turn[None, :] * (d <= margin)).sum(axis=1)
+        ok = local_turn <= corner_turn_rad
+        pts, nrm = pts[ok], nrm[ok]
+    return pts, nrm
+
+
+def outline_probes(geom: IntruderGeometry, m_per_px: float, *,
+                   point_spacing_px: float | None = None,
+                   corner_margin_px: float = DEFAULT_CORNER_MARGIN_PX) -> OutlineProbes:
+    """Probe points along the scene's outline, in the body frame, in pixels.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+        The intruder (its ``outline_body`` is the one outline used).
+    m_per_px : float
+        Scale [m/px].
+    point_spacing_px : float, optional
+        Arc length between probes [px]; by default the perimeter over
+        ``DEFAULT_N_PROBES``, within [``MIN_POINT_SPACING_PX``, ``MAX_POINT_SPACING_PX``].
+    corner_margin_px : float
+        Probes this close to a corner are left out [px].
+
+    Returns
+    -------
+    OutlineProbes
+    """
+    poly = np.asarray(geom.outline_body, float) / m_per_px
+    if point_spacing_px is None:
+        perimeter = float(np.sum(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)))
+        point_spacing_px = min(max(perimeter / DEFAULT_N_PROBES, MIN_POINT_SPACING_PX),
+                               MAX_POINT_SPACING_PX)
+    pts, nrm = _resample_outline(poly, point_spacing_px, corner_margin_px,
+                                 math.radians(CORNER_TURN_DEG))
+    dpts, dnrm = _resample_outline(poly, max(1.0, point_spacing_px / 4.0), None, 0.0)
+    return OutlineProbes(points=pts, normals=nrm, vertices=poly, dense_points=dpts,
+                         dense_normals=dnrm, half_width_px=0.5 * geom.width_m / m_per_px)
+
+
+def _row_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Median of each row of ``x`` over the ``valid`` entries (NaN for an empty row).
+
+    Written out because :func:`numpy.nanmedian` goes through masked arrays for small
+    inputs and costs ~0.4 ms per call, more than the whole fit of a frame.
+    """
+    srt = np.sort(np.where(valid, x, np.inf), axis=-1)
+    k = valid.sum(axis=-1)
+    lo = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[..., None], axis=-1)[..., 0]
+    hi = np.take_along_axis(srt, np.maximum(k // 2, 0)[..., None], axis=-1)[..., 0]
+    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
+
+
+def _rotate(body: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Body (x, z) -> world orientation for each theta; body (N, 2), theta (B,) -> (B, N, 2).
+
+    The same map as :func:`photoimpact.geometry.rotation_matrix`, vectorised over frames.
+    """
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    x, z = body[None, :, 0], body[None, :, 1]
+    return np.stack([x * c + z * s, -x * s + z * c], axis=-1)
+
+
+# ---------------------------------------------------------------------------
+# sampling and edge estimates
+
+
+def _sample(frames: np.ndarray, maps_u: np.ndarray, maps_r: np.ndarray) -> np.ndarray:
+    """Bilinear samples of each frame at (u, r); frames (B, H, W), maps (B, S, N) -> float32.
+
+    :func:`cv2.remap` does the interpolation (fixed-point weights of 1/32 px, far below
+    the edge noise); the frames of a C-contiguous batch are sampled in one call by
+    stacking them vertically (coordinates outside a frame are masked by the caller).
+    """
+    b, h, w = frames.shape
+    if frames.dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
+        frames = frames.astype(np.float32)
+    _, s, n = maps_u.shape
+    if frames.flags.c_contiguous and b * h < 32000 and b > 1:
+        rows = maps_r + (np.arange(b, dtype=np.float32) * h)[:, None, None]
+        res = cv2.remap(frames.reshape(b * h, w), maps_u.reshape(b * s, n),
+                        rows.reshape(b * s, n), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return res.reshape(b, s, n).astype(np.float32, copy=False)
+    out = np.empty(maps_u.shape, np.float32)
+    for k in range(b):
+        out[k] = cv2.remap(np.ascontiguousarray(frames[k]), maps_u[k], maps_r[k],
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _edge_offsets(profiles: np.ndarray, polarity: float, half_width: int, area: bool
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel edge offset along each profile.
+
+    Parameters
+    ----------
+    profiles : ndarray, shape (B, 2K+1, N)
+        Samples at offsets -K..K along the outward normal of each of N probes.
+    polarity : float
+        +1 when the outside is brighter than the intruder (dark intruder), -1 otherwise.
+    half_width : int
+        K.
+    area : bool
+        True: the area (first-moment) estimate over the central samples, checked
+        against the 50 % crossing next to the trial point; False: the 50 % crossing
+        nearest to the trial point anywhere in the profile (capture profiles).
+
+    Returns
+    -------
+    offset : ndarray
+        Edge position along the normal relative to the trial point [px] (0 where none).
+    contrast : ndarray
+        ``polarity * (outside - inside)`` level difference.
+    ok : ndarray of bool
+        The profile has an edge of the right polarity inside its central window.
+    """
+    ns = LEVEL_SAMPLES
+    p = profiles
+    n_s = p.shape[1]
+    a = p[:, 0].copy()
+    b = p[:, n_s - 1].copy()
+    for j in range(1, ns):
+        a += p[:, j]
+        b += p[:, n_s - 1 - j]
+    a /= ns
+    b /= ns
+    contrast = polarity * (b - a)
+    pos_c = contrast > 0
+    inv = np.where(pos_c, 1.0, 0.0) / np.where(pos_c, b - a, 1.0)
+    k = half_width
+    if area:
+        q = [(p[:, j] - a) * inv for j in range(ns - 1, n_s - ns + 1)]  # central +- one
+        centre = q[1]
+        for qj in q[2:-1]:
+            centre = centre + qj
+        offset = (half_width - ns + 0.5) - centre
+        # 50 % crossing on the side of the trial point where the profile passes 1/2
+        q0, qm, qp = q[k - ns + 1], q[k - ns], q[k - ns + 2]
+        below = q0 <= 0.5
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cross = (0.5 - q0) / np.where(below, qp - q0, q0 - qm)
+        rising = np.where(below, qp > 0.5, qm < 0.5)
+        ok = (pos_c & rising & (np.abs(offset - cross) <= MAX_ESTIMATE_DISAGREEMENT_PX)
+              & (np.abs(offset) <= half_width - ns - 0.5))
+        return np.where(ok, offset, 0.0), contrast, ok
+    d = (p - a[:, None]) * inv[:, None] - 0.5
+    rising = (d[:, :-1] <= 0) & (d[:, 1:] > 0)
+    j = np.arange(-half_width, half_width, dtype=np.float32)[None, :, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pos = j - d[:, :-1] / (d[:, 1:] - d[:, :-1])
+    dist = np.where(rising, np.abs(pos), np.inf)
+    kk = np.argmin(dist, axis=1)[:, None]
+    cross = np.take_along_axis(pos, kk, axis=1)[:, 0]
+    ok = np.isfinite(np.take_along_axis(dist, kk, axis=1)[:, 0]) & pos_c
+    return np.where(ok, cross, 0.0), contrast, ok
+
+
+# ---------------------------------------------------------------------------
+# the robust Gauss-Newton step, vectorised over a batch of frames
+
+
+@dataclass
+class _Step:
+    delta: np.ndarray        # (B, 3) du, dr, dtheta [px, px, rad]
+    sigma: np.ndarray        # (B, 3) standard errors
+    rms: np.ndarray          # (B,) RMS residual of the inliers [px]
+    n_inliers: np.ndarray    # (B,)
+    n_inframe: np.ndarray     # (B,) probes whose profile lies in the frame
+    ok: np.ndarray           # (B,) a well-determined solution
+
+
+class _Fitter:
+    """Outline-to-edge fit of a batch of frames (numpy, vectorised over frames)."""
+
+    def __init__(self, probes: OutlineProbes, polarity: float, frame_shape: tuple[int, int],
+                 params: dict):
+        self.probes = probes
+        self.polarity = polarity
+        self.h, self.w = frame_shape
+        self.p = params
+        self.lever = probes.half_width_px
+
+    def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool) -> _Step:
+        """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
+
+        Arrays are (frames, probes) throughout, one array per vector component:
+        numpy reductions over short trailing axes are slow.
+        """
+        pr = self.probes
+        bsz = len(pose)
+        c, s = np.cos(pose[:, 2:3]), np.sin(pose[:, 2:3])
+        bx, bz = pr.points[:, 0], pr.points[:, 1]
+        mx, mz = pr.normals[:, 0], pr.normals[:, 1]
+        # body -> world (photoimpact.geometry.rotation_matrix): x' = x c + z s, z' = -x s + z c
+        rx, rz = bx * c + bz * s, bz * c - bx * s           # (B, N)
+        nx, nz = mx * c + mz * s, mz * c - mx * s
+        px, pz = rx + pose[:, 0:1], rz + pose[:, 1:2]
+        k = float(half_width)
+        # a profile is a straight segment: it lies in the frame when both its ends do
+        du, dr = np.abs(k * nx), np.abs(k * nz)
+        inframe = ((px - du >= 0) & (px + du <= self.w - 1)
+                   & (pz - dr >= 0) & (pz + dr <= self.h - 1))
+        # probes out of view in every frame of the batch are not sampled at all
+        cols = np.flatnonzero(inframe.any(axis=0))
+        if len(cols) < inframe.shape[1]:
+            rx, rz, nx, nz, px, pz, inframe = (a[:, cols] for a in (rx, rz, nx, nz, px, pz,
+                                                                    inframe))
+        offs = np.arange(-half_width, half_width + 1, dtype=np.float32)[None, :, None]
+        su = px.astype(np.float32)[:, None, :] + offs * nx.astype(np.float32)[:, None, :]
+        sr = pz.astype(np.float32)[:, None, :] + offs * nz.astype(np.float32)[:, None, :]
+        prof = _sample(frames, su, sr)                        # (B, S, N)
+        e, contrast, ok = _edge_offsets(prof, self.polarity, half_width, area)
+        ok &= inframe
+        # image noise from the two innermost samples (both on the uniform intruder)
+        noise = 1.4826 / math.sqrt(2.0) * _row_median(np.abs(prof[:, 0] - prof[:, 1]), inframe)
+        ok &= contrast >= self.p["min_contrast_sigmas"] * np.where(np.isfinite(noise), noise,
+                                                                   np.inf)[:, None]
+        cmed = _row_median(contrast, ok)
+        e = np.where(ok, e, 0.0).astype(np.float64)
+        # the edge noise of a probe scales as 1/contrast (image noise over the step's
+        # height); grain texture next to a dark intruder scatters the low-contrast bed
+        # probes about as much again. Weights are therefore contrast^2 (inverse
+        # variance), and the Huber weights act on residuals standardised the same way.
+        cn = np.where(ok, contrast, 0.0) / np.where(np.isfinite(cmed), cmed, 1.0)[:, None]
+        w0 = (cn * cn).astype(np.float64)
+        # Jacobian of the normal displacement: (n_x, n_z, n . d p / d theta / lever),
+        # d p / d theta = (r_z, -r_x); theta is scaled by the lever so all columns are px
+        j2 = (nx * rz - nz * rx) / self.lever
+        jac = np.stack([nx, nz, j2], axis=1)                  # (B, 3, N)
+        prods = np.stack([nx * nx, nx * nz, nx * j2, nz * nz, nz * j2, j2 * j2], axis=1)
+        w = w0
+        iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+        eye = np.eye(3)
+
+        def normal_matrix(weights):
+            m6 = np.matmul(prods, weights[..., None])[..., 0]  # (B, 6)
+            m = np.empty((bsz, 3, 3))
+            m[:, iu[0], iu[1]] = m6
+            m[:, iu[1], iu[0]] = m6
+            return m
+
+        for rnd in range(IRLS_ROUNDS + 1):
+            a_mat = normal_matrix(w)
+            g = np.matmul(jac, (w * e)[..., None])
+            # a tiny ridge keeps empty frames solvable; poorly fixed directions show up
+            # as large standard errors below
+            tr = a_mat[:, 0, 0] + a_mat[:, 1, 1] + a_mat[:, 2, 2]
+            a_safe = a_mat + eye * (1e-9 * tr + 1e-12)[:, None, None]
+            delta = np.linalg.solve(a_safe, g)[..., 0]          # (B, 3)
+            res = e - (nx * delta[:, 0:1] + nz * delta[:, 1:2] + j2 * delta[:, 2:3])
+            if rnd == IRLS_ROUNDS:
+                break
+            zr = np.abs(res) * cn                              # standardised residuals
+            if rnd == 0:
+                scale = 1.4826 * _row_median(zr, ok)
+                scale = np.where(np.isfinite(scale), np.maximum(scale, MIN_RESIDUAL_SCALE_PX),
+                                 np.inf)
+            z = zr / scale[:, None]
+            w = np.where(ok & (z <= REJECT_SIGMAS),
+                         w0 * np.minimum(1.0, HUBER_K / np.maximum(z, 1e-12)), 0.0)
+        inl = w > 0
+        n_in = inl.sum(axis=1)
+        n_vis = inframe.sum(axis=1)
+        with np.errstate(all="ignore"):
+            rr = np.where(inl, res * res, 0.0)
+            rms = np.sqrt(rr.sum(axis=1) / n_in)
+            # covariance of the weighted least squares, s^2 (J'WJ)^-1, with s^2 the
+            # variance of a unit-weight probe from the weighted residuals; a direction
+            # the visible probes do not fix gets a huge variance (the ridge's inverse)
+            cov = np.linalg.inv(a_safe)
+            s2 = (w * rr).sum(axis=1) / np.maximum(n_in - 3, 1)
+            sig = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)) * s2[:, None])
+        delta[:, 2] /= self.lever
+        sig[:, 2] /= self.lever
+        good = ((tr > 0) & (n_in >= self.p["min_probes"])
+                & (n_in >= self.p["min_inlier_fraction"] * n_vis)
+                & np.all(np.isfinite(delta), axis=1))
+        return _Step(delta=np.where(good[:, None], delta, 0.0), sigma=sig, rms=rms,
+                     n_inliers=n_in, n_inframe=n_vis, ok=good)
+
+    def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]]
+               ) -> tuple[np.ndarray, _Step, np.ndarray]:
+        """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence."""
+        pose = pose0.astype(np.float64).copy()
+        last = None
+        for half_width, area in schedule:
+            last = self.step(frames, pose, half_width, area)
+            pose += last.delta
+        tol = self.p["converged_step_px"]
+        step_px = np.maximum(np.abs(last.delta[:, :2]).max(axis=1),
+                             np.abs(last.delta[:, 2]) * self.lever)
+        good = (last.ok & (step_px <= tol) & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
+                & (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX))
+        return pose, last, good
+
+    def precise(self, st: _Step) -> np.ndarray:
+        """Frames whose pose is fixed well enough to be reported."""
+        return (np.all(st.sigma[:, :2] <= self.p["max_pose_sigma_px"], axis=1)
+                & (st.sigma[:, 2] <= self.p["max_theta_sigma_rad"]))
+
+    def partly_out(self, pose: np.ndarray) -> np.ndarray:
+        """True where part of the outline polygon lies outside the frame."""
+        v = _rotate(self.probes.vertices, pose[:, 2]) + pose[:, None, :2]
+        return ((v[..., 0].min(-1) < -0.5) | (v[..., 0].max(-1) > self.w - 0.5)
+                | (v[..., 1].min(-1) < -0.5) | (v[..., 1].max(-1) > self.h - 0.5))
+
+
+# ---------------------------------------------------------------------------
+# coarse detection
+
+
+def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tuple[int, int],
+         max_dist0: float) -> tuple[np.ndarray, float, float]:
+    """Point-to-line ICP of the dense outline onto blob contour points (u, r).
+
+    Returns the pose, the RMS distance of the matched outline points [px] and the
+    fraction of in-frame outline points that found a contour point within reach.
+    """
+    tree = cKDTree(contour)
+    h, w = shape
+    pose = pose.astype(float).copy()
+    rms, frac = np.inf, 0.0
+    for it in range(ICP_ITERATIONS):
+        rel = _rotate(probes.dense_points, pose[2:3])[0]
+        nrm = _rotate(probes.dense_normals, pose[2:3])[0]
+        pts = rel + pose[:2]
+        inside = (pts[:, 0] >= 1) & (pts[:, 0] <= w - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= h - 2)
+        if inside.sum() < 10:
+            return pose, np.inf, 0.0
+        dist, idx = tree.query(pts[inside])
+        reach = max(max_dist0 * (1.0 - it / ICP_ITERATIONS), 3.0)
+        m = dist <= reach
+        frac = float(m.mean())
+        if m.sum() < 10:
+            return pose, np.inf, frac
+        p, n, r_ = pts[inside][m], nrm[inside][m], rel[inside][m]
+        e = np.einsum("ij,ij->i", contour[idx[m]] - p, n)
+        jac = np.stack([n[:, 0], n[:, 1], n[:, 0] * r_[:, 1] - n[:, 1] * r_[:, 0]], axis=1)
+        delta, *_ = np.linalg.lstsq(jac, e, rcond=None)
+        pose += delta
+        rms = float(np.sqrt(np.mean((e - jac @ delta) ** 2)))
+        if np.abs(delta[:2]).max() < 0.05 and abs(delta[2]) * probes.half_width_px < 0.05:
+            break
+    return pose, rms, frac
+
+
+def _blob_candidates(blob: np.ndarray, f: int, probes: OutlineProbes,
+                     shape: tuple[int, int]) -> list[tuple[float, np.ndarray]]:
+    """Candidate poses for one blob of a downsampled frame: ICP from its bounding box."""
+    h, w = shape
+    hs, ws = blob.shape
+    contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return []
+    cont = max(contours, key=len)[:, 0, :].astype(float)
+    # drop the contour where it runs along the frame border (the outline continues outside)
+    on_border = ((cont[:, 0] <= 0) | (cont[:, 0] >= ws - 1) | (cont[:, 1] <= 0)
+                 | (cont[:, 1] >= hs - 1))
+    cont = (cont[~on_border] + 0.5) * f - 0.5
+    if len(cont) < 10:
+        return []
+    ys, xs = np.nonzero(blob)
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    u0, u1, r0, r1 = x0 * f - 0.5, x1 * f - 0.5, y0 * f - 0.5, y1 * f - 0.5
+    t_left, t_right, t_top, t_bottom = x0 <= 0, x1 >= ws, y0 <= 0, y1 >= hs
+    cu, cr = (xs.mean() + 0.5) * f - 0.5, (ys.mean() + 0.5) * f - 0.5
+    out = []
+    for theta0 in DETECT_THETAS_RAD:
+        v = _rotate(probes.vertices, np.array([theta0]))[0]
+        xmin, xmax = v[:, 0].min(), v[:, 0].max()
+        zmin, zmax = v[:, 1].min(), v[:, 1].max()
+        # place the outline's extent on the sides of the blob that are not cut by the border
+        if t_left == t_right:
+            u = cu if t_left else 0.5 * (u0 - xmin + u1 - xmax)
+        else:
+            u = u1 - xmax if t_left else u0 - xmin
+        if t_top == t_bottom:
+            r = cr if t_top else 0.5 * (r0 - zmin + r1 - zmax)
+        else:
+            r = r1 - zmax if t_top else r0 - zmin
+        pose, rms, frac = _icp(cont, probes, np.array([u, r, theta0]), (h, w), 4.0 * f)
+        if np.isfinite(rms):
+            out.append((rms / max(frac, 1e-3), pose))
+        if np.isfinite(rms) and rms < 0.75 * f and frac > 0.8:
+            break
+    return out
+
+
+def detect_pose(frame: np.ndarray, probes: OutlineProbes, appearance: str, *,
+                area_px: float, background=None,
+                min_visible_fraction: float = DEFAULT_MIN_VISIBLE_FRACTION
+                ) -> list[np.ndarray]:
+    """Coarse candidate poses of the intruder in one frame (initial guesses only).
+
+    The frame (flattened by the background's black level and illumination when one
+    is given) is downsampled so the intruder is about ``DETECT_WIDTH_PX`` wide, which
+    averages the grain texture away. Pixels darker (brighter, for a bright intruder)
+    than thresholds at ``DETECT_THRESHOLD_FRACTIONS`` of the way from the frame's
+    extreme level to its typical level form blobs; each blob of a plausible area is
+    matched to the outline by point-to-line ICP from its bounding box.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (H, W)
+    probes : OutlineProbes
+    appearance : {"dark", "bright"}
+    area_px : float
+        Area of the intruder [px^2].
+    background : Background, optional
+        Its ``illumination`` (and ``black_level``) are divided out first.
+    min_visible_fraction : float
+        Least blob area as a fraction of ``area_px``.
+
+    Returns
+    -------
+    list of ndarray
+        Candidate poses (u, r, theta), most plausible first; empty when no blob fits.
+    """
+    h, w = frame.shape
+    img = frame.astype(np.float32)
+    illum = getattr(background, "illumination", None)
+    if illum is not None:
+        img = (img - float(getattr(background, "black_level", 0.0))) / illum
+    f = max(1, int(round(2.0 * probes.half_width_px / DETECT_WIDTH_PX)))
+    hs, ws = max(1, h // f), max(1, w // f)
+    small = cv2.resize(img[: hs * f, : ws * f], (ws, hs), interpolation=cv2.INTER_AREA)
+    if appearance == "dark":
+        ext, typ = np.percentile(small, [0.5, 75.0])
+    else:
+        ext, typ = np.percentile(small, [99.5, 25.0])
+    min_area = min_visible_fraction * area_px / (f * f)
+    max_area = DETECT_MAX_AREA_FACTOR * area_px / (f * f)
+    cands: list[tuple[float, np.ndarray]] = []
+    for frac in DETECT_THRESHOLD_FRACTIONS:
+        t = ext + frac * (typ - ext)
+        mask = (small < t) if appearance == "dark" else (small > t)
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), 4)
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        for lab in 1 + np.argsort(-areas)[:DETECT_BLOBS_PER_THRESHOLD]:
+            if not (min_area <= stats[lab, cv2.CC_STAT_AREA] <= max_area):
+                continue
+            cands.extend(_blob_candidates((labels == lab).astype(np.uint8), f, probes, (h, w)))
+    cands.sort(key=lambda c: c[0])
+    out: list[np.ndarray] = []
+    for score, pose in cands:  # drop near-duplicates
+        if all(np.hypot(*(pose[:2] - o[:2])) > f or abs(pose[2] - o[2]) > 0.05 for o in out):
+            out.append(pose)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# tracking
+
+
+_PARAM_DEFAULTS = dict(
+    point_spacing_px=None,
+    corner_margin_px=DEFAULT_CORNER_MARGIN_PX,
+    fine_half_width_px=FINE_HALF_WIDTH_PX,
+    capture_half_width_px=CAPTURE_HALF_WIDTH_PX,
+    fine_iterations=FINE_ITERATIONS,
+    min_contrast_sigmas=MIN_CONTRAST_SIGMAS,
+    min_probes=MIN_PROBES,
+    min_inlier_fraction=MIN_INLIER_FRACTION,
+    max_pose_sigma_px=MAX_POSE_SIGMA_PX,
+    max_theta_sigma_rad=MAX_THETA_SIGMA_RAD,
+    converged_step_px=CONVERGED_STEP_PX,
+    batch_frames=DEFAULT_BATCH_FRAMES,
+    max_accel_m_s2=DEFAULT_MAX_ACCEL_M_S2,
+    fps=None,
+    min_visible_fraction=DEFAULT_MIN_VISIBLE_FRACTION,
+)
+
+
+class PoseTracker:
+    """Streaming pose tracker: feed it consecutive chunks of frames.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+        The intruder.
+    m_per_px : float
+        Scale [m/px].
+    appearance : {"dark", "bright"}
+        The intruder's contrast against bed and background (scene).
+    background : object, optional
+        A :class:`photoimpact.stages.flatten.Background` (anything with an
+        ``illumination`` array of the frame's shape); only the coarse detection uses
+        it: the edge fit normalises each profile by its own levels.
+    **params
+        Overrides of the module's defaults: ``point_spacing_px``, ``corner_margin_px``,
+        ``fine_half_width_px``, ``capture_half_width_px``, ``fine_iterations``,
+        ``min_contrast_sigmas``, ``min_probes``, ``min_inlier_fraction``,
+        ``max_pose_sigma_px``, ``max_theta_sigma_rad``, ``converged_step_px``, ``batch_frames``,
+        ``max_accel_m_s2``, ``fps`` (frame rate, sizes the batches with
+        ``max_accel_m_s2``; without it batches grow only with the tracked history),
+        ``min_visible_fraction``.
+    """
+
+    def __init__(self, geom: IntruderGeometry, m_per_px: float, appearance: str,
+                 background=None, **params):
+        unknown = set(params) - set(_PARAM_DEFAULTS)
+        if unknown:
+            raise TypeError(f"unknown pose parameter(s): {', '.join(sorted(unknown))}")
+        if appearance not in ("dark", "bright"):
+            raise ValueError(f"appearance must be 'dark' or 'bright', got {appearance!r}")
+        self.p = {**_PARAM_DEFAULTS, **params}
+        self.geom = geom
+        self.m_per_px = float(m_per_px)
+        self.appearance = appearance
+        self.polarity = 1.0 if appearance == "dark" else -1.0
+        self.probes = outline_probes(geom, m_per_px, point_spacing_px=self.p["point_spacing_px"],
+                                     corner_margin_px=self.p["corner_margin_px"])
+        self.area_px = geom.area_m2 / m_per_px ** 2
+        self.background = background
+        self._fitter: _Fitter | None = None
+        self._hist_f: list[int] = []
+        self._hist_p: list[np.ndarray] = []
+        self._run = 0  # consecutive tracked frames up to the last one
+        self.next_frame = 0
+
+    # ----------------------------------------------------------------- helpers
+    def _fit(self, shape) -> _Fitter:
+        if self._fitter is None or (self._fitter.h, self._fitter.w) != tuple(shape):
+            self._fitter = _Fitter(self.probes, self.polarity, tuple(shape), self.p)
+        return self._fitter
+
+    def _schedule(self, first_half_width: int | None) -> list[tuple[int, bool]]:
+        fine = [(self.p["fine_half_width_px"], True)] * self.p["fine_iterations"]
+        return ([(first_half_width, False)] if first_half_width else []) + fine
+
+    def _remember(self, frames: np.ndarray, poses: np.ndarray) -> None:
+        """Append tracked frames (consecutive, following the history) to the history."""
+        if self._hist_f and frames[0] != self._hist_f[-1] + 1:
+            self._forget()
+        self._run += len(frames)
+        self._hist_f.extend(int(f) for f in frames[-PREDICTION_HISTORY_FRAMES:])
+        self._hist_p.extend(np.asarray(poses, float)[-PREDICTION_HISTORY_FRAMES:])
+        del self._hist_f[:-PREDICTION_HISTORY_FRAMES], self._hist_p[:-PREDICTION_HISTORY_FRAMES]
+
+    def _forget(self) -> None:
+        self._hist_f, self._hist_p, self._run = [], [], 0
+
+    def _predict(self, frames_idx: np.ndarray) -> np.ndarray:
+        """Linear extrapolation of the last tracked frames (constant pose from one frame)."""
+        f = np.asarray(self._hist_f, float)
+        p = np.asarray(self._hist_p)
+        if len(f) < 3:
+            return np.repeat(p[-1:], len(frames_idx), axis=0)
+        coef = np.polyfit(f - f[-1], p, 1)
+        t = frames_idx - f[-1]
+        return coef[0][None, :] * t[:, None] + coef[1][None, :]
+
+    def _batch_plan(self, remaining: int) -> tuple[int, bool]:
+        """Frames in the next batch, and whether its prediction needs a capture step.
+
+        The batch grows with the tracked run (the prediction is only as good as its
+        history) and, given the frame rate, is kept short enough that an acceleration
+        of ``max_accel_m_s2`` moves the intruder less than the fine profiles can follow
+        (``MAX_PREDICTION_ERROR_PX / 3``); beyond that a capture step comes first.
+        """
+        n_hist = len(self._hist_f)
+        size = min(self.p["batch_frames"], remaining, max(1, 2 * (self._run - 1)))
+        capture = self._run < 3
+        fps = self.p["fps"]
+        if fps:
+            # error of a linear extrapolation over n frames, h ahead: ~a/2 (h + n/2)^2
+            a_px = self.p["max_accel_m_s2"] / fps ** 2 / self.m_per_px
+            h_fine = math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / 3.0 / max(a_px, 1e-12)) - 0.5 * n_hist
+            h_capt = math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / max(a_px, 1e-12)) - 0.5 * n_hist
+            if h_fine >= min(size, 8):
+                size = min(size, int(h_fine))
+            else:
+                size, capture = min(size, max(1, int(h_capt))), True
+        else:
+            capture = True
+        return max(1, size), capture
+
+    def _detect_one(self, frame: np.ndarray) -> tuple[np.ndarray, _Step | None, bool]:
+        """Coarse search + refinement of one frame."""
+        fit = self._fit(frame.shape)
+        cands = detect_pose(frame, self.probes, self.appearance, area_px=self.area_px,
+                            background=self.background,
+                            min_visible_fraction=self.p["min_visible_fraction"])
+        cap = self.p["capture_half_width_px"]
+        sched = [(DETECT_HALF_WIDTH_PX, False), (cap, False), (cap, False)] \
+            + self._schedule(None) + self._schedule(None)
+        for cand in cands[:DETECT_MAX_CANDIDATES]:
+            pose, st, good = fit.refine(frame[None], cand[None], sched)
+            if good[0]:
+                return pose[0], st, True
+        return np.full(3, np.nan), None, False
+
+    # ----------------------------------------------------------------- main loop
+    def update(self, frames: np.ndarray, start: int | None = None) -> PoseTrack:
+        """Track the next chunk of frames.
+
+        Parameters
+        ----------
+        frames : ndarray, shape (n, H, W)
+            Consecutive frames (native dtype; nothing is converted but the samples).
+        start : int, optional
+            Index of the first frame (defaults to following the previous chunk).
+
+        Returns
+        -------
+        PoseTrack
+            The pose in each of the ``n`` frames.
+        """
+        frames = np.asarray(frames)
+        if frames.ndim == 2:
+            frames = frames[None]
+        if frames.ndim != 3:
+            raise ValueError(f"frames must be (n, H, W), got shape {frames.shape}")
+        start = self.next_frame if start is None else int(start)
+        n = len(frames)
+        out = PoseTrack.empty(n)
+        fit = self._fit(frames.shape[1:])
+        i = 0
+        while i < n:
+            g = start + i
+            if not (self._hist_f and self._hist_f[-1] == g - 1):
+                pose, st, good = self._detect_one(frames[i])
+                if good:
+                    self._store(out, i, pose[None], st, fit)
+                    self._remember(np.array([g]), pose[None])
+                i += 1
+                continue
+            bsz, capture = self._batch_plan(n - i)
+            idx = np.arange(g, g + bsz)
+            pred = self._predict(idx.astype(float))
+            cap = self.p["capture_half_width_px"] if capture else None
+            pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap))
+            n_ok = bsz if good.all() else int(np.argmin(good))
+            if n_ok:
+                self._store(out, i, pose[:n_ok], st, fit)
+                self._remember(idx[:n_ok], pose[:n_ok])
+                i += n_ok
+                continue
+            # the first frame of the batch failed: retry it alone with a capture step
+            # from the last good pose; if that fails too, the next frame is a detection
+            pose1, st1, good1 = fit.refine(frames[i:i + 1], pred[:1],
+                                           self._schedule(self.p["capture_half_width_px"])
+                                           + self._schedule(None))
+            if good1[0]:
+                self._store(out, i, pose1, st1, fit)
+                self._remember(idx[:1], pose1)
+            else:
+                self._forget()
+            i += 1
+        self.next_frame = start + n
+        return out
+
+    @staticmethod
+    def _store(out: PoseTrack, i: int, pose: np.ndarray, st: _Step, fit: _Fitter) -> None:
+        """Write the poses of consecutive frames ``i, i+1, ...`` into ``out``."""
+        m = len(pose)
+        sl = slice(i, i + m)
+        ok = fit.precise(st)[:m]
+        out.u_px[sl], out.r_px[sl], out.theta_rad[sl] = np.where(ok[:, None], pose, np.nan).T
+        out.residual[sl] = np.where(ok, st.rms[:m], np.nan)
+        out.visible[sl] = ok
+        out.n_probes[sl] = np.where(ok, st.n_inliers[:m], 0)
+        out.sigma_u_px[sl], out.sigma_r_px[sl], out.sigma_theta_rad[sl] = st.sigma[:m].T
+        out.partly_out[sl] = fit.partly_out(pose)
+
+
+def _iter_chunks(stack_or_chunks, chunk_size: int) -> Iterator[tuple[int, np.ndarray]]:
+    """(start, frames) pairs from an array, a FrameStack or an iterable of pairs/arrays."""
+    if isinstance(stack_or_chunks, np.ndarray):
+        arr = stack_or_chunks[None] if stack_or_chunks.ndim == 2 else stack_or_chunks
+        for s in range(0, len(arr), chunk_size):
+            yield s, arr[s:s + chunk_size]
+        return
+    if hasattr(stack_or_chunks, "chunks"):
+        yield from stack_or_chunks.chunks(chunk_size)
+        return
+    pos = 0
+    for item in stack_or_chunks:
+        if isinstance(item, tuple):
+            s, arr = item
+        else:
+            s, arr = pos, item
+        arr = np.asarray(arr)
+        arr = arr[None] if arr.ndim == 2 else arr
+        yield int(s), arr
+        pos = int(s) + len(arr)
+
+
+def track_pose(stack_or_chunks, geom: IntruderGeometry, m_per_px: float, appearance: str,
+               background=None, *, chunk_size: int = 256, **params) -> PoseTrack:
+    """Centre of mass and tilt of the intruder in every frame of a stack.
+
+    Parameters
+    ----------
+    stack_or_chunks : ndarray (n, H, W), FrameStack, or iterable
+        The frames: an array, anything with ``chunks(chunk_size)`` (a
+        :class:`photoimpact.frames.FrameStack`), or an iterable of ``(start, frames)``
+        pairs or of consecutive frame arrays.
+    geom : IntruderGeometry
+        The scene's intruder.
+    m_per_px : float
+        Scale [m/px].
+    appearance : {"dark", "bright"}
+        The intruder's contrast (scene ``intruder.appearance``).
+    background : Background, optional
+        Illumination field for the coarse detection (see :class:`PoseTracker`).
+    chunk_size : int
+        Frames read at a time from a stack.
+    **params
+        See :class:`PoseTracker`.
+
+    Returns
+    -------
+    PoseTrack
+        One entry per frame, in stack order.
+    """
+    tracker = PoseTracker(geom, m_per_px, appearance, background, **params)
+    parts = []
+    expected = 0
+    for s, arr in _iter_chunks(stack_or_chunks, chunk_size):
+        if s != expected:
+            raise ValueError(f"chunks must be consecutive: expected frame {expected}, got {s}")
+        parts.append(tracker.update(arr, s))
+        expected = s + len(arr)
+    return PoseTrack.concatenate(parts)
