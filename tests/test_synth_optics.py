@@ -141,6 +141,20 @@ def test_cached_sprites_draw_what_the_direct_kernel_draws():
     assert len(sprites._slot) <= 40
 
 
+def test_bad_loads_are_refused():
+    renderer, packing = _small_renderer()
+    n = len(packing)
+    with pytest.raises(ValueError):
+        renderer.render([], np.array([n]), np.array([1.0]), np.array([0.0]),
+                        np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        renderer.render([], np.array([0]), np.array([1.0]), np.array([np.nan]),
+                        np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        renderer.render([], np.array([0, 1]), np.array([1.0]), np.array([0.0]),
+                        np.random.default_rng(0))
+
+
 def test_f_sigma_scales_with_pixel_size():
     assert f_sigma_for_scale(F_SIGMA_N, 2.5e-4) == pytest.approx(F_SIGMA_N / 2)
     assert Optics.for_scale(1.0e-3).f_sigma_N == pytest.approx(2 * F_SIGMA_N)
@@ -209,6 +223,9 @@ def test_polygon_coverage_is_exact():
     # partly outside the frame: only the visible part counts
     off = np.array([[-3.3, 2.2], [7.7, 2.2], [7.7, 15.9], [-3.3, 15.9]])
     assert polygon_coverage(off, (10, 10)).sum() == pytest.approx(8.2 * 7.3, rel=1e-12)
+    top_right = np.array([[-3.0, -4.0], [14.0, -4.0], [14.0, 5.0], [-3.0, 5.0]])
+    assert polygon_coverage(top_right, (10, 10)).sum() == pytest.approx(10.0 * 5.5, rel=1e-12)
+    assert polygon_coverage(square + [50.0, 0.0], (10, 10)).sum() == 0.0
     # orientation does not matter; averaging two polygons halves the coverage
     np.testing.assert_allclose(polygon_coverage(square[::-1], (10, 10)), cov)
     far = square + [100.0, 0.0]

@@ -316,6 +316,24 @@ def _add_sorted_loads(img, row0, col0, centers, radii, grain, lf, lc, ls, coef, 
         k0 = k1
 
 
+def _checked_loads(n_grains, forces, angles, idx):
+    """Loads as flat arrays, those with a positive force only; bad input raises."""
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    forces = np.asarray(forces, dtype=np.float64).reshape(-1)
+    angles = np.asarray(angles, dtype=np.float64).reshape(-1)
+    if not (idx.size == forces.size == angles.size):
+        raise ValueError("grain indices, forces and load angles must have the same length, "
+                         f"got {idx.size}, {forces.size}, {angles.size}")
+    if idx.size and (idx.min() < 0 or idx.max() >= n_grains):
+        raise ValueError(f"grain index out of range 0..{n_grains - 1}")
+    if not (np.all(np.isfinite(forces)) and np.all(np.isfinite(angles))):
+        raise ValueError("loads must be finite")
+    keep = forces > 0
+    if not keep.all():
+        idx, forces, angles = idx[keep], forces[keep], angles[keep]
+    return idx, forces, angles
+
+
 def add_loaded_grains(img, row0, col0, centers, radii, forces, angles, idx, f_sigma,
                       amplitude) -> None:
     """Add the photoelastic light of loaded grains to an image (in place).
@@ -341,13 +359,16 @@ def add_loaded_grains(img, row0, col0, centers, radii, forces, angles, idx, f_si
         Fringe force [N].
     amplitude : float
         Light of a fully transmitting pixel (I = 1), in the image's units.
+
+    Raises
+    ------
+    ValueError
+        For loads of different lengths, a grain index out of range or a load that
+        is not finite.
     """
-    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-    forces = np.asarray(forces, dtype=np.float64).reshape(-1)
-    angles = np.asarray(angles, dtype=np.float64).reshape(-1)
-    keep = forces > 0
-    if not keep.all():
-        idx, forces, angles = idx[keep], forces[keep], angles[keep]
+    centers = np.ascontiguousarray(centers, dtype=np.float64).reshape(-1, 2)
+    radii = np.ascontiguousarray(radii, dtype=np.float64).reshape(-1)
+    idx, forces, angles = _checked_loads(len(radii), forces, angles, idx)
     if idx.size == 0:
         return
     order = np.argsort(idx, kind="stable")
@@ -503,12 +524,7 @@ class FringeSprites:
         row0, col0 : int
             Frame position of ``img``'s first pixel.
         """
-        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-        forces = np.asarray(forces, dtype=np.float64).reshape(-1)
-        angles = np.asarray(angles, dtype=np.float64).reshape(-1)
-        keep = forces > 0
-        if not keep.all():
-            idx, forces, angles = idx[keep], forces[keep], angles[keep]
+        idx, forces, angles = _checked_loads(len(self.radii), forces, angles, idx)
         if idx.size == 0:
             return
         counts = np.bincount(idx, minlength=len(self.radii))

@@ -517,14 +517,7 @@ class Renderer:
         """
         img = out if out is not None else np.empty_like(self.bed)
         np.copyto(img, self.bed)
-        idx = np.ascontiguousarray(grain_idx, dtype=np.int64).reshape(-1)
-        if idx.size:
-            forces = np.ascontiguousarray(force_N, dtype=np.float64).reshape(-1)
-            angles = np.ascontiguousarray(load_angle_rad, dtype=np.float64).reshape(-1)
-            if not (forces.size == angles.size == idx.size):
-                raise ValueError("grain_idx, force_N and load_angle_rad must have the same "
-                                 f"length, got {idx.size}, {forces.size}, {angles.size}")
-            self._sprites.draw(img, forces, angles, idx, float(self.optics.photo_dn))
+        self._sprites.draw(img, force_N, load_angle_rad, grain_idx, float(self.optics.photo_dn))
         self._draw_intruder(img, outlines_px)
         return img
 
