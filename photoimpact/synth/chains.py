@@ -30,8 +30,8 @@ This is the collisional model (Clark, Petersen & Behringer, Sec. II) made litera
   of the chain carries the collision force (times ``chain_force_decay`` per step)
   as a diametral load along the chain (the line between its neighbours in the
   chain). Grains whose centre lies inside the intruder are displaced by it: they
-  are neither drawn nor loaded; a chain whose first grains get covered keeps its
-  remaining grains, and one covered entirely restarts from the grains now at its
+  are neither drawn nor loaded; a chain whose grains get covered keeps the
+  others, and one covered entirely restarts from the grains now at its
   contact point (the collision, and its force, go on).
 """
 
@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from matplotlib.path import Path as PolygonPath
+from numba import njit
 from scipy.spatial import cKDTree
 
 from ..geometry import (SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry,
@@ -127,9 +128,103 @@ class FrameLoads:
     n_chains: int
 
 
-def lifetime_shape(progress: np.ndarray | float):
+def lifetime_shape(progress: float) -> float:
     """Force profile of a collision over its lifetime (half-sine of mean 1)."""
-    return 0.5 * math.pi * np.sin(math.pi * np.clip(progress, 0.0, 1.0))
+    return 0.5 * math.pi * math.sin(math.pi * min(max(progress, 0.0), 1.0))
+
+
+@njit(cache=True)
+def _chain_kernel(indptr, indices, centers, hidden, candidates, cu, cr, nu, nr, reach,
+                  target, uniforms, min_cos, kappa):
+    """Build one chain: first grain among ``candidates``, then the walk (see ChainWorld).
+
+    Compiled because a frame can start tens of chains and each walk visits ~10
+    grains with a handful of neighbours; the random numbers come in ``uniforms``
+    (one per step) so the result is a deterministic function of the generator.
+
+    Returns
+    -------
+    grains : ndarray of int64, angles : ndarray of float64, n : int
+        The first ``n`` entries are the chain and the load axes [rad] in [0, pi).
+    """
+    grains = np.empty(max(target, 1), np.int64)
+    angles = np.empty(max(target, 1), np.float64)
+    # first grain: nearest candidate (candidates come sorted by distance) that is
+    # visible, outside the contact and close enough to touch it
+    first = -1
+    for c in candidates:
+        if hidden[c]:
+            continue
+        du = centers[c, 0] - cu
+        dr = centers[c, 1] - cr
+        if du * nu + dr * nr <= 0.0 or math.hypot(du, dr) > reach:
+            continue
+        first = c
+        break
+    if first < 0:
+        return grains, angles, 0
+    grains[0] = first
+    n = 1
+    cur = first
+    weights = np.empty(64, np.float64)
+    options = np.empty(64, np.int64)
+    while n < target:
+        m = 0
+        best = -2.0
+        for q in range(indptr[cur], indptr[cur + 1]):
+            j = indices[q]
+            if hidden[j]:
+                continue
+            used = False
+            for t in range(n):
+                if grains[t] == j:
+                    used = True
+                    break
+            if used:
+                continue
+            su = centers[j, 0] - centers[cur, 0]
+            sr = centers[j, 1] - centers[cur, 1]
+            norm = math.hypot(su, sr)
+            if norm == 0.0:
+                continue
+            cos = (su * nu + sr * nr) / norm
+            if cos < min_cos or m >= 64:
+                continue
+            options[m] = j
+            weights[m] = cos
+            if cos > best:
+                best = cos
+            m += 1
+        if m == 0:
+            break
+        total = 0.0
+        for t in range(m):
+            weights[t] = math.exp(kappa * (weights[t] - best))
+            total += weights[t]
+        x = uniforms[n] * total
+        pick = m - 1
+        acc = 0.0
+        for t in range(m):
+            acc += weights[t]
+            if x < acc:
+                pick = t
+                break
+        cur = options[pick]
+        grains[n] = cur
+        n += 1
+    # load axes: the line between the points before and after each grain
+    for k in range(n):
+        if k == 0:
+            pu, pr = cu, cr
+        else:
+            pu, pr = centers[grains[k - 1], 0], centers[grains[k - 1], 1]
+        if k + 1 < n:
+            qu, qr = centers[grains[k + 1], 0], centers[grains[k + 1], 1]
+        else:
+            qu, qr = centers[grains[k], 0], centers[grains[k], 1]
+        a = math.atan2(qr - pr, qu - pu) % math.pi
+        angles[k] = a
+    return grains, angles, n
 
 
 class ChainWorld:
@@ -191,66 +286,29 @@ class ChainWorld:
             hidden[near] = PolygonPath(outline_px).contains_points(c[near])
         return hidden
 
-    def _first_grain(self, point_px: np.ndarray, normal: np.ndarray,
-                     hidden: np.ndarray) -> int:
-        """The visible grain touching the surface at ``point_px`` (-1 if none)."""
-        if self.tree is None:
-            return -1
-        k = min(FIRST_GRAIN_CANDIDATES, len(self.packing))
-        q = point_px + normal * self.r_min
-        dist, idx = self.tree.query(q, k=k)
-        idx = np.atleast_1d(idx)
-        dist = np.atleast_1d(dist)
-        c = self.packing.centers_px[idx]
-        ok = (~hidden[idx]) & ((c - point_px) @ normal > 0) & (
-            np.hypot(*(c - point_px).T) <= FIRST_GRAIN_REACH_RADII * self.r_max)
-        if not np.any(ok):
-            return -1
-        return int(idx[np.flatnonzero(ok)[np.argmin(dist[ok])]])
-
-    def _walk(self, first: int, direction: np.ndarray, hidden: np.ndarray) -> list[int]:
-        """A chain from ``first`` roughly along ``direction`` over the contact graph."""
-        p = self.params
-        target = int(self.rng.geometric(1.0 / p.chain_mean_length))
-        chain = [first]
-        used = {first}
-        cur = first
-        centers = self.packing.centers_px
-        while len(chain) < target:
-            nb = self.packing.neighbours(cur)
-            nb = np.array([j for j in nb if j not in used and not hidden[j]], dtype=np.int64)
-            if len(nb) == 0:
-                break
-            step = centers[nb] - centers[cur]
-            cos = (step @ direction) / np.hypot(step[:, 0], step[:, 1])
-            keep = cos >= p.chain_min_cos
-            if not np.any(keep):
-                break
-            nb, cos = nb[keep], cos[keep]
-            w = np.exp(p.chain_direction_kappa * (cos - cos.max()))
-            nxt = int(nb[self.rng.choice(len(nb), p=w / w.sum())])
-            chain.append(nxt)
-            used.add(nxt)
-            cur = nxt
-        return chain
-
-    def _angles(self, contact_px: np.ndarray, grains: list[int]) -> np.ndarray:
-        """Load axis of each chain grain: the line between its chain neighbours."""
-        pts = np.vstack([contact_px[None], self.packing.centers_px[grains]])
-        out = np.empty(len(grains))
-        for k in range(len(grains)):
-            # pts[k] comes before grain k (the contact point for the first grain)
-            d = (pts[k + 2] - pts[k]) if k + 2 < len(pts) else (pts[k + 1] - pts[k])
-            out[k] = math.atan2(d[1], d[0]) % math.pi
-        return out
-
     def _chain(self, contact_px: np.ndarray, normal: np.ndarray, hidden: np.ndarray):
-        """Grains and load axes of a new chain at a contact point (None if no grain)."""
-        first = self._first_grain(contact_px, normal, hidden)
-        if first < 0:
+        """Grains and load axes of a new chain at a contact point (None if no grain).
+
+        The first grain is the visible grain nearest to the point one small radius
+        out along the normal, with its centre on the outer side of the contact and
+        within ``FIRST_GRAIN_REACH_RADII`` large radii of it; the walk follows.
+        """
+        if self.tree is None:
             return None
-        grains = self._walk(first, normal, hidden)
-        return np.asarray(grains, np.int64), self._angles(contact_px, grains)
+        p = self.params
+        k = min(FIRST_GRAIN_CANDIDATES, len(self.packing))
+        _, cand = self.tree.query(contact_px + normal * self.r_min, k=k)
+        cand = np.atleast_1d(np.asarray(cand, dtype=np.int64))
+        target = int(self.rng.geometric(1.0 / p.chain_mean_length))
+        uniforms = self.rng.random(target)
+        grains, angles, n = _chain_kernel(
+            self.packing.contact_indptr, self.packing.contact_indices,
+            self.packing.centers_px, hidden, cand, float(contact_px[0]), float(contact_px[1]),
+            float(normal[0]), float(normal[1]), FIRST_GRAIN_REACH_RADII * self.r_max,
+            target, uniforms, float(p.chain_min_cos), float(p.chain_direction_kappa))
+        if n == 0:
+            return None
+        return grains[:n].copy(), angles[:n].copy()
 
     def _spawn(self, section: int, contact_px: np.ndarray, normal: np.ndarray,
                unit: float, up: float, start: float, life: float, hidden: np.ndarray,
@@ -299,9 +357,8 @@ class ChainWorld:
                 continue
             keep = ~hidden[c.grains]
             if not np.all(keep):
-                first_visible = int(np.argmax(keep)) if np.any(keep) else len(keep)
-                c.grains = c.grains[first_visible:]
-                c.angles = c.angles[first_visible:]
+                c.grains = c.grains[keep]
+                c.angles = c.angles[keep]
                 if len(c.grains) == 0:
                     # the intruder pushed through the whole cluster: the collision
                     # goes on with the grains now at its contact point
@@ -320,7 +377,7 @@ class ChainWorld:
         idx_all, f_all, a_all = [], [], []
         for c in self.active:
             prog = (self.travel_m - c.start_m) / c.life_m
-            force = c.unit_force_N_s2_m2 * scale * float(lifetime_shape(prog))
+            force = c.unit_force_N_s2_m2 * scale * lifetime_shape(prog)
             if force <= 0:
                 continue
             if c.section == SECTION_LEFT:
@@ -408,3 +465,37 @@ def _merge(idx_all, f_all, a_all):
     starts = np.flatnonzero(first)
     total = np.add.reduceat(force, starts)
     return idx[starts], total, angle[starts]
+
+
+def run_chain_world(geom: IntruderGeometry, traj, packing: Packing, params: WorldParameters,
+                    m_per_px: float, surface_row: float, grain_diameter_m: float,
+                    rng: np.random.Generator, com_impact_px) -> list[FrameLoads]:
+    """The loads of every frame of a trajectory, without rendering (tests, benchmarks).
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    traj : Trajectory
+        From :func:`photoimpact.synth.dynamics.simulate`.
+    packing : Packing
+    params : WorldParameters
+    m_per_px, surface_row, grain_diameter_m : float
+    rng : numpy.random.Generator
+    com_impact_px : array_like, shape (2,)
+        Centre of mass at impact (u, r) [px].
+
+    Returns
+    -------
+    list of FrameLoads
+    """
+    world = ChainWorld(geom, traj.law, packing, params, m_per_px, surface_row,
+                       grain_diameter_m, rng)
+    fr = traj.frames()
+    com0 = np.asarray(com_impact_px, float)
+    body = geom.outline_body / m_per_px
+    out = []
+    for k in range(traj.n_frames):
+        com = com0 + np.array([fr["x_m"][k], fr["z_m"][k]]) / m_per_px
+        outline = body @ rotation_matrix(fr["theta_rad"][k]).T + com
+        out.append(world.step(com, fr["theta_rad"][k], fr["z_m"][k], fr["vz_m_s"][k], outline))
+    return out

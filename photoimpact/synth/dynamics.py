@@ -82,8 +82,12 @@ class WorldParameters:
         Static force at zero depth once the nose is in [N]. Default ``m g`` of the
         paper's intruders (2.15 N): "f(z) ~ m g" early in the trajectory (Sec. IV B).
     k_N_m : float
-        Depth gradient of the static force [N/m]. 100 N/m gives the typical stop
-        depths 7-26 cm and stop times 60-90 ms for v0 = 2-6 m/s and s = 0-3.
+        Depth gradient of the static force [N/m]. 110 N/m gives the typical stop
+        depths (7-24 cm) and stop times (62-84 ms) for v0 = 2-6 m/s and s = 0-3,
+        deeper for larger s at about the same stop time (Clark et al., Fig. 6).
+        With the paper's h0 ~ 0.3-0.7 kg/m the drag alone would take the intruder
+        far deeper, so f grows well above m g late in the trajectory; the term the
+        paper's lambda_+ neglects, ``(f/m - g) / v^2``, is then not small there.
     transient_amplitude : float
         A0: impact excess of ``h`` over ``h0`` at z = 0 for a flat nose, in units of h0.
     transient_crossover_slope : float
@@ -134,7 +138,7 @@ class WorldParameters:
     tip_a_kg_m: float = PAPER_TIP_A_KG_M
     tip_b: float = PAPER_TIP_B
     f0_N: float = PAPER_MASS_KG * GRAVITY_M_S2
-    k_N_m: float = 100.0
+    k_N_m: float = 110.0
     transient_amplitude: float = 1.5
     transient_crossover_slope: float = 1.0
     transient_length_factor: float = 1.0
@@ -277,9 +281,10 @@ class SubmergedLoad:
             fx[i] = pad(cfx)[count]
             fz[i] = pad(cfz)[count]
             tq[i] = pad(ctq)[count]
-            tip_on = es > 0
-            fz[i] += h_tip * tip_on
-            tq[i] += h_tip * tip_x * tip_on      # tip force (0, -h_tip) at the tip point
+            # column 0 holds the limit e -> 0+ (tip in, sides not yet): the load is 0
+            # only for e <= 0, which :meth:`at` handles
+            fz[i] += h_tip
+            tq[i] += h_tip * tip_x               # tip force (0, -h_tip) at the tip point
             lows[i] = low
         return cls(thetas, es, fx, fz, tq, lows)
 
@@ -394,10 +399,14 @@ class ForceLaw:
     def accelerations(self, z, vz, theta, lowest_at_impact, kick_kg):
         """``(az, ax, alpha)`` for a moving intruder (``vz`` > 0 after impact)."""
         v2 = vz * abs(vz)
-        az = self.g - (self.f(z) + self.h(z) * v2) / self.m
+        if z <= 0.0:
+            return self.g, 0.0, 0.0
+        hs = self.h_sub(z)
+        h = hs + self.transient_amplitude * self.h0 * math.exp(-z / self.transient_length_m)
+        az = self.g - (self.f(z) + h * v2) / self.m
         e = self.immersion(z, theta, lowest_at_impact)
         fx, _, tq = self.table.at(theta, e)
-        s = self.scale(z)
+        s = h / hs if hs > 0 else 1.0
         ax = fx * s * v2 / self.m
         alpha = (tq * s + kick_kg) * v2 / self.i_mom
         return az, ax, alpha
@@ -577,22 +586,21 @@ def simulate(geom: IntruderGeometry, v0_m_s: float, params: WorldParameters,
         accs.append((g, 0.0, 0.0))
     state = np.array([0.0, 0.0, theta0, v0_m_s, 0.0, 0.0])   # z, x, th, vz, vx, om
 
+    interval = params.torque_noise_interval_s
+
     def deriv(t, s):
-        az, ax, al = law.accelerations(s[0], s[3], s[2], lowest0,
-                                       _kick(knots, params.torque_noise_interval_s, t))
+        az, ax, al = law.accelerations(s[0], s[3], s[2], lowest0, _kick(knots, interval, t))
         return np.array([s[3], s[4], s[5], az, ax, al])
 
-    def record(t, s, moving=True):
+    def record(t, s, d=None):
+        """Store a grid point; ``d`` its derivative (None: at rest)."""
         ts.append(t)
         states.append(tuple(s))
-        if moving:
-            d = deriv(t, s)
-            accs.append((d[3], d[4], d[5]))
-        else:
-            accs.append((0.0, 0.0, 0.0))
+        accs.append((d[3], d[4], d[5]) if d is not None else (0.0, 0.0, 0.0))
 
     impact_index = len(ts)
-    record(0.0, state)
+    k1 = deriv(0.0, state)
+    record(0.0, state, k1)
     # first partial interval up to the first frame after impact
     times = []
     if first_after > 0:
@@ -604,6 +612,13 @@ def simulate(geom: IntruderGeometry, v0_m_s: float, params: WorldParameters,
     k_step = 0
     rest = False
     t_end_limit = t_limit
+
+    def rk4(t, s, h, d1):
+        d2 = deriv(t + h / 2, s + h / 2 * d1)
+        d3 = deriv(t + h / 2, s + h / 2 * d2)
+        d4 = deriv(t + h, s + h * d3)
+        return s + h / 6 * (d1 + 2 * d2 + 2 * d3 + d4)
+
     while True:
         if times:
             t_next = times.pop(0)
@@ -614,48 +629,38 @@ def simulate(geom: IntruderGeometry, v0_m_s: float, params: WorldParameters,
             break
         h = t_next - t
         if rest:
-            record(t_next, state, moving=False)
+            record(t_next, state)
             t = t_next
             continue
-        k1 = deriv(t, state)
-        k2 = deriv(t + h / 2, state + h / 2 * k1)
-        k3 = deriv(t + h / 2, state + h / 2 * k2)
-        k4 = deriv(t + h, state + h * k3)
-        new = state + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        new = rk4(t, state, h, k1)
+        k_new = deriv(t_next, new)
         if new[3] <= 0.0:
             # vz crosses 0 in this step: locate it on the cubic Hermite of vz
-            a0, a1 = k1[3], deriv(t + h, new)[3]
+            a0, a1 = k1[3], k_new[3]
             v_a, v_b = state[3], new[3]
 
-            def herm(u, p0, p1, m0, m1):
-                return ((2 * u ** 3 - 3 * u ** 2 + 1) * p0 + (u ** 3 - 2 * u ** 2 + u) * h * m0
-                        + (-2 * u ** 3 + 3 * u ** 2) * p1 + (u ** 3 - u ** 2) * h * m1)
+            def herm(u):
+                return ((2 * u ** 3 - 3 * u ** 2 + 1) * v_a + (u ** 3 - 2 * u ** 2 + u) * h * a0
+                        + (-2 * u ** 3 + 3 * u ** 2) * v_b + (u ** 3 - u ** 2) * h * a1)
 
-            u_star = brentq(lambda u: herm(u, v_a, v_b, a0, a1), 0.0, 1.0, xtol=1e-14)
-            # integrate exactly to the crossing instant for the resting state
+            u_star = brentq(herm, 0.0, 1.0, xtol=1e-14) if herm(0.0) > 0 else 0.0
             hs = u_star * h
-            if hs > 0:
-                q1 = deriv(t, state)
-                q2 = deriv(t + hs / 2, state + hs / 2 * q1)
-                q3 = deriv(t + hs / 2, state + hs / 2 * q2)
-                q4 = deriv(t + hs, state + hs * q3)
-                at_stop = state + hs / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
-            else:
-                at_stop = state.copy()
+            at_stop = rk4(t, state, hs, k1) if hs > 0 else state.copy()
             at_stop[3] = 0.0
             if law.f(at_stop[0]) >= law.m * g:
+                # the static force holds it: at rest from here on
                 rest = True
                 t_stop, z_stop = t + hs, float(at_stop[0])
                 state = np.array([at_stop[0], at_stop[1], at_stop[2], 0.0, 0.0, 0.0])
                 if duration_s is None:
                     t_end_limit = min(t_limit, t_stop + params.rest_margin_s)
-                record(t_next, state, moving=False)
+                record(t_next, state)
                 t = t_next
                 continue
             new = at_stop          # held only momentarily: sinks on from rest
-        state = new
-        t = t_next
-        record(t, state)
+            k_new = deriv(t_next, new)
+        state, k1, t = new, k_new, t_next
+        record(t, state, k1)
 
     ts_arr = np.asarray(ts)
     st = np.asarray(states)
