@@ -24,8 +24,10 @@ from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.signal import lfilter
 
 from photoimpact.errors import InputError
 from photoimpact.geometry import IntruderGeometry
@@ -109,11 +111,8 @@ def _coloured(rng, n: int, dt: float, corr_s: float, rms: float) -> np.ndarray:
         return np.zeros(n)
     r = math.exp(-dt / corr_s)
     e = rng.standard_normal(n) * rms * math.sqrt(1 - r * r)
-    out = np.empty(n)
-    out[0] = rng.standard_normal() * rms
-    for i in range(1, n):
-        out[i] = r * out[i - 1] + e[i]
-    return out
+    e[0] = rng.standard_normal() * rms
+    return lfilter([1.0], [1.0, -r], e)       # x[i] = r x[i-1] + e[i]
 
 
 def simulate(world: World, intruder: Intruder, v0: float, seed: int = 0, *,
@@ -227,11 +226,8 @@ def write_run(path, intruder: Intruder, cols: dict, meta: dict, *, fps: float = 
     """Write trajectory.csv and run.json as ``process`` does (SPEC.md)."""
     path.mkdir(parents=True, exist_ok=True)
     names = [c for c in SPEC_COLUMNS if c not in drop]
-    data = np.column_stack([cols[c] for c in names])
-    with open(path / "trajectory.csv", "w") as fh:
-        fh.write(",".join(names) + "\n")
-        for row in data:
-            fh.write(",".join("" if not np.isfinite(x) else repr(float(x)) for x in row) + "\n")
+    pd.DataFrame({c: cols[c] for c in names}).to_csv(path / "trajectory.csv", index=False,
+                                                       float_format="%.17g", na_rep="")
     scene = Scene(Camera(fps, m_per_px), Bed(120.0, GRAIN_D_M), intruder)
     stages = {"pose": "ran", "forces": "ran" if "F_z_N" not in drop else "skipped: not asked",
               "clusters": "ran"}

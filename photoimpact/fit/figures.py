@@ -32,8 +32,6 @@ from ..model import ModelParameters, lambda_roots, predict  # noqa: E402
 from ..scene import Intruder  # noqa: E402
 from .io import AtomicWriter  # noqa: E402
 
-#: Trajectories per intruder drawn in trajectories.png (those nearest the median v0).
-TRAJECTORIES_PER_GROUP = 3
 #: Points of the model curves against s.
 MODEL_CURVE_POINTS = 25
 #: Figure resolution [dots per inch].
@@ -54,31 +52,29 @@ def _save(fig, writer: AtomicWriter, name: str) -> str:
 
 
 def fig_trajectories(result, writer):
+    """One trajectory per intruder, each the one nearest the common median v0 (Fig. 6)."""
     fig, axes = plt.subplots(5, 1, figsize=(7, 11), sharex=True)
     labels = ("depth z [m]", "downward speed v_z [m/s]", "horizontal speed v_x [m/s]",
               "acceleration a_z [m/s²]", "tilt θ [deg]")
+    v_common = float(np.median([r.v0_m_s for g in result.groups for r in g.group.runs]))
     for i, res in enumerate(result.groups):
-        runs = sorted(res.group.runs, key=lambda r: r.v0_m_s)
-        med = float(np.median([r.v0_m_s for r in runs]))
-        pick = sorted(runs, key=lambda r: abs(r.v0_m_s - med))[:TRAJECTORIES_PER_GROUP]
-        for k, run in enumerate(sorted(pick, key=lambda r: r.v0_m_s)):
-            c = run.columns
-            m = c["t_s"] >= 0
-            t_ms = 1e3 * c["t_s"][m]
-            series = (c["z_m"], c["vz_m_s"], c.get("vx_m_s"), c["az_m_s2"],
-                      np.degrees(c["theta_rad"]))
-            for ax, y in zip(axes, series):
-                if y is None:
-                    continue
-                ax.plot(t_ms, y[m], color=f"C{i % 10}", lw=1.0, alpha=0.5 + 0.5 * (k == 0),
-                        label=f"{res.name}" if (k == 0 and ax is axes[0]) else None)
+        run = min(res.group.runs, key=lambda r: (abs(r.v0_m_s - v_common), r.name))
+        c = run.columns
+        m = np.isfinite(c["t_s"]) & (c["t_s"] >= 0)
+        t_ms = 1e3 * c["t_s"][m]
+        series = (c["z_m"], c["vz_m_s"], c.get("vx_m_s"), c["az_m_s2"],
+                  np.degrees(c["theta_rad"]))
+        for ax, y in zip(axes, series):
+            if y is not None:
+                ax.plot(t_ms, y[m], color=f"C{i % 10}", lw=1.0,
+                        label=f"{res.name}, v0 = {run.v0_m_s:.2f} m/s" if ax is axes[0] else None)
     for ax, lab in zip(axes, labels):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
     axes[0].invert_yaxis()
     axes[-1].set_xlabel("time since impact t [ms]")
     axes[0].legend(fontsize=7, loc="best")
-    axes[0].set_title("trajectories (nearest the median impact speed of each intruder)")
+    axes[0].set_title("one trajectory per intruder, impact speeds near the median")
     return _save(fig, writer, "trajectories.png")
 
 

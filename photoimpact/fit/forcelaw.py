@@ -42,8 +42,9 @@ DEFAULT_H0_MARGIN_GRAINS = 2.0
 #: The plateau's start is then moved deeper while the window of this many bins that
 #: starts there has a common h that differs from that of the deeper half of the bins ...
 DEFAULT_PLATEAU_WINDOW_BINS = 3
-#: ... by more than this many combined standard errors ...
-DEFAULT_PLATEAU_N_SIGMA = 2.5
+#: ... by more than this many combined standard errors (1.5: a window that disagrees
+#: by chance only delays the start by one bin, and a transient must be small to pass) ...
+DEFAULT_PLATEAU_N_SIGMA = 1.5
 #: ... and by more than this fraction (a 1 % transient left in is harmless).
 DEFAULT_PLATEAU_REL_TOL = 0.01
 
@@ -86,12 +87,6 @@ class ForceLaw:
         bins) and its standard error (NaN when no bin qualifies).
     h0_n_bins : int
         Bins in the plateau.
-    f_at_h0_N, f_at_h0_err_N : ndarray
-        f of each plateau bin with h fixed to h0, ``mean(m (g - a) - h0 v^2)``, and
-        its standard error (NaN before the plateau): no extrapolation of the line to
-        v^2 = 0, hence several times less noisy than ``f_N``.
-    z_plateau_m : float
-        Depth where the plateau starts [m].
     messages : list of str
         What was left out and why.
     """
@@ -108,26 +103,18 @@ class ForceLaw:
     h0_err_kg_m: float = math.nan
     h0_n_bins: int = 0
     z_plateau_m: float = math.nan
-    f_at_h0_N: np.ndarray = field(default_factory=lambda: np.empty(0))
-    f_at_h0_err_N: np.ndarray = field(default_factory=lambda: np.empty(0))
     messages: list = field(default_factory=list)
 
     def f_of_z(self, z_m) -> np.ndarray:
         """f at depths ``z_m`` [N], linear between bins, the end values beyond them.
 
-        Uses ``f_at_h0_N`` where the plateau has it, ``f_N`` elsewhere; NaN
-        everywhere when no bin was fitted.
+        Returns NaN everywhere when no bin was fitted.
         """
         z_m = np.asarray(z_m, float)
-        if len(self.z_m) == 0:
-            return np.full_like(z_m, np.nan)
-        f = self.f_N
-        if len(self.f_at_h0_N) == len(f):
-            f = np.where(np.isfinite(self.f_at_h0_N), self.f_at_h0_N, f)
-        ok = np.isfinite(f)
+        ok = np.isfinite(self.f_N)
         if not ok.any():
             return np.full_like(z_m, np.nan)
-        return np.interp(z_m, self.z_m[ok], f[ok])
+        return np.interp(z_m, self.z_m[ok], self.f_N[ok])
 
 
 def linear_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float]:
@@ -331,17 +318,6 @@ def fit_force_law(samples: list[TrajectorySamples], mass_kg: float, gravity_m_s2
     h0, h0_err = common_slope([kept[i][0] for i in plateau], [kept[i][1] for i in plateau])
     n_plateau = len(plateau)
     law.h0_kg_m, law.h0_err_kg_m, law.h0_n_bins = h0, h0_err, n_plateau
-    law.f_at_h0_N = np.full(len(law.z_m), np.nan)
-    law.f_at_h0_err_N = np.full(len(law.z_m), np.nan)
-    if math.isfinite(h0):
-        for i in plateau:
-            v2, load = kept[i]
-            r = load - h0 * v2
-            law.f_at_h0_N[i] = float(r.mean())
-            # the spread of r about its mean, and h0's own error carried at this v^2
-            sd = float(r.std(ddof=1)) / math.sqrt(len(r)) if len(r) > 1 else math.nan
-            law.f_at_h0_err_N[i] = math.hypot(sd, float(v2.mean()) * h0_err) \
-                if math.isfinite(h0_err) else sd
     if n_plateau == 0:
         law.messages.append(f"no fitted bin deeper than {z_plateau_m:.4g} m (nose submerged): "
                             "h0 is unknown")

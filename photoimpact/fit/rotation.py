@@ -270,12 +270,11 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
     noise = tilt_noise_rad(th)
     floor = max(p.theta_floor_rad, p.noise_factor * noise)
     out.theta_noise_rad, out.floor_rad = noise, floor
-    # the last sign change: theta exactly 0 counts as one
-    sign = np.sign(th)
-    change = np.flatnonzero((sign[1:] != sign[:-1]) | (sign[1:] == 0))
-    start = int(change[-1]) + 1 if len(change) else 0
-    if sign[start] == 0:
-        start += 1
+    # the last sign change between non-zero samples (exact zeros are below any floor)
+    nonzero = np.flatnonzero(th != 0.0)
+    sign = np.sign(th[nonzero])
+    change = np.flatnonzero(sign[1:] != sign[:-1])
+    start = int(nonzero[change[-1] + 1]) if len(change) else 0
     seg = slice(start, len(th))
     above = (abs_th[seg] > floor) & (z[seg] >= z_min_m)
     zs, ths, vs = z[seg][above], abs_th[seg][above], v[seg][above]

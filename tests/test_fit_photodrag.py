@@ -1,0 +1,100 @@
+"""Photoelastic drag: low-passed forces against v^2 through the origin, per section."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from photoimpact.fit.photodrag import (SideModel, lowpass, photo_drag_group, photo_drag_run,
+                                       slope_through_origin)
+from test_fit_world import World, simulate, triangle, truth, ellipse
+
+QUIET = replace(World(), force_fluct=0.0)
+
+
+def _run(world, it, v0, seed, **kw):
+    cols, meta = simulate(world, it, v0, seed=seed)
+    tr = truth(world, it)
+    t = cols["t_s"]
+    m = (t >= 0) & (t <= meta["t_stop_s"])
+    args = dict(f_z_N=cols["F_z_N"][m], f_tip_N=cols["F_tip_N"][m], theta_rad=cols["theta_rad"][m],
+                side_model=SideModel(tr["geom"]), has_tip=it.has_tip,
+                z_min_m=tr["z_sub"] + 0.0104)
+    args.update(kw)
+    for key in list(args):
+        if key.startswith("f_") and isinstance(args[key], str):      # column by name
+            args[key] = cols[args[key]][m]
+    return tr, cols, photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], **args)
+
+
+@pytest.mark.parametrize("slope", [1.0, 2.0])   # no impact transient (aspect >= 1)
+def test_exact_forces_give_the_model_drag(slope):
+    """Without fluctuations the sides give B0 I and the tip h_tip, even though the
+    intruder tilts by tens of degrees during the fit window (tilt correction)."""
+    it = triangle(slope)
+    tr, cols, r = _run(QUIET, it, 5.0, seed=4)
+    assert r.reason == "" and r.n_points > 100
+    assert r.h_side_kg_m == pytest.approx(tr["h_side"], rel=2e-3)
+    assert r.h_tip_kg_m == pytest.approx(tr["h_tip"], rel=2e-3)
+    assert r.h_total_kg_m == pytest.approx(tr["h0"], rel=2e-3)
+
+
+def test_tilt_correction_matters_for_pointed_noses():
+    it = triangle(2.0)
+    tr, cols, r = _run(QUIET, it, 5.5, seed=4, tilt_correction=False)
+    tilt = np.degrees(np.abs(cols["theta_true"][cols["vz_m_s"] > 2.5]).max())
+    assert tilt > 5
+    assert r.h_side_kg_m > 1.05 * tr["h_side"]            # the tilted sides push up more
+
+
+def test_sides_from_normal_forces_match_fz():
+    """A run with only F_left/F_right (no F_z): their vertical parts from the model's
+    normals at the measured tilt give the same drag."""
+    it = triangle(1.0)
+    tr, cols, r_fz = _run(World(), it, 4.5, seed=9)
+    _, _, r_lr = _run(World(), it, 4.5, seed=9, f_z_N=None, f_left_N="F_left_N",
+                      f_right_N="F_right_N")
+    assert r_lr.h_side_kg_m == pytest.approx(r_fz.h_side_kg_m, rel=1e-3)
+    assert r_lr.h_total_kg_m == pytest.approx(r_fz.h_total_kg_m, rel=1e-3)
+
+
+def test_group_mean_within_targets():
+    """Eight fluctuating trajectories: sides within 5 %, tip within 15 %."""
+    world = World()
+    for it in (triangle(1.0), ellipse(0.0965)):
+        runs = [_run(world, it, v0, seed=50 + k)[2]
+                for k, v0 in enumerate(np.linspace(3.4, 5.8, 8))]
+        g = photo_drag_group(runs)
+        tr = truth(world, it)
+        assert g.n_runs >= 7
+        assert g.h_side_kg_m == pytest.approx(tr["h_side"], rel=0.05)
+        assert abs(g.h_side_kg_m - tr["h_side"]) < 4 * g.h_side_err_kg_m
+        if it.has_tip:
+            assert g.h_tip_kg_m == pytest.approx(tr["h_tip"], rel=0.15)
+        else:
+            assert g.h_tip_kg_m == 0.0
+
+
+def test_slow_or_shallow_runs_are_reported():
+    it = triangle(3.0)                  # the nose is 14 cm long
+    _, _, r = _run(World(), it, 2.6, seed=1)
+    assert r.reason.startswith("only") and "need 10" in r.reason
+    assert np.isnan(r.h_side_kg_m)
+    _, _, r = _run(World(), it, 4.0, seed=1, f_z_N=None, f_tip_N=None)
+    assert r.reason == "no photoelastic force columns"
+
+
+def test_lowpass_and_slope():
+    t = np.arange(4000) / 40000.0
+    slow = np.sin(2 * np.pi * 20 * t)
+    noisy = slow + np.random.default_rng(0).normal(0, 0.5, len(t))
+    out = lowpass(t, noisy, 500.0)
+    assert np.std(out - slow) < 0.2 * np.std(noisy - slow)   # ~sqrt(500 Hz / 20 kHz)
+    assert np.allclose(lowpass(t, slow, 500.0)[200:-200], slow[200:-200], atol=2e-3)
+    with_nan = noisy.copy()
+    with_nan[100:110] = np.nan
+    assert np.all(np.isfinite(lowpass(t, with_nan, 500.0)))
+    k, err = slope_through_origin(np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0]))
+    assert k == pytest.approx(2.0) and err == pytest.approx(0.0, abs=1e-12)
