@@ -96,9 +96,10 @@ class WorldParameters:
         Decay length of the excess in nose heights.
     transient_min_length_m : float
         Shortest decay length [m] (flat noses): two grain diameters.
-    initial_tilt_std_rad : float
-        Standard deviation of the tilt at impact [rad] ("closely corresponds to
-        theta = 0", Sec. III A; 1 deg).
+    initial_tilt_rad : float
+        Typical tilt at impact [rad] ("closely corresponds to theta = 0", Sec. III A;
+        1 deg): its magnitude is uniform in [0.5, 1.5] times this, its sign random,
+        so that every trajectory starts from a definite small tilt.
     torque_noise_kg : float
         Standard deviation of the random torque per v^2 [kg] (= N m s^2/m^2);
         1e-4 kg is the model torque of an s = 1.5 nose at ~0.15 deg of tilt.
@@ -143,7 +144,7 @@ class WorldParameters:
     transient_crossover_slope: float = 1.0
     transient_length_factor: float = 1.0
     transient_min_length_m: float = 0.01
-    initial_tilt_std_rad: float = math.radians(1.0)
+    initial_tilt_rad: float = math.radians(1.0)
     torque_noise_kg: float = 1.0e-4
     torque_noise_interval_s: float = 1.0e-3
     pre_impact_s: float = 2.5e-3
@@ -178,7 +179,7 @@ class WorldParameters:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {value!r}")
         non_negative = ("tip_a_kg_m", "tip_b", "f0_N", "k_N_m", "transient_amplitude",
-                        "transient_crossover_slope", "initial_tilt_std_rad",
+                        "transient_crossover_slope", "initial_tilt_rad",
                         "torque_noise_kg", "pre_impact_s", "rest_margin_s")
         for name in non_negative:
             value = getattr(self, name)
@@ -558,8 +559,8 @@ def simulate(geom: IntruderGeometry, v0_m_s: float, params: WorldParameters,
     params.validate()
     law = ForceLaw(geom, params, gravity_m_s2, grain_diameter_m)
     g = law.g
-    theta0 = float(rng.normal(0.0, params.initial_tilt_std_rad)) \
-        if params.initial_tilt_std_rad > 0 else 0.0
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    theta0 = sign * params.initial_tilt_rad * float(rng.uniform(0.5, 1.5))
     phase = float(rng.random()) if impact_phase is None else float(impact_phase)
     t_limit = params.max_duration_s if duration_s is None else float(duration_s)
     n_knots = int(math.ceil(t_limit / params.torque_noise_interval_s)) + 2
