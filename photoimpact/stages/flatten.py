@@ -13,46 +13,64 @@ Method
    before impact. The bed is unloaded and at rest then, so below the surface
    the median is the unloaded bed with its grain texture, with the noise
    reduced by about sqrt(2 n / pi) for n frames. *Assumption: the stack starts
-   with at least* ``MIN_PRE_IMPACT_FRAMES`` *frames before impact.* Above the
-   bed the median removes the falling intruder only where it covers a pixel in
-   fewer than half of those frames (at 40 kHz the intruder moves a fraction of
-   a pixel per frame, so above the bed ``static`` usually still shows it; the
-   force and cluster stages only use the bed). With fewer pre-impact frames the
-   static scene is the per-pixel ``FALLBACK_QUANTILE`` quantile over frames
-   spread through the whole stack (the upper quantile for a dark intruder, the
-   lower one for a bright intruder, so that the intruder, which covers any bed
-   pixel during less than a quarter of a typical recording, is removed); this
-   is reported in ``Background.method`` and by a warning, because bright
-   chains and grains that move after impact then bias ``static``.
-2. **Illumination.** The camera sees ``offset + L(x) * t(x)``: a black level,
-   the smooth illumination ``L`` and the scene's transmission ``t`` (grains
-   with dark gaps in the bed, a uniform lit background above it). On blocks of
-   ``smooth_px`` x ``smooth_px`` pixels of ``static`` the model
-   ``mean = offset + mu L`` and ``std = sigma L`` (bed blocks: the grain
-   texture is statistically the same everywhere, so its mean and its contrast
-   both scale with ``L``) and ``mean = offset + alpha L`` (blocks of the lit
-   region above the bed) is fitted by robust least squares, with
-   ``log L`` a 2-D polynomial of degree ``degree`` in the pixel coordinates.
-   The texture contrast does not contain the black level, so the fit separates
-   ``offset`` from ``L`` whenever the illumination is uneven, and the lit
-   region pins ``L`` down where there are no grains. Blocks within
-   ``smooth_px`` of the surface row are left out (grains stick out of the
-   surface), and blocks that disagree with the fit by more than
-   ``OUTLIER_Z`` robust standard deviations (the intruder in the lit region,
-   a resting intruder in the bed) are rejected and the fit repeated.
-   ``illumination = mu * L``: the mean brightness of unloaded bed above black,
-   in counts, a smooth positive field defined over the whole frame.
+   with at least* ``MIN_PRE_IMPACT_FRAMES`` *frames before impact* (the paper's
+   recordings and the synthetic ones start a few milliseconds before it; for
+   calibration frames pass the unloaded ones). Above the bed the median
+   removes the falling intruder only where it covers a pixel in fewer than half
+   of those frames (at 40 kHz the intruder moves a fraction of a pixel per
+   frame, so above the bed ``static`` usually still shows it; the force and
+   cluster stages only use the bed). With fewer pre-impact frames, and the
+   whole stack given, the static scene is the per-pixel ``FALLBACK_QUANTILE``
+   quantile of frames spread through the whole stack (the upper quantile for a
+   dark intruder, the lower one for a bright one): it removes the intruder
+   wherever it covers a pixel in fewer than a quarter of the frames, but bright
+   chains and grains moved by the impact bias it, so ``Background.method`` and a
+   warning say so.
+2. **Illumination.** The camera sees ``black + L(x) * t(x)``: a black level,
+   the smooth illumination ``L`` and the scene's own transmission ``t``. Every
+   material seen under the light gives a level ``black + coef * L`` with its own
+   ``coef``; the fit uses four, measured on blocks of ``static``:
+
+   - the unloaded *grains* (bed blocks of ``2 * smooth_px``: mean of the
+     brighter half of the pixels, which does not depend on how much of the block
+     the gaps fill),
+   - the dark *gaps* between grains (same blocks: minimum after a 3 x 3 median,
+     i.e. the interstices; used when clearly darker than the grains),
+   - the *lit background* above the bed (blocks of ``smooth_px``: mean),
+   - the *intruder* hanging above the bed in the pre-impact frames (uniform
+     blocks above the bed that are not lit background).
+
+   ``log(level - black) = log coef_material + P(u, r)`` with ``P`` a 2-D
+   polynomial of degree ``degree`` shared by all materials is a linear least
+   squares problem for a given black level; the black level is the minimum of
+   its profile likelihood (bounded scalar search). Two materials of different
+   brightness under an uneven light identify it (the dark intruder and the gaps
+   most strongly: a wrong black level bends their levels against the lit
+   background's); with one material it is taken as given (default 0). The fit
+   is robust: outliers are first sought against a plane, with concentration
+   steps on the better half of each material's blocks (least trimmed squares,
+   which a third of outlying blocks cannot mislead), then blocks beyond
+   ``OUTLIER_Z`` robust deviations are rejected at each degree up to
+   ``degree``. Blocks within ``smooth_px`` of the surface row are left out
+   (grains stick out of the surface). ``illumination = coef_grains * L``: the
+   brightness of an unloaded grain above black, in counts, a smooth positive
+   field over the whole frame (held within the range it takes on the fitted
+   blocks where no block constrains it). On the synthetic world's stacks
+   (light varying by +-25 %) it follows the true light to 1-2 % r.m.s. and finds
+   the black level to a few counts; only the last pixels of the frame's corners,
+   where the polynomial extrapolates, may be off by up to 5-10 %.
 3. **Flattening.** ``flattened = (frame - static) / illumination`` in float32
    for any input dtype (no integer arithmetic, so no overflow). Unloaded grains
-   give 0 plus noise; a grain lit by its load gives its brightening as a
-   fraction of the local unloaded bed brightness, the same number under the
-   dim and the bright part of the light. Only the window asked for is computed.
+   give 0 plus noise; a grain lit by its load gives its brightening in units of
+   the local unloaded grain brightness, the same number under the dim and the
+   bright part of the light. Only the window asked for is computed.
 4. **Bright pixels.** A pixel is *bright* when it exceeds its unloaded value by
    more than ``threshold`` times the local background brightness, i.e. when
    ``flattened > threshold`` (the paper's "10 % greater than the background
-   intensity", Sec. II A). The local background is the smooth bed brightness
-   rather than the pixel's own static value, which in the dark gaps between
-   grains is close to the black level, where 10 % of it is within the noise.
+   intensity", Sec. II A). The local background is the smooth unloaded grain
+   brightness rather than the pixel's own static value, which in the dark gaps
+   between grains is close to the black level, where 10 % of it is within the
+   noise.
 """
 
 from __future__ import annotations
@@ -76,12 +94,13 @@ MAX_BACKGROUND_FRAMES = 201
 #: Per-pixel quantile over the whole stack when too few pre-impact frames exist
 #: (upper quantile for a dark intruder, 1 - this for a bright one).
 FALLBACK_QUANTILE = 0.75
-#: Side of the blocks whose statistics enter the illumination fit [px]: about two
-#: grain diameters at the paper's ~10 px per grain, so a block's texture mean and
-#: contrast are stable while the field is sampled finely.
+#: Side of the lit-background blocks of the illumination fit [px] (bed blocks are
+#: ``BED_BLOCK_FACTOR`` times larger): the light is sampled finely where there is
+#: no texture, and every block is far smaller than the light's variations.
 DEFAULT_BLOCK_PX = 16
-#: Bed blocks are this many times ``smooth_px`` on a side: a block then holds about
-#: ten grains, whose levels spread by ~10 % from grain to grain.
+#: Bed blocks are this many times ``smooth_px`` on a side: at the paper's ~10 px
+#: per grain a block then holds about ten grains, whose levels spread by ~10 %
+#: from grain to grain.
 BED_BLOCK_FACTOR = 2
 #: Largest excursion [log units] of the illumination field beyond the range it
 #: takes on the fitted blocks (guards the polynomial where no block constrains it).
@@ -89,9 +108,6 @@ ILLUMINATION_CLIP_LOG = 0.1
 #: Degree of the 2-D polynomial of log L: a cubic follows vignetting and an
 #: off-centre light (cos^4 fall-off) across the frame without following grains.
 DEFAULT_ILLUMINATION_DEGREE = 3
-#: Quantile of a bed block's pixels taken as its grain level: the unloaded grains'
-#: brightness, insensitive to how much of the block the dark gaps fill.
-BED_LEVEL_QUANTILE = 0.9
 #: Blocks whose residual exceeds this many robust standard deviations are rejected.
 OUTLIER_Z = 4.0
 #: The fitted black level may go this fraction of the bed's grain level below zero
@@ -99,6 +115,15 @@ OUTLIER_Z = 4.0
 BLACK_LEVEL_MIN_FRACTION = 0.1
 #: Concentration steps (fits to the better half of the blocks) before outlier rejection.
 N_TRIM_STEPS = 4
+#: The gaps between grains enter the fit as a second material of the bed when their
+#: level is below this fraction of the grains' level.
+GAP_CONTRAST_MAX = 0.8
+#: A block above the bed is uniform (lit background or intruder, not an edge) when
+#: its pixels' relative standard deviation is at most this.
+UNIFORM_BLOCK_MAX_CV = 0.03
+#: Fewest uniform non-background blocks above the bed that enter the fit as a
+#: third material (the intruder).
+MIN_OBJECT_BLOCKS = 8
 #: Floor of a group's robust relative scatter in the fit (noise-free images).
 MIN_RELATIVE_SCATTER = 0.005
 #: A row belongs to the textured bed when its relative texture (mean absolute
@@ -116,8 +141,8 @@ class Background:
     static : ndarray of float32, shape (H, W)
         The unloaded scene [counts]: median of the pre-impact frames.
     illumination : ndarray of float32, shape (H, W)
-        Smooth illumination field > 0 [counts]: the mean unloaded bed
-        brightness above black at each pixel.
+        Smooth illumination field > 0 [counts]: the brightness of an
+        unloaded grain above black at each pixel.
     black_level : float
         Camera black level found by the illumination fit [counts].
     surface_row : float or None
@@ -225,20 +250,24 @@ def _norm_coords(n: int, centres: np.ndarray) -> np.ndarray:
 
 
 def _block_stats(static: np.ndarray, b: int, row_lo: float, row_hi: float, stat):
-    """A statistic of the ``b`` x ``b`` blocks that fit within rows [row_lo, row_hi).
+    """A statistic of ``b`` x ``b`` blocks tiling rows [row_lo, row_hi) and all columns.
 
+    The blocks reach the edges of the range (neighbours overlap slightly where the
+    side is not a multiple of ``b``), so the fit sees the frame's corners.
     Returns (values, row centres, column centres), 1-D over blocks.
     """
     h, w = static.shape
     lo, hi = max(0, int(math.ceil(row_lo))), min(h, int(math.floor(row_hi)))
-    nr, nc = (hi - lo) // b, w // b
-    if nr <= 0 or nc <= 0:
+    if hi - lo < b or w < b:
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    r0, c0 = lo + (hi - lo - nr * b) // 2, (w - nc * b) // 2
-    blocks = static[r0:r0 + nr * b, c0:c0 + nc * b].astype(np.float64)
-    blocks = blocks.reshape(nr, b, nc, b).transpose(0, 2, 1, 3).reshape(nr, nc, b * b)
-    rr, cc = np.meshgrid(r0 + b * np.arange(nr) + (b - 1) / 2.0,
-                         c0 + b * np.arange(nc) + (b - 1) / 2.0, indexing="ij")
+    r0 = np.linspace(lo, hi - b, int(math.ceil((hi - lo) / b))).round().astype(int)
+    c0 = np.linspace(0, w - b, int(math.ceil(w / b))).round().astype(int)
+    idx_r = (r0[:, None] + np.arange(b)[None, :]).ravel()
+    idx_c = (c0[:, None] + np.arange(b)[None, :]).ravel()
+    blocks = static[np.ix_(idx_r, idx_c)].astype(np.float64)
+    blocks = blocks.reshape(len(r0), b, len(c0), b).transpose(0, 2, 1, 3)
+    blocks = blocks.reshape(len(r0), len(c0), b * b)
+    rr, cc = np.meshgrid(r0 + (b - 1) / 2.0, c0 + (b - 1) / 2.0, indexing="ij")
     return stat(blocks).ravel(), rr.ravel(), cc.ravel()
 
 
@@ -255,112 +284,141 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
     """
     h, w = static.shape
     b = int(max(2, min(block_px, h, w)))
-    groups = []
+    mean = lambda x: x.mean(axis=-1)                                  # noqa: E731
     # the bed: grain level on blocks of BED_BLOCK_FACTOR * b (a block then holds
     # several grains, whose level spreads from grain to grain)
-    vals, rr, cc = _block_stats(static, min(BED_BLOCK_FACTOR * b, h, w), surface_row + b, h,
-                                _brighter_half_mean)
-    if vals.size:
-        groups.append(("bed", vals, rr, cc))
-    vals, rr, cc = _block_stats(static, b, 0, surface_row - b, lambda x: x.mean(axis=-1))
-    if vals.size:
-        groups.append(("lit", vals, rr, cc))
-    if not groups:
+    bb = min(BED_BLOCK_FACTOR * b, h, w)
+    bed_v, bed_r, bed_c = _block_stats(static, bb, surface_row + b, h, _brighter_half_mean)
+    # the dark gaps between grains: the block's minimum after a 3 x 3 median (which
+    # removes hot and dead pixels but keeps the interstices wider than a pixel)
+    import cv2
+    smooth = cv2.medianBlur(np.ascontiguousarray(static, np.float32), 3)
+    gap_v, _, _ = _block_stats(smooth, bb, surface_row + b, h, lambda x: x.min(axis=-1))
+    air_v, air_r, air_c = _block_stats(static, b, 0, surface_row - b, mean)
+    air_cv = _block_stats(static, b, 0, surface_row - b,
+                          lambda x: x.std(axis=-1) / np.maximum(np.abs(x.mean(axis=-1)),
+                                                                1e-12))[0]
+    # gaps count as a material of their own only where they are clearly darker
+    # than the grains (a bed seen without dark gaps has no such second level)
+    gaps = bed_v.size > 0 and np.median(gap_v) < GAP_CONTRAST_MAX * np.median(bed_v)
+    if not gaps:
+        gap_v = gap_v[:0]
+    y_raw = np.concatenate([bed_v, gap_v, air_v])
+    if y_raw.size == 0:
         raise ValueError(f"frame of {h}x{w} px too small for the illumination fit")
-    n_g = len(groups)
-    y_raw = np.concatenate([g[1] for g in groups])
-    gi = np.concatenate([np.full(g[1].size, k) for k, g in enumerate(groups)])
-    rr = np.concatenate([g[2] for g in groups])
-    cc = np.concatenate([g[3] for g in groups])
+    n_bed = bed_v.size + gap_v.size
+    is_air = np.r_[np.zeros(n_bed, bool), np.ones(air_v.size, bool)]
+    uniform = np.r_[np.zeros(n_bed, bool), air_cv <= UNIFORM_BLOCK_MAX_CV]
+    rr = np.r_[bed_r, bed_r[:gap_v.size], air_r]
+    cc = np.r_[bed_c, bed_c[:gap_v.size], air_c]
     terms = np.stack(_poly_terms(_norm_coords(w, cc), _norm_coords(h, rr), degree), axis=-1)
-    design = np.concatenate([np.eye(n_g)[gi], terms], axis=1)
-    n_par = design.shape[1]
-    if y_raw.size < n_par + 2:
-        raise ValueError(f"frame too small for the illumination fit: {y_raw.size} blocks for "
-                         f"{n_par + 1} parameters (lower smooth_px or degree)")
+    n_terms = terms.shape[1]
 
-    cols = n_par
+    names = (["bed"] if bed_v.size else []) + (["gaps"] if gap_v.size else []) \
+        + (["lit"] if air_v.size else [])
+    gi = np.r_[np.zeros(bed_v.size, int), np.full(gap_v.size, 1),
+               np.full(air_v.size, len(names) - 1)]
 
-    def solve(off, use, scales):
-        """Weighted linear least squares of log(value - offset) for a given black level
-        (with the first ``cols`` columns of the design: group constants, then the
-        monomials by increasing degree)."""
+    def solve(gi, n_g, cols, off, use, scales):
+        """Weighted linear least squares of log(value - offset) = log coef_g + poly,
+        with the first ``cols`` monomials (by increasing degree)."""
+        design = np.concatenate([np.eye(n_g)[gi], terms[:, :cols]], axis=1)
         wt = 1.0 / scales[gi[use]]
         y = np.log(np.maximum(y_raw - off, 1e-12))
-        coef = np.zeros(n_par)
-        coef[:cols], *_ = np.linalg.lstsq(design[use][:, :cols] * wt[:, None], y[use] * wt,
-                                          rcond=None)
+        coef, *_ = np.linalg.lstsq(design[use] * wt[:, None], y[use] * wt, rcond=None)
         return coef, y - design @ coef
 
-    def trim(off, use, scales, n_half=0):
-        """Fit and keep the inliers, until the kept set is stable.
+    def robust_fit(gi, n_g, off, use, scales, degrees):
+        """Fit and keep the inliers, for each degree in turn, until the kept set is stable.
 
-        The first ``n_half`` rounds keep the better half of each group's blocks
-        (concentration steps of least trimmed squares, which a third of outliers,
-        e.g. the intruder covering the lit region, cannot mislead); later rounds
-        keep blocks within OUTLIER_Z robust standard deviations.
+        Outliers are found first against a plane, which cannot bend around them; at
+        the first degree the first ``N_TRIM_STEPS`` rounds keep the better half of
+        each group's blocks (concentration steps of least trimmed squares, which a
+        third of outliers, e.g. the intruder covering the lit region, cannot
+        mislead); later rounds keep blocks within OUTLIER_Z robust deviations.
         """
         coef = None
-        for it in range(n_half + 10):
-            coef, resid = solve(off, use, scales)
-            new_use = np.zeros_like(use)
-            for g in range(n_g):
-                in_g = gi == g
-                r_g = resid[in_g & use]
-                scales[g] = max(1.4826 * float(np.median(np.abs(r_g - np.median(r_g)))),
-                                MIN_RELATIVE_SCATTER)
-                a_g = np.abs(resid)
-                limit = np.median(a_g[in_g]) if it < n_half else OUTLIER_Z * scales[g]
-                new_use |= in_g & (a_g <= limit)
-            if new_use.sum() < n_par + 2 or (it >= n_half and np.array_equal(new_use, use)):
-                break
-            use = new_use
-        return coef, use, scales
+        for k, d in enumerate(degrees):
+            cols = (d + 1) * (d + 2) // 2 - 1
+            n_half = N_TRIM_STEPS if k == 0 and len(degrees) > 1 else 0
+            for it in range(n_half + 10):
+                coef, resid = solve(gi, n_g, cols, off, use, scales)
+                new_use = np.zeros_like(use)
+                for g in range(n_g):
+                    in_g = gi == g
+                    r_g = resid[in_g & use]
+                    if r_g.size > 2:
+                        scales[g] = max(1.4826 * float(np.median(np.abs(r_g - np.median(r_g)))),
+                                        MIN_RELATIVE_SCATTER)
+                    a_g = np.abs(resid)
+                    limit = np.median(a_g[in_g]) if it < n_half else OUTLIER_Z * scales[g]
+                    new_use |= in_g & (a_g <= limit)
+                if new_use.sum() < n_g + cols + 2 or (it >= n_half
+                                                      and np.array_equal(new_use, use)):
+                    break
+                use = new_use
+        full = np.zeros(n_g + n_terms)
+        full[:coef.size] = coef
+        return full, use, scales
 
-    def cost(off, use, scales):
+    def cost(off, gi, n_g, use, scales):
         """Profile likelihood of the black level.
 
-        The grain-to-grain scatter of a block statistic is additive in counts at
-        unit illumination (it does not shrink when the black level grows), so each
-        group's scatter is measured as ``coef_g * rms(log residual)``; a cost in
-        relative units alone would favour the smallest black level.
+        The scatter of a block statistic is additive in counts at unit illumination
+        (it does not shrink when the black level grows), so each group's scatter
+        is measured as ``coef_g * rms(log residual)``; a cost in relative units
+        alone would favour the smallest black level.
         """
-        coef, resid = solve(off, use, scales)
+        coef, resid = solve(gi, n_g, n_terms, off, use, scales)
         total = 0.0
         for g in range(n_g):
             r_g = resid[use & (gi == g)]
             total += r_g.size * (coef[g] + 0.5 * math.log(float(np.mean(r_g ** 2)) + 1e-24))
         return total
 
-    # the black level is identified by two materials (lit background, grains) seen
-    # under one smoothly varying light; with one material only it stays as given
-    fit_offset = black_level is None and n_g == 2
     off = 0.0 if black_level is None else float(black_level)
     if off >= y_raw.min():
         raise ValueError(f"black level {off:g} is not below the darkest block "
                          f"level {y_raw.min():g}")
-    level = float(np.median(groups[0][1]))
-    use = np.ones(y_raw.size, bool)
-    scales = np.full(n_g, 0.05)
-    # outliers first against a plane, which cannot bend around them, then against
-    # the polynomial of each higher degree in turn
-    for d in range(1, degree + 1):
-        cols = n_g + (d + 1) * (d + 2) // 2 - 1
-        coef, use, scales = trim(off, use, scales, n_half=N_TRIM_STEPS if d == 1 else 0)
+    ladder = list(range(1, degree + 1))
+    n_g = len(names)
+    if y_raw.size < n_g + n_terms + 2:
+        raise ValueError(f"frame too small for the illumination fit: {y_raw.size} blocks for "
+                         f"{n_g + n_terms + 1} parameters (lower smooth_px or degree)")
+    coef, use, scales = robust_fit(gi, n_g, off, np.ones(y_raw.size, bool),
+                                   np.full(n_g, 0.05), ladder)
+    # uniform blocks above the bed that are not lit background (the intruder, dark
+    # or bright, hanging above the bed) are a third material under the same light
+    obj = is_air & uniform & ~use
+    if "lit" in names and obj.sum() >= MIN_OBJECT_BLOCKS:
+        names.append("intruder")
+        n_g += 1
+        gi = np.where(obj, n_g - 1, gi)
+        coef, use, scales = robust_fit(gi, n_g, off, np.ones(y_raw.size, bool),
+                                       np.full(n_g, 0.05), ladder)
+        if (use & (gi == n_g - 1)).sum() < MIN_OBJECT_BLOCKS // 2:
+            names.pop()
+            n_g -= 1
+            gi = np.where(obj, names.index("lit"), gi)
+            coef, use, scales = robust_fit(gi, n_g, off, np.ones(y_raw.size, bool),
+                                           np.full(n_g, 0.05), ladder)
+    # two materials seen under one smoothly varying light identify the black level;
+    # with one material only it stays as given
+    fit_offset = black_level is None and n_g >= 2
     if fit_offset:
         from scipy.optimize import minimize_scalar
+        level = float(np.median(y_raw[use & (gi == 0)]))
         lo = -BLACK_LEVEL_MIN_FRACTION * level
         for _ in range(4):
             hi = 0.99 * float(np.min(y_raw[use]))
-            new_off = float(minimize_scalar(cost, bounds=(lo, hi), args=(use, scales),
-                                            method="bounded",
+            new_off = float(minimize_scalar(cost, bounds=(lo, hi),
+                                            args=(gi, n_g, use, scales), method="bounded",
                                             options={"xatol": 1e-4 * level}).x)
-            coef, use, scales = trim(new_off, use, scales)
+            coef, use, scales = robust_fit(gi, n_g, new_off, use, scales, [degree])
             done = abs(new_off - off) < 1e-3 * level
             off = new_off
             if done:
                 break
-        coef, _ = solve(off, use, scales)
     a = coef[n_g:]
     yg = _norm_coords(h, np.arange(h, dtype=np.float64))
     xg = _norm_coords(w, np.arange(w, dtype=np.float64))
@@ -371,13 +429,12 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
     # where no block constrains the polynomial (e.g. behind the intruder) it may not
     # run away: the field stays within the range it takes on the fitted blocks
     fitted = terms[use] @ a
-    log_l = np.clip(log_l, fitted.min() - ILLUMINATION_CLIP_LOG, fitted.max()
-                    + ILLUMINATION_CLIP_LOG)
+    log_l = np.clip(log_l, fitted.min() - ILLUMINATION_CLIP_LOG,
+                    fitted.max() + ILLUMINATION_CLIP_LOG)
     illumination = np.exp(coef[0] + log_l)        # group 0: the bed when there is one
-    names = "+".join(g[0] for g in groups)
     how = "fitted" if fit_offset else ("given" if black_level is not None else "assumed")
     note = (f"illumination: degree-{degree} log-polynomial fitted to {int(use.sum())} blocks "
-            f"({names}), black level {off:.4g} ({how})")
+            f"({'+'.join(names)}), black level {off:.4g} ({how})")
     return illumination.astype(np.float32), off, note
 
 
@@ -396,15 +453,16 @@ def estimate_background(frames_pre, *, smooth_px: int = DEFAULT_BLOCK_PX,
         slice or the stack itself works); at most ``MAX_BACKGROUND_FRAMES``
         evenly spaced ones are used.
     smooth_px : int
-        Side of the blocks whose statistics enter the illumination fit [px]
-        (the finest scale the illumination estimate averages over).
+        Side of the lit-background blocks of the illumination fit [px]; bed
+        blocks are ``BED_BLOCK_FACTOR`` times larger (module docstring).
     degree : int
         Degree of the polynomial of log illumination.
     surface_row : float, optional
         Bed surface row (``scene.bed.surface_row``); found from the texture
         (:func:`detect_surface_row`) when not given.
     black_level : float, optional
-        Camera black level [counts]; fitted when not given.
+        Camera black level [counts] (e.g. from a dark frame); fitted when not
+        given.
     all_frames : array_like, optional
         The whole stack, used only when ``frames_pre`` has fewer than
         ``min_pre_frames`` frames (per-pixel quantile fallback, with a warning).
