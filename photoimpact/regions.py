@@ -16,7 +16,8 @@ Regions (Clark, Petersen & Behringer, Sec. II A and Sec. III, Fig. "photodrag")
 ``tip``
     Triangles with ``s > 0`` only: the pixels within one grain diameter of the
     lowest point of the nose and at least ``margin_px`` outside the outline; its
-    arc coordinate is the angle around the tip times half a grain diameter.
+    arc coordinate is the angle around the tip times :data:`TIP_ARC_RADIUS_FRACTION`
+    of that radius.
 ``edge``
     Pixels within one grain diameter of the leading edge (the whole nose), from the
     margin outwards: the paper's "within one particle diameter of the intruder nose".
@@ -59,6 +60,10 @@ DEFAULT_MARGIN_PX = 1.5
 BAND_WIDTH_GRAINS = 1.0
 #: Radius of the tip region, in grain diameters.
 TIP_RADIUS_GRAINS = 1.0
+#: Radius, as a fraction of the tip radius, at which the tip's angle coordinate is
+#: turned into a length: the first grains at the tip have their centres there, so a
+#: grain-sized patch along it spans one grain.
+TIP_ARC_RADIUS_FRACTION = 0.75
 #: Width of the edge zone of the cluster-size estimate, in grain diameters (Sec. II A).
 EDGE_WIDTH_GRAINS = 1.0
 #: Depth of the cluster zone below the leading edge, in intruder half-widths
@@ -539,7 +544,8 @@ class RegionTemplate:
                 # the nose strip from the margin out to two radii, cut to the disk
                 res = self.nose.spans(*frame, m, m + 2.0 * self.tip_radius_px,
                                       (tu, tr, self.tip_radius_px, CIRCLE_KEEP_INSIDE), clip)
-                out[name] = Region(name, *res, tip_uv=(tu, tr, 0.5 * self.tip_radius_px))
+                out[name] = Region(name, *res, tip_uv=(tu, tr, TIP_ARC_RADIUS_FRACTION
+                                                         * self.tip_radius_px))
             elif name in ZONE_REGIONS:
                 depth = self.edge_px if name == "edge" else self.cluster_px
                 res = self.nose.spans(*frame, m, m + depth, (0.0, 0.0, 0.0, CIRCLE_NONE), clip)

@@ -1,0 +1,701 @@
+"""Gradient-squared (G^2) of flattened frames and the photoelastic forces on the nose.
+
+Stencil
+-------
+The photoelastic labs' G^2 (Howell, Behringer & Veje 1999; Clark et al. 2012 and
+Clark, Petersen & Behringer, Sec. III C): at each pixel, four central differences
+across it, horizontal, vertical and the two diagonals, squared and weighted
+1/4, 1/4, 1/8, 1/8 (the squared derivatives along the four directions: a
+diagonal neighbour is sqrt(2) farther away)::
+
+    G2 = 1/4 (I[r, u+1] - I[r, u-1])^2 + 1/4 (I[r+1, u] - I[r-1, u])^2
+       + 1/8 (I[r+1, u+1] - I[r-1, u-1])^2 + 1/8 (I[r+1, u-1] - I[r-1, u+1])^2
+
+Computed in floating point for every input dtype (integer differences wrap around
+or overflow when squared in the input's own type, a known failure of G^2 codes on
+12- and 16-bit frames): float64 for integer and float64 input, float32 for
+float32 input. (pepe-granular's ``gSquared`` divides this sum by a further 4; the
+factor is irrelevant once calibrated, but calibration and measurement must use the
+same stencil, which is this one.)
+
+Forces
+------
+A grain's summed G^2 is far from linear in its load at ~10 px per grain: it grows
+roughly as F^2 at low load and saturates once the fringes are finer than a pixel.
+A single ``newton_per_g2`` applied to a whole region therefore misreads the force
+(it cannot be right both for many lightly loaded grains and for one heavily loaded
+one). :func:`region_forces` sums G^2 per *grain-sized patch* along each region
+and converts every patch with the inverse of the calibration curve
+(``curve_g2`` -> ``curve_force_N``, monotone interpolation), then adds the
+patch forces. The patches follow the signal: the region's G^2 is profiled
+along its arc coordinate (1 px bins, :mod:`photoimpact.regions`), smoothed over a
+third of a grain, and cut at the minima between peaks at least ~0.6 grain apart,
+longer stretches being cut into pieces about one grain long; so a loaded grain is
+not split between two patches, and two neighbouring loaded grains are not merged.
+Without a curve the linear ``newton_per_g2`` is used on the region's sum.
+
+Noise
+-----
+White noise of variance ``s^2(x)`` on the flattened frame adds to a pixel's G^2 on
+average ``sum_d w_d (s^2(x + e_d) + s^2(x - e_d))`` (``1.5 s^2`` for uniform noise:
+the weights sum to 3/4 and each difference has variance ``2 s^2``). The camera's
+noise is Poisson-Gaussian, its variance linear in the counts
+(:class:`NoiseModel`, fitted by :func:`fit_noise_model` to frames of a still scene),
+so the floor is a map (:func:`g2_floor_map`): higher on the grains than in the
+gaps between them and under the bright part of the light. :func:`region_forces`
+subtracts the floor of every patch, inverts the curve as an odd function (a
+noise-only patch then averages to zero force) and sets to zero the patches whose
+G^2 is within ``dead_zone_sigmas`` standard deviations of the noise (the summed
+G^2 of white noise over N pixels has variance ``5.125 s^4 N``, the stencil's
+kernel autocorrelation), which at ~F^4 near zero load would otherwise turn
+noise into force.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.interpolate import PchipInterpolator
+
+from ..regions import SPAN_FIELDS, Region, _check_covers  # noqa: F401  (SPAN_FIELDS: docs)
+
+#: Weights of the horizontal, vertical and two diagonal squared central differences.
+G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
+#: Mean G^2 per pixel of white noise of unit variance (each difference has variance 2).
+G2_PER_NOISE_VARIANCE = 2.0 * sum(G2_WEIGHTS)
+#: Patches: the profile along the arc is smoothed over this fraction of a patch.
+PATCH_SMOOTH_FRACTION = 1.0 / 3.0
+#: Patches: peaks closer than this fraction of a patch are merged into one patch.
+PATCH_MIN_PEAK_SEPARATION = 0.8
+#: Patches: a peak's patch is this many patch lengths long (a loaded grain's G^2
+#: spreads over its diameter, up to 1.2 d for the large grains, plus the blur).
+PATCH_PEAK_LENGTH = 2.0
+#: Variance of the summed G^2 of unit white noise per pixel (large patch): twice the
+#: sum of squares of the stencil's kernel autocorrelation, 2 (1.5^2 + 2 sum w_d^2).
+G2_SUM_VAR_PER_PX = 2.0 * (G2_PER_NOISE_VARIANCE ** 2 + 2.0 * sum(w * w for w in G2_WEIGHTS))
+#: In units of the floor: var(sum G^2) = this * sum_x floor(x)^2.
+G2_SUM_VAR_PER_FLOOR2 = G2_SUM_VAR_PER_PX / G2_PER_NOISE_VARIANCE ** 2
+#: Patches whose floor-subtracted G^2 is within this many noise standard deviations
+#: of zero count as unloaded.
+DEFAULT_DEAD_ZONE_SIGMAS = 2.0
+#: Noise of a per-pixel median of N frames relative to one frame's, squared (pi / 2N).
+MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
+#: Level bins of the noise-model fit.
+NOISE_FIT_BINS = 24
+#: Patch methods of :func:`region_forces`.
+PATCH_METHODS = ("peaks", "tiles", "region")
+
+
+# --------------------------------------------------------------------------- stencil
+
+def g2_image(img: np.ndarray) -> np.ndarray:
+    """G^2 of the interior of an image (the one-pixel border is the stencil's halo).
+
+    Parameters
+    ----------
+    img : ndarray, shape (H, W)
+        Any real dtype (uint8, uint16, int, float32, float64).
+
+    Returns
+    -------
+    ndarray, shape (H - 2, W - 2)
+        float32 for float32 input, else float64; exact up to the final rounding
+        (integer input is differenced in float64, where the differences and
+        their squares of 16-bit values are exact).
+    """
+    a = np.asarray(img)
+    if a.ndim != 2:
+        raise ValueError(f"g2_image needs a 2-D image, got shape {a.shape}")
+    dtype = np.float32 if a.dtype == np.float32 else np.float64
+    a = a.astype(dtype, copy=False)
+    dh = a[1:-1, 2:] - a[1:-1, :-2]
+    dv = a[2:, 1:-1] - a[:-2, 1:-1]
+    d1 = a[2:, 2:] - a[:-2, :-2]
+    d2 = a[2:, :-2] - a[:-2, 2:]
+    wh, wv, w1, w2 = (dtype(w) for w in G2_WEIGHTS)
+    return wh * dh * dh + wv * dv * dv + w1 * d1 * d1 + w2 * d2 * d2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pos(v):
+    return v if v > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _g2_at(a, i, j, clip):
+    """G^2 of pixel (i, j) of ``a`` (float64 arithmetic); ``clip``: of max(a, 0)."""
+    if clip:
+        l, rr = _pos(float(a[i, j - 1])), _pos(float(a[i, j + 1]))
+        u, d = _pos(float(a[i - 1, j])), _pos(float(a[i + 1, j]))
+        ul, dr = _pos(float(a[i - 1, j - 1])), _pos(float(a[i + 1, j + 1]))
+        ur, dl = _pos(float(a[i - 1, j + 1])), _pos(float(a[i + 1, j - 1]))
+    else:
+        l, rr = float(a[i, j - 1]), float(a[i, j + 1])
+        u, d = float(a[i - 1, j]), float(a[i + 1, j])
+        ul, dr = float(a[i - 1, j - 1]), float(a[i + 1, j + 1])
+        ur, dl = float(a[i - 1, j + 1]), float(a[i + 1, j - 1])
+    dh = rr - l
+    dv = d - u
+    e1 = dr - ul
+    e2 = dl - ur
+    return 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
+
+
+@njit(cache=True, nogil=True)
+def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
+             prof, flo, flo2):
+    """Sum G^2 of the spans' pixels into 1-px arc bins, with the noise floor per bin.
+
+    ``floor`` is a window aligned with ``a`` (or unused when ``floor_scalar`` >= 0,
+    a uniform floor). Returns the total G^2.
+    """
+    total = 0.0
+    for k in range(spans.shape[0]):
+        row = spans[k, 0]
+        i = int(row) - r0
+        t0, dt, s0, s1 = spans[k, 3], spans[k, 4], spans[k, 5], spans[k, 6]
+        for j in range(int(spans[k, 1]), int(spans[k, 2]) + 1):
+            g = _g2_at(a, i, j - c0, clip)
+            total += g
+            if tip_scale > 0:
+                ang = math.atan2(row - tip_r, j - tip_u) + 0.5 * math.pi
+                if ang < 0:
+                    ang += 2 * math.pi
+                s = ang * tip_scale
+            else:
+                t = min(max(t0 + j * dt, 0.0), 1.0)
+                s = s0 + t * (s1 - s0)
+            b = int(s)
+            if b < 0:
+                b = 0
+            elif b >= n_bins:
+                b = n_bins - 1
+            f = floor_scalar if floor_scalar >= 0 else float(floor[i, j - c0])
+            prof[b] += g
+            flo[b] += f
+            flo2[b] += f * f
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _segment(prof, patch_len, smooth_len, min_sep, peak_len, bounds):
+    """Cut a profile into patches; writes bin boundaries into ``bounds``, returns their count.
+
+    Patches are [bounds[k], bounds[k+1]). Each peak of the smoothed profile (peaks
+    closer than ``min_sep`` bins keep the higher) gets a patch ``peak_len`` long
+    centred on it, shortened to the minimum of the profile towards a neighbouring
+    peak when they are closer; the stretches between peak patches are cut into
+    pieces of at most ``patch_len``.
+    """
+    n = prof.shape[0]
+    half = max(int(smooth_len // 2), 0)
+    ps = np.empty(n)
+    for k in range(n):
+        lo, hi = max(0, k - half), min(n, k + half + 1)
+        s = 0.0
+        for q in range(lo, hi):
+            s += prof[q]
+        ps[k] = s / (hi - lo)
+    # local maxima (plateaus count once, at their first bin), above zero
+    cand = np.empty(n, np.int64)
+    nc = 0
+    for k in range(n):
+        left = ps[k - 1] if k > 0 else -np.inf
+        right = ps[k + 1] if k < n - 1 else -np.inf
+        if ps[k] > 0.0 and ps[k] > left and ps[k] >= right:
+            cand[nc] = k
+            nc += 1
+    order = np.argsort(-ps[cand[:nc]])
+    kept = np.empty(nc, np.int64)
+    nk = 0
+    for o in order:
+        k = cand[o]
+        ok = True
+        for q in range(nk):
+            if abs(kept[q] - k) < min_sep:
+                ok = False
+                break
+        if ok:
+            kept[nk] = k
+            nk += 1
+    peaks = np.sort(kept[:nk])
+    # peak patches [lo, hi)
+    lo = np.empty(nk, np.int64)
+    hi = np.empty(nk, np.int64)
+    hw = peak_len / 2.0
+    for q in range(nk):
+        lo[q] = max(0, int(math.floor(peaks[q] + 0.5 - hw)))
+        hi[q] = min(n, int(math.floor(peaks[q] + 0.5 + hw)))
+    for q in range(nk - 1):
+        if hi[q] > lo[q + 1]:
+            a, b = peaks[q], peaks[q + 1]
+            m = a + 1
+            for k in range(a + 1, b + 1):
+                if ps[k] < ps[m]:
+                    m = k
+            hi[q] = m
+            lo[q + 1] = m
+    # assemble: gaps tiled by pieces of at most patch_len
+    nb = 0
+    pos = 0
+    for q in range(nk + 1):
+        end = lo[q] if q < nk else n
+        gap = end - pos
+        if gap > 0:
+            pieces = int(math.ceil(gap / patch_len))
+            for p in range(pieces):
+                bounds[nb] = pos + (gap * p) // pieces
+                nb += 1
+        if q < nk:
+            bounds[nb] = lo[q]
+            nb += 1
+            pos = hi[q]
+    bounds[nb] = n
+    return nb + 1
+
+
+# --------------------------------------------------------------------------- calibration
+
+class G2ToForce:
+    """The inverse calibration: force [N] of a grain-sized patch from its summed G^2.
+
+    Parameters
+    ----------
+    photoelastic : photoimpact.scene.Photoelastic
+        ``curve_g2``/``curve_force_N`` (non-linear, preferred) and/or
+        ``newton_per_g2`` (linear), ``g2_range``, ``patch_px``.
+
+    Notes
+    -----
+    The curve is interpolated monotonically (PCHIP) through the origin and the
+    calibration points, extended above its last point along the secant of its
+    last two points, and extended to negative G^2 (a noise-floor-subtracted patch
+    that carries noise only) as an odd function, so that pure noise averages to
+    zero force.
+    """
+
+    def __init__(self, photoelastic):
+        self.photoelastic = photoelastic
+        self.newton_per_g2 = photoelastic.newton_per_g2
+        g = np.asarray(photoelastic.curve_g2, float)
+        f = np.asarray(photoelastic.curve_force_N, float)
+        self.has_curve = len(g) >= 2
+        if self.has_curve:
+            keep = g > 0
+            g, f = g[keep], f[keep]
+            self._g = np.concatenate([[0.0], g])
+            self._f = np.concatenate([[0.0], f])
+            self._pchip = PchipInterpolator(self._g, self._f, extrapolate=False)
+            self._top_slope = (self._f[-1] - self._f[-2]) / (self._g[-1] - self._g[-2])
+        elif self.newton_per_g2 is None:
+            raise ValueError("the calibration has neither curve_g2 nor newton_per_g2")
+        rng = photoelastic.g2_range
+        self.g2_high = float(rng[1]) if len(rng) == 2 else (float(g[-1]) if self.has_curve
+                                                            else math.inf)
+        self.patch_px = photoelastic.patch_px
+
+    def force(self, g2) -> np.ndarray:
+        """Patch force [N] for patch G^2 (odd in G^2, linear above the curve)."""
+        g = np.asarray(g2, float)
+        if not self.has_curve:
+            return self.newton_per_g2 * g
+        a = np.abs(g)
+        top = self._g[-1]
+        out = np.where(a <= top, self._pchip(np.minimum(a, top)),
+                       self._f[-1] + (a - top) * self._top_slope)
+        return np.sign(g) * out
+
+
+# --------------------------------------------------------------------------- forces
+
+@dataclass(frozen=True)
+class RegionForce:
+    """Photoelastic force measured on one region of one frame.
+
+    Attributes
+    ----------
+    force_N : float
+        Sum of the patch forces [N] (normal to the side for ``left``/``right``,
+        vertical for ``tip``); NaN when the region has no pixels.
+    fz_up_N : float
+        Its upward component [N]: each patch force times the upward component of
+        the inward normal at the patch (the force itself for the tip).
+    g2_sum : float
+        Raw summed G^2 of the region (before the floor is subtracted).
+    n_px : int
+        Pixels summed (inside the frame).
+    coverage : float
+        Fraction of the region inside the frame.
+    n_patches : int
+        Patches the region was cut into.
+    out_of_range : bool
+        Some patch's G^2 exceeded the calibrated range (``g2_range``).
+    max_patch_g2 : float
+        Largest patch G^2 (after the floor).
+    """
+
+    force_N: float
+    fz_up_N: float
+    g2_sum: float
+    n_px: int
+    coverage: float
+    n_patches: int
+    out_of_range: bool
+    max_patch_g2: float
+
+
+def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
+                      g2_floor=0.0, clip_negative: bool = False):
+    """G^2 of a region's pixels, summed into 1-px bins of its arc coordinate.
+
+    Parameters
+    ----------
+    flat : ndarray, shape (h, w)
+        Window of the flattened frame whose top-left pixel is frame pixel ``origin``;
+        it must hold the region's box plus a one-pixel halo
+        (:func:`photoimpact.regions.union_window`).
+    region : Region
+    origin : (int, int)
+        (row, col) of ``flat[0, 0]`` in the frame.
+    g2_floor : float or ndarray
+        Noise floor of G^2 per pixel: a number, or a window aligned with ``flat``
+        (:func:`g2_floor_map` cut to the same window).
+    clip_negative : bool
+        Take G^2 of ``max(flat, 0)``: the photoelastic light only ever brightens a
+        grain, so negative values are noise, the intruder or grains it displaced.
+
+    Returns
+    -------
+    profile : ndarray (n_bins,)
+        Summed G^2 per arc bin.
+    floor : ndarray (n_bins,)
+        Summed noise floor per bin.
+    floor_sq : ndarray (n_bins,)
+        Summed squared floor per bin (for the noise variance).
+    total : float
+        Summed G^2 of the region.
+    """
+    if region.n_px == 0:
+        z = np.zeros(0)
+        return z, z, z, 0.0
+    _check_covers(region, flat.shape, origin, halo=1)
+    if region.tip_uv is not None:
+        tu, tr, scale = region.tip_uv
+        n_bins = int(math.ceil(2 * math.pi * scale)) + 1
+    else:
+        tu = tr = scale = 0.0
+        n_bins = int(math.ceil(float(region.spans[:, 6].max()))) + 1
+    prof = np.zeros(n_bins)
+    flo = np.zeros(n_bins)
+    flo2 = np.zeros(n_bins)
+    a = flat if flat.dtype in (np.float32, np.float64) else flat.astype(np.float64)
+    if np.ndim(g2_floor) == 0:
+        fl_arr, fl_scalar = np.zeros((1, 1), np.float32), float(g2_floor)
+        if fl_scalar < 0:
+            raise ValueError(f"g2_floor must be >= 0, got {fl_scalar}")
+    else:
+        fl_arr, fl_scalar = np.asarray(g2_floor), -1.0
+        if fl_arr.shape != flat.shape:
+            raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
+    total = _profile(a, int(origin[0]), int(origin[1]), region.spans, float(tu), float(tr),
+                     float(scale), n_bins, bool(clip_negative), fl_arr, fl_scalar,
+                     prof, flo, flo2)
+    return prof, flo, flo2, float(total)
+
+
+def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks") -> np.ndarray:
+    """Boundaries of the grain-sized patches along a G^2 profile (1-px bins).
+
+    Parameters
+    ----------
+    profile : ndarray (n_bins,)
+        G^2 per bin (after the noise floor).
+    patch_px : float
+        Patch length [px] (about one grain diameter).
+    method : str
+        ``"peaks"``: patches centred on the profile's peaks (module docstring);
+        ``"tiles"``: fixed tiles of ``patch_px`` from the start of the arc;
+        ``"region"``: one patch for the whole region.
+
+    Returns
+    -------
+    ndarray of int
+        Increasing bin indices, from 0 to ``len(profile)``; patch k is
+        ``[b[k], b[k+1])``.
+    """
+    n = len(profile)
+    if n == 0:
+        return np.zeros(1, np.int64)
+    if method == "region":
+        return np.array([0, n], np.int64)
+    if method == "tiles":
+        k = max(1, int(round(n / patch_px)))
+        return np.unique(np.round(np.linspace(0, n, k + 1)).astype(np.int64))
+    if method != "peaks":
+        raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
+    bounds = np.empty(n + 2, np.int64)
+    m = _segment(np.ascontiguousarray(profile, float), float(patch_px),
+                 float(PATCH_SMOOTH_FRACTION * patch_px),
+                 float(PATCH_MIN_PEAK_SEPARATION * patch_px),
+                 float(PATCH_PEAK_LENGTH * patch_px), bounds)
+    return np.unique(bounds[:m])
+
+
+def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0),
+                  g2_floor=0.0, patch_px: float | None = None, method: str = "peaks",
+                  dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
+                  clip_negative: bool = False, names=("left", "right", "tip")) -> dict:
+    """Photoelastic force on each force region of one frame.
+
+    Parameters
+    ----------
+    flat : ndarray, shape (h, w)
+        Window of the flattened frame (:func:`photoimpact.stages.flatten.flatten`)
+        holding every region's box plus a one-pixel halo, top-left at ``origin``.
+    regions : dict of str -> Region
+        From :func:`photoimpact.regions.regions_for_frame`.
+    calibration : G2ToForce or photoimpact.scene.Photoelastic
+        The calibration (curve and/or ``newton_per_g2``).
+    origin : (int, int)
+        Frame (row, col) of ``flat[0, 0]``.
+    g2_floor : float or ndarray
+        Noise floor of G^2 per pixel, a number or a window aligned with ``flat``
+        (:func:`g2_floor_map`); subtracted from every patch.
+    patch_px : float, optional
+        Patch length along the region [px]; default the calibration's ``patch_px``.
+    method : str
+        Patching, see :func:`patch_bounds`; with a linear calibration only, the
+        region is one patch.
+    dead_zone_sigmas : float
+        Patches within this many noise standard deviations of zero give no force
+        (0 to turn off).
+    clip_negative : bool
+        See :func:`region_g2_profile`; must match the calibration's setting.
+    names : iterable of str
+        Regions to measure (those absent from ``regions`` are skipped).
+
+    Returns
+    -------
+    dict of str -> RegionForce
+    """
+    conv = calibration if isinstance(calibration, G2ToForce) else G2ToForce(calibration)
+    if patch_px is None:
+        patch_px = conv.patch_px
+    if conv.has_curve and (patch_px is None or not patch_px > 0):
+        raise ValueError("patch_px is needed for the calibration curve")
+    out = {}
+    for name in names:
+        region = regions.get(name)
+        if region is None:
+            continue
+        if region.n_px == 0:
+            out[name] = RegionForce(float("nan"), float("nan"), 0.0, 0, region.coverage, 0,
+                                    False, float("nan"))
+            continue
+        prof, flo, flo2, total = region_g2_profile(flat, region, origin, g2_floor=g2_floor,
+                                                   clip_negative=clip_negative)
+        signal = prof - flo
+        if conv.has_curve and method != "region":
+            bounds = patch_bounds(signal, patch_px, method)
+        else:
+            bounds = np.array([0, len(signal)])
+        csum = np.concatenate([[0.0], np.cumsum(signal)])
+        g_patch = csum[bounds[1:]] - csum[bounds[:-1]]
+        c2 = np.concatenate([[0.0], np.cumsum(flo2)])
+        sd = np.sqrt(G2_SUM_VAR_PER_FLOOR2 * (c2[bounds[1:]] - c2[bounds[:-1]]))
+        g_eff = np.where(np.abs(g_patch) <= dead_zone_sigmas * sd, 0.0, g_patch)
+        f_patch = conv.force(g_eff)
+        force = float(f_patch.sum())
+        normals = region.arc_normals
+        if normals is None:
+            fz = force
+        else:
+            # upward component of the inward normal -n is +n_r (rows grow downwards)
+            centre = np.clip((bounds[:-1] + bounds[1:]) // 2, 0, len(normals) - 1)
+            fz = float((f_patch * normals[centre, 1]).sum())
+        out[name] = RegionForce(force, fz, total, region.n_px, region.coverage,
+                                len(g_patch), bool(np.any(g_patch > conv.g2_high)),
+                                float(g_patch.max()))
+    return out
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Poisson-Gaussian camera noise: variance ``read_var + gain * counts`` [counts^2].
+
+    Attributes
+    ----------
+    read_var : float
+        Variance at zero counts (read noise and the black level's share) [counts^2].
+    gain : float
+        Variance per count (1 / electrons per count) [counts].
+    """
+
+    read_var: float
+    gain: float
+
+    def variance(self, counts) -> np.ndarray:
+        """Noise variance of one frame at the given counts (>= 0)."""
+        return np.maximum(self.read_var + self.gain * np.asarray(counts, float), 0.0)
+
+
+def fit_noise_model(frames, mask=None) -> NoiseModel:
+    """Fit the noise variance against the counts from frames of a still scene.
+
+    Consecutive frames are differenced (the scene cancels, the noise variance
+    doubles); the pixels are binned by their mean level and a robust variance of
+    each bin (median absolute deviation) is fitted by a line.
+
+    Parameters
+    ----------
+    frames : array_like, shape (n >= 2, H, W)
+    mask : ndarray of bool, shape (H, W), optional
+        Pixels to use (default all).
+
+    Returns
+    -------
+    NoiseModel
+    """
+    a = np.asarray(frames, dtype=np.float64)
+    if a.ndim != 3 or len(a) < 2:
+        raise ValueError("fit_noise_model needs at least two frames")
+    level = a.mean(axis=0)
+    diffs = a[1:] - a[:-1]
+    sel = np.ones(level.shape, bool) if mask is None else np.asarray(mask, bool)
+    lv = level[sel]
+    dv = diffs[:, sel]
+    edges = np.unique(np.quantile(lv, np.linspace(0, 1, NOISE_FIT_BINS + 1)))
+    idx = np.clip(np.searchsorted(edges, lv, side="right") - 1, 0, len(edges) - 2)
+    xs, ys, ws = [], [], []
+    for b in range(len(edges) - 1):
+        d = dv[:, idx == b].ravel()
+        if d.size < 50:
+            continue
+        mad = np.median(np.abs(d - np.median(d)))
+        xs.append(float(lv[idx == b].mean()))
+        ys.append(float((1.4826 * mad) ** 2 / 2.0))
+        ws.append(d.size)
+    if len(xs) < 2:
+        return NoiseModel(float(np.var(dv) / 2.0), 0.0)
+    x, y, w = np.array(xs), np.array(ys), np.array(ws, float)
+    if np.ptp(x) <= 1e-12 * max(abs(x).max(), 1.0):
+        return NoiseModel(float(np.average(y, weights=w)), 0.0)
+    # weighted least squares in relative terms (each bin's variance has ~sqrt(2/n) error)
+    wt = w / y ** 2
+    A = np.stack([np.ones_like(x), x], axis=1)
+    coef = np.linalg.lstsq(A * np.sqrt(wt)[:, None], y * np.sqrt(wt), rcond=None)[0]
+    return NoiseModel(float(coef[0]), float(max(coef[1], 0.0)))
+
+
+def g2_floor_map(static, illumination, noise: NoiseModel, *, static_variance_factor=0.0,
+                 clip_negative: bool = False) -> np.ndarray:
+    """Mean G^2 per pixel of the noise on flattened frames, as a map.
+
+    Parameters
+    ----------
+    static : ndarray (H, W)
+        Unloaded scene [counts] (sets the shot noise).
+    illumination : ndarray (H, W)
+        The flattening's divisor [counts].
+    noise : NoiseModel
+    static_variance_factor : float
+        Variance of the subtracted static scene relative to one frame's
+        (``1/n`` for a mean of n frames, ``MEDIAN_VARIANCE_FACTOR / n`` for a median).
+    clip_negative : bool
+        The floor of G^2 of ``max(flat, 0)`` (see Notes).
+
+    Returns
+    -------
+    ndarray of float32, shape (H, W)
+
+    Notes
+    -----
+    For ``clip_negative`` the floor is that of ``max(n1, 0) - max(n2, 0)`` for
+    independent Gaussians: ``E = s^2 (1 - 1/pi)`` per difference instead of ``2 s^2``.
+    """
+    var = noise.variance(np.asarray(static, np.float64)) * (1.0 + static_variance_factor)
+    var /= np.asarray(illumination, np.float64) ** 2
+    pad = np.pad(var, 1, mode="edge")
+    h, w = var.shape
+    acc = np.zeros((h, w))
+    wh, wv, w1, w2 = G2_WEIGHTS
+    for (dr, dc), wt in (((0, 1), wh), ((1, 0), wv), ((1, 1), w1), ((1, -1), w2)):
+        acc += wt * (pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                     + pad[1 - dr:1 - dr + h, 1 - dc:1 - dc + w])
+    if clip_negative:
+        acc *= (1.0 - 1.0 / math.pi) / 2.0
+    return acc.astype(np.float32)
+
+
+def g2_noise_floor(flat_frames, *, clip_negative: bool = False) -> float:
+    """Mean G^2 per pixel of flattened frames that show no load (noise only).
+
+    Parameters
+    ----------
+    flat_frames : ndarray, shape (n, h, w) or (h, w)
+        Flattened windows of unloaded frames (e.g. the bed before impact).
+    clip_negative : bool
+        As in :func:`region_forces`.
+
+    Returns
+    -------
+    float
+    """
+    a = np.asarray(flat_frames, dtype=np.float64)
+    if a.ndim == 2:
+        a = a[None]
+    if clip_negative:
+        a = np.maximum(a, 0.0)
+    return float(np.mean([g2_image(f).mean() for f in a]))
+
+
+def vertical_force(F_left, F_right, F_tip, theta, geom) -> np.ndarray:
+    """Upward (decelerating) vertical component of the photoelastic forces on the nose.
+
+    ``F_left`` and ``F_right`` push along each half's inward normal, ``F_tip``
+    straight up (SPEC.md). A straight side has one normal; a curved half (an
+    ellipse) has its normal weighted as the collisional model weights the
+    surface, ``cos^2(phi) dl`` (:meth:`photoimpact.geometry.IntruderGeometry.surface`),
+    at the current tilt.
+
+    Parameters
+    ----------
+    F_left, F_right, F_tip : float or array_like
+        Forces [N] (NaN for a missing tip counts as 0).
+    theta : float or array_like
+        Tilt [rad] of each frame.
+    geom : IntruderGeometry
+
+    Returns
+    -------
+    ndarray
+        F_z [N], positive upwards.
+    """
+    from ..geometry import SECTION_LEFT, SECTION_RIGHT
+
+    th = np.atleast_1d(np.asarray(theta, float))
+    fl = np.broadcast_to(np.asarray(F_left, float), th.shape)
+    fr = np.broadcast_to(np.asarray(F_right, float), th.shape)
+    ft = np.broadcast_to(np.nan_to_num(np.asarray(F_tip, float), nan=0.0), th.shape)
+    out = np.full(th.shape, np.nan)
+    cache: dict = {}
+    for k, t in enumerate(th):
+        if not math.isfinite(t):
+            continue
+        key = round(float(t), 4)          # 1e-4 rad: the up-components change by < 1e-4
+        if key not in cache:
+            surf = geom.surface(key, leading_only=False)
+            up = surf.normals[:, 1]       # upward component of the inward normal -n (z down)
+            w = np.clip(surf.cos_phi, 0.0, None) ** 2 * surf.lengths_m
+            comps = []
+            for code in (SECTION_LEFT, SECTION_RIGHT):
+                sel = surf.section == code
+                ws = w[sel] if w[sel].sum() > 0 else surf.lengths_m[sel]
+                comps.append(float((ws * up[sel]).sum() / ws.sum()))
+            cache[key] = comps
+        cl, cr = cache[key]
+        out[k] = fl[k] * cl + fr[k] * cr + ft[k]
+    return out if np.ndim(theta) else out[0]
