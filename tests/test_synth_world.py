@@ -330,10 +330,11 @@ def test_synth_same_seed_same_bytes_and_12_bit_frames(tmp_path, repo_root, capsy
 
 
 def test_synth_until_rest_writes_the_truth_of_the_world(tmp_path, repo_root):
-    out = synth(tmp_path, "rest", 3, "--no-noise", "--fps", "4000", scene="2.5",
-                repo_root=repo_root)
+    out = synth(tmp_path, "rest", 3, "--no-noise", "--fps", "4000", "--world", "k_N_m=130",
+                scene="2.5", repo_root=repo_root)
     truth = np.genfromtxt(out / "truth.csv", delimiter=",", names=True)
     world = json.loads((out / "world.json").read_text())
+    assert world["parameters"]["k_N_m"] == 130.0
     t_stop = world["trajectory"]["t_stop_s"]
     rest = truth["at_rest"] == 1
     assert rest.sum() >= WorldParameters().rest_margin_s * 4000 - 1
@@ -363,6 +364,10 @@ def test_synth_until_rest_writes_the_truth_of_the_world(tmp_path, repo_root):
     ({"--surface-row": "400"}, "surface_row"),
     ({"--width": "64"}, "wider than the frame"),
     ({"--fps": "0"}, "--fps"),
+    ({"--seed": "-1"}, "--seed"),
+    ({"--world": "b0=3"}, "unknown world parameter"),
+    ({"--world": "b0_kg_m2=-3"}, "b0_kg_m2"),
+    ({"--duration-s": "-0.1"}, "--duration-s"),
 ])
 def test_synth_bad_input_exits_2_with_one_line(tmp_path, repo_root, capsys, change, needle):
     args = {"--scene": str(scene_path(repo_root, 1.5)), "--v0": "3.55", "--seed": "1",

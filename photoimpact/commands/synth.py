@@ -48,24 +48,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "plus a margin)")
     parser.add_argument("--no-noise", action="store_true",
                         help="leave out the camera noise")
+    parser.add_argument("--world", action="append", default=[], metavar="NAME=VALUE",
+                        help="set a parameter of the synthetic world, e.g. b0_kg_m2=5.0 "
+                             "or k_N_m=80 (repeatable; names as in world.json)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Render the impact and print a short summary."""
     from ..synth.driver import scene_with_overrides, synthesize
+    from ..synth.dynamics import WorldParameters
 
     for name, value in (("--fps", args.fps), ("--m-per-px", args.m_per_px)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise InputError(f"{name}: must be > 0, got {value:g}")
     if args.surface_row is not None and not math.isfinite(args.surface_row):
         raise InputError(f"--surface-row: must be finite, got {args.surface_row:g}")
+    if args.seed < 0:
+        raise InputError(f"--seed: must be >= 0, got {args.seed}")
     if not (math.isfinite(args.v0) and args.v0 > 0):
         raise InputError(f"--v0: must be a finite speed > 0 m/s, got {args.v0:g}")
+    overrides = {}
+    for item in args.world:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise InputError(f"--world: expected NAME=VALUE, got {item!r}")
+        overrides[name.strip()] = value.strip()
+    try:
+        world = WorldParameters().with_overrides(overrides)
+    except ValueError as exc:
+        raise InputError(f"--world: {exc}") from None
     scene = scene_with_overrides(load_scene(args.scene), fps=args.fps, m_per_px=args.m_per_px,
                                  surface_row=args.surface_row)
     res = synthesize(scene, args.v0, args.seed, args.out, height_px=args.height,
                      width_px=args.width, duration_s=args.duration_s,
-                     noise=not args.no_noise)
+                     noise=not args.no_noise, world=world)
     stop = (f"rest at z = {100 * res.z_stop_m:.1f} cm after {1e3 * res.t_stop_s:.1f} ms"
             if math.isfinite(res.t_stop_s) else "not at rest by the end")
     print(f"synth: {scene.intruder.label()} at v0 = {args.v0:g} m/s, {res.n_frames} frames "

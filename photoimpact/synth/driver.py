@@ -234,6 +234,8 @@ def synthesize(scene: Scene, v0_m_s: float, seed: int, out_dir, *,
     from .render import Optics, Renderer, write_tiff_stack
 
     check_request(scene, v0_m_s, height_px, width_px, duration_s)
+    if int(seed) < 0:
+        raise InputError(f"--seed: must be >= 0, got {seed}")
     try:
         world.validate()
     except ValueError as exc:

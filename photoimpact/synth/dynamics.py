@@ -45,7 +45,7 @@ truth ``az`` of a frame is the force law at the integrated state.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from functools import lru_cache
 
 import numpy as np
@@ -167,6 +167,28 @@ class WorldParameters:
     def to_dict(self) -> dict:
         """Plain dict of the parameters (for ``world.json``)."""
         return asdict(self)
+
+    def with_overrides(self, overrides: dict) -> "WorldParameters":
+        """A copy with some parameters replaced (values converted to float).
+
+        Raises
+        ------
+        ValueError
+            For an unknown name, a value that is not a number, or an impossible value.
+        """
+        names = {f.name for f in fields(self)}
+        values = {}
+        for key, value in overrides.items():
+            if key not in names:
+                raise ValueError(f"unknown world parameter {key!r} (known: "
+                                 f"{', '.join(sorted(names))})")
+            try:
+                values[key] = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"world parameter {key}: not a number: {value!r}") from None
+        out = replace(self, **values)
+        out.validate()
+        return out
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible parameter."""
