@@ -10,7 +10,9 @@ A recipe is a TOML file::
     width_px = 128
     fps = 20000.0
     m_per_px = 1.0e-3
+    surface_row = 60.0           # bed surface row of rendered stacks
     workers = 2                  # local worker processes (default: all cores)
+    keep_stacks = true           # false: delete each rendered frames.tif once processed
 
     [[intruder]]
     scene = "triangle_s1.5.toml" # relative to the recipe file
@@ -34,7 +36,7 @@ from .errors import InputError
 from .scene import Scene, load_scene, read_toml, scene_from_dict
 
 _STUDY_KEYS = {"name", "render_missing", "seed", "height_px", "width_px", "fps", "m_per_px",
-               "workers", "duration_s"}
+               "workers", "duration_s", "keep_stacks", "surface_row"}
 _INTRUDER_KEYS = {"scene", "v0_m_s"}
 _STACK_KEYS = {"frames", "scene", "calibration"}
 
@@ -79,6 +81,8 @@ class Recipe:
     synth_options : dict
         ``height_px``, ``width_px``, ``duration_s`` for rendered stacks.
     workers : int or None
+    keep_stacks : bool
+        Keep rendered frame stacks after processing (they are large).
     trajectories : list of Trajectory
     """
 
@@ -87,6 +91,7 @@ class Recipe:
     render_missing: bool
     synth_options: dict = field(default_factory=dict)
     workers: int | None = None
+    keep_stacks: bool = True
     trajectories: list = field(default_factory=list)
 
 
@@ -135,6 +140,9 @@ def load_recipe(path: str | Path) -> Recipe:
     render_missing = study.get("render_missing", True)
     if not isinstance(render_missing, bool):
         raise InputError(f"{src}: study.render_missing: must be true or false")
+    keep_stacks = study.get("keep_stacks", True)
+    if not isinstance(keep_stacks, bool):
+        raise InputError(f"{src}: study.keep_stacks: must be true or false")
     seed0 = study.get("seed", 1)
     if isinstance(seed0, bool) or not isinstance(seed0, int) or seed0 < 0:
         raise InputError(f"{src}: study.seed: must be a non-negative integer")
@@ -168,9 +176,12 @@ def load_recipe(path: str | Path) -> Recipe:
         if "scene" not in entry or "v0_m_s" not in entry:
             raise InputError(f"{src}: {where}: needs scene and v0_m_s")
         scene = load_scene(base / entry["scene"])
-        if camera_over:
+        if camera_over or "surface_row" in study:
             d = scene.to_dict()
             d["camera"].update(camera_over)
+            if "surface_row" in study:
+                d["bed"]["surface_row"] = _num(src, "study.surface_row", study["surface_row"],
+                                               positive=False)
             scene = scene_from_dict(d, source=scene.source)
         speeds = entry["v0_m_s"]
         speeds = speeds if isinstance(speeds, list) else [speeds]
@@ -204,4 +215,5 @@ def load_recipe(path: str | Path) -> Recipe:
     if len(set(names)) != len(names):
         raise InputError(f"{src}: two trajectories would share a name; give distinct scenes/speeds")
     return Recipe(name=name, path=path, render_missing=render_missing,
-                  synth_options=synth_options, workers=workers, trajectories=trajectories)
+                  synth_options=synth_options, workers=workers, keep_stacks=keep_stacks,
+                  trajectories=trajectories)
