@@ -126,7 +126,10 @@ class WorldParameters:
     collision_strength_shape : float
         Shape k of the gamma distribution (mean 1) of collision strengths.
     chain_mean_length : float
-        Mean length of a force chain [grains] (paper: about ten, Fig. 4).
+        Mean of the geometric distribution of the chain lengths drawn [grains].
+        Walks that find no way on end sooner and the intruder covers the grains
+        nearest to it, so 14 gives a realised mean (truth's ``cluster_size``) of
+        about 8-10 grains, the paper's "about ten" (Fig. 4; Clark et al. 2012).
     chain_force_decay : float
         Factor by which the force drops from one chain grain to the next (1: none).
     chain_min_cos : float
@@ -154,7 +157,7 @@ class WorldParameters:
     tip_active_collisions: float = 1.0
     collision_gamma: float = 0.5
     collision_strength_shape: float = 4.0
-    chain_mean_length: float = 10.0
+    chain_mean_length: float = 14.0
     chain_force_decay: float = 1.0
     chain_min_cos: float = 0.3
     chain_direction_kappa: float = 4.0
