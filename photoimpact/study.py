@@ -1,0 +1,286 @@
+"""The end-to-end study of a recipe: render what is missing, calibrate, process, fit, report.
+
+Layout of the study folder ``OUT``::
+
+    OUT/stacks/<trajectory>/   rendered stacks (frames.tif, scene.toml, calibration.*, truth.csv)
+    OUT/runs/<trajectory>/     trajectory.csv + run.json of every processed stack
+    OUT/fit/                   forcelaw.csv, rotation.csv, summary.csv, model_fit.json, figures
+    OUT/report.md              the summary table and the figures
+
+Stacks and runs that are complete are reused, so an interrupted study resumes
+where it stopped. Rendering and processing run on a local pool (all cores) or on
+a Dask cluster (``--scheduler``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import InputError
+from .parallel import JobResult, report_failures, run_jobs
+from .recipe import Recipe, Trajectory, load_recipe
+from .scene import dumps_scene
+
+
+@dataclass(frozen=True)
+class RenderJob:
+    """A stack to render (picklable)."""
+
+    trajectory: Trajectory
+    out_dir: str
+    synth_options: tuple
+
+    def __str__(self) -> str:
+        return self.trajectory.name
+
+
+def _stack_complete(stack_dir: Path) -> bool:
+    return all((stack_dir / f).is_file() for f in
+               ("frames.tif", "scene.toml", "calibration.tif", "calibration.csv", "truth.csv"))
+
+
+def render_job(job: RenderJob) -> str:
+    """Render one trajectory's stack and calibrate it (worker function)."""
+    from .calibration import calibrate_files
+    from .synth.driver import synthesize
+    out = Path(job.out_dir)
+    if not _stack_complete(out):
+        t = job.trajectory
+        synthesize(t.scene, t.v0_m_s, t.seed, out, progress=False, **dict(job.synth_options))
+    cal = out / "calibration.toml"
+    if not cal.is_file():
+        calibrate_files(out / "calibration.tif", out / "calibration.csv", out / "scene.toml",
+                        cal, log=None)
+    return str(out)
+
+
+@dataclass(frozen=True)
+class ProcessJob:
+    """A stack to process (picklable)."""
+
+    name: str
+    frames: str
+    scene_path: str
+    calibration: str | None
+    out_dir: str
+    delete_frames: bool = False
+
+    def __str__(self) -> str:
+        return self.name
+
+
+def process_job(job: ProcessJob) -> dict:
+    """Process one stack (worker function); returns its run.json content."""
+    from .commands.process import StackJob, run_stack_job, up_to_date
+    sj = StackJob(frames=job.frames, scene_path=job.scene_path, calibration=job.calibration,
+                  out_dir=job.out_dir)
+    if up_to_date(sj):
+        return json.loads((Path(job.out_dir) / "run.json").read_text())
+    run = run_stack_job(sj, progress=False)
+    if job.delete_frames:
+        Path(job.frames).unlink(missing_ok=True)
+    return run
+
+
+def _run_complete(run_dir: Path) -> bool:
+    """A run folder with both reports and a readable run.json."""
+    try:
+        json.loads((run_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (run_dir / "trajectory.csv").is_file()
+
+
+def _say(quiet: bool):
+    def say(msg: str) -> None:
+        if not quiet:
+            print(msg, flush=True)
+    return say
+
+
+def _stage_progress(say, what: str, total: int):
+    done = {"n": 0}
+    t0 = time.perf_counter()
+
+    def progress(res: JobResult) -> None:
+        done["n"] += 1
+        state = "ok" if res.ok else f"FAILED ({res.error})"
+        say(f"  [{done['n']}/{total}] {what} {res.job}: {state} "
+            f"({time.perf_counter() - t0:.0f} s)")
+    return progress
+
+
+def run_study(recipe_path: str | os.PathLike, out_dir: str | os.PathLike, *,
+              workers: int | None = None, scheduler: str | None = None,
+              quiet: bool = False) -> Path:
+    """Run a study recipe end to end and write ``OUT/report.md``.
+
+    Parameters
+    ----------
+    recipe_path : path
+        Study recipe (:mod:`photoimpact.recipe`).
+    out_dir : path
+        Study folder.
+    workers : int, optional
+        Local worker processes (default: the recipe's, else all cores).
+    scheduler : str, optional
+        Dask distributed scheduler address.
+    quiet : bool
+        No progress lines.
+
+    Returns
+    -------
+    Path
+        The report.
+    """
+    say = _say(quiet)
+    recipe = load_recipe(recipe_path)
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot create the study folder ({exc.strerror})") from None
+    workers = workers if workers is not None else recipe.workers
+    t_start = time.perf_counter()
+
+    # 1. stacks
+    render, process = [], []
+    synth_opts = tuple(sorted(recipe.synth_options.items()))
+    done: list[str] = []
+    for t in recipe.trajectories:
+        run_dir = out / "runs" / t.name
+        if t.frames is None and not recipe.keep_stacks and _run_complete(run_dir):
+            done.append(str(run_dir))  # processed before, its stack already deleted
+            continue
+        if t.frames is not None:
+            process.append(ProcessJob(t.name, str(t.frames), t.scene.source,
+                                      str(t.calibration) if t.calibration else None,
+                                      str(out / "runs" / t.name)))
+            continue
+        stack = out / "stacks" / t.name
+        if not (_stack_complete(stack) and (stack / "calibration.toml").is_file()):
+            if not recipe.render_missing:
+                raise InputError(f"{recipe.path}: stack {stack} is missing and "
+                                 "study.render_missing is false")
+            render.append(RenderJob(t, str(stack), synth_opts))
+        process.append(ProcessJob(t.name, str(stack / "frames.tif"), str(stack / "scene.toml"),
+                                  str(stack / "calibration.toml"), str(run_dir),
+                                  delete_frames=not recipe.keep_stacks))
+    say(f"study {recipe.name}: {len(recipe.trajectories)} trajectories, "
+        f"{len(render)} stacks to render")
+    failed_names: set[str] = set()
+    if render:
+        results = run_jobs(render_job, render, workers=workers, scheduler=scheduler,
+                           progress=_stage_progress(say, "render", len(render)))
+        report_failures(results, "render")
+        failed_names |= {r.job.trajectory.name for r in results if not r.ok}
+    # 2. process
+    process = [p for p in process if p.name not in failed_names]
+    results = run_jobs(process_job, process, workers=workers, scheduler=scheduler,
+                       progress=_stage_progress(say, "process", len(process)))
+    report_failures(results, "process")
+    run_dirs = done + [r.job.out_dir for r in results if r.ok]
+    if not run_dirs:
+        raise InputError(f"{recipe.path}: no trajectory could be processed")
+    # 3. fit
+    from .fit import run_fit
+    fit_dir = out / "fit"
+    report = run_fit(run_dirs, fit_dir)
+    for p in report.problems:
+        print(f"warning: fit: {p}", file=sys.stderr)
+    # 4. report
+    path = write_report(out, recipe, fit_dir, report, time.perf_counter() - t_start,
+                        n_failed=len(recipe.trajectories) - len(run_dirs))
+    say(f"wrote {path}")
+    return path
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _num(text: str, scale: float = 1.0, fmt: str = ".3g") -> str:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        return "—"
+    return f"{v * scale:{fmt}}" if v == v else "—"
+
+
+def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: float,
+                 n_failed: int = 0) -> Path:
+    """Write ``OUT/report.md``: what was run, the summary table, the model constants, figures."""
+    rows = _read_csv(fit_dir / "summary.csv")
+    model_fit = json.loads((fit_dir / "model_fit.json").read_text())
+    lines = [f"# Study `{recipe.name}`", "",
+             f"Recipe `{recipe.path}`; {len(recipe.trajectories)} trajectories "
+             f"({n_failed} failed); {elapsed_s:.0f} s in all.", "",
+             "## Drag and rotation per intruder", "",
+             "| group | runs | I [mm] | h0 [kg/m] | h0 model [kg/m] | h_side photo [kg/m] | "
+             "h_tip photo [kg/m] | λ+ [1/m] | λ+ model [1/m] | Γ model [1/m²] | cluster size |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        h0 = f"{_num(r['h0_kg_m'], fmt='.4f')} ± {_num(r['h0_err_kg_m'], fmt='.4f')}"
+        lam = f"{_num(r['lambda_plus_per_m'], fmt='.2f')} ± {_num(r['lambda_plus_err_per_m'], fmt='.2f')}"
+        lines.append(f"| {r['group']} | {r['n_runs']} | {_num(r['I_m'], 1e3, '.2f')} | {h0} | "
+                     f"{_num(r['h0_model_kg_m'], fmt='.4f')} | {_num(r['h_side_photo_kg_m'], fmt='.4f')} | "
+                     f"{_num(r['h_tip_photo_kg_m'], fmt='.4f')} | {lam} | "
+                     f"{_num(r['lambda_plus_model_per_m'], fmt='.2f')} | "
+                     f"{_num(r['gamma_model_per_m2'], fmt='.1f')} | {_num(r['cluster_size_mean'], fmt='.2f')} |")
+    b0 = model_fit.get("B0") or {}
+    tip = model_fit.get("tip")
+    lines += ["", "## Model constants measured", "",
+              f"- B0 = {_num(b0.get('value'), fmt='.3f')} ± {_num(b0.get('stderr'), fmt='.3f')} "
+              f"kg/m² from {b0.get('n_groups', 0)} groups (h0 against I through the origin; the "
+              "paper finds 7.6)."]
+    if tip:
+        lines.append(f"- tip law h_tip = a (1 − e^(−b s)): a = {_num(tip.get('a'), fmt='.3f')} ± "
+                     f"{_num(tip.get('a_stderr'), fmt='.3f')} kg/m, b = {_num(tip.get('b'), fmt='.2f')}"
+                     f" ± {_num(tip.get('b_stderr'), fmt='.2f')} (paper: 0.2 and 2).")
+    else:
+        lines.append("- tip law: no group with a pointed tip.")
+    truth = _synthetic_truth(out, recipe)
+    if truth:
+        lines += ["", "## Synthetic ground truth (for validation; the pipeline never reads it)", "",
+                  truth]
+    figs = sorted(p.name for p in fit_dir.glob("*.png"))
+    if figs:
+        lines += ["", "## Figures", ""]
+        for f in figs:
+            lines += [f"![{f}](fit/{f})", ""]
+    if report.problems:
+        lines += ["", "## Runs left out", ""] + [f"- {p}" for p in report.problems]
+    text = "\n".join(lines) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=".report.md.", dir=out)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    path = out / "report.md"
+    os.replace(tmp, path)
+    return path
+
+
+def _synthetic_truth(out: Path, recipe: Recipe) -> str:
+    """One line on the world parameters the rendered stacks were made with, if any."""
+    values = set()
+    for t in recipe.trajectories:
+        w = out / "stacks" / t.name / "world.json"
+        if w.is_file():
+            try:
+                world = json.loads(w.read_text())
+            except ValueError:
+                continue
+            p = world.get("parameters", {})
+            values.add((p.get("b0_kg_m2"), p.get("tip_a_kg_m"), p.get("tip_b")))
+    if len(values) != 1:
+        return ""
+    b0, a, b = values.pop()
+    return (f"The rendered stacks were made with B0 = {b0} kg/m² and tip law a = {a} kg/m, "
+            f"b = {b}.")
