@@ -72,9 +72,9 @@ KNOT_POLY_DEGREE = 3
 KNOT_WINDOW_PERIODS = 2.0
 #: Length of the end fit in cutoff periods (1/f_c): the filter's own memory.
 END_WINDOW_PERIODS = 1.0
-#: Length of the polynomial extension in cutoff periods (the Butterworth's impulse
-#: response has decayed to < 1e-4 of its peak after 4 periods).
-PAD_PERIODS = 4.0
+#: Length of the polynomial extension in cutoff periods: the filter's start-up
+#: transient on the extension has decayed to ~1e-6 of the signal's slope by then.
+PAD_PERIODS = 6.0
 #: Fewest samples in an end fit.
 MIN_END_SAMPLES = 8
 #: Iterations of the cutoff <-> acceleration-scale fixed point (converges fast:
@@ -380,8 +380,10 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         When ``t_s`` and ``y`` differ in length or the samples are not uniformly
         spaced at ``1 / fps``.
     """
+    t_in = np.asarray(t_s)
+    eps_t = np.finfo(t_in.dtype).eps if np.issubdtype(t_in.dtype, np.floating) else 0.0
     y = np.asarray(y, dtype=float)
-    t = np.asarray(t_s, dtype=float)
+    t = t_in.astype(float)
     if y.ndim != 1 or t.shape != y.shape:
         raise ValueError(f"t_s and y must be 1-D of the same length, got {t.shape} and {y.shape}")
     n = len(y)
@@ -397,7 +399,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         k = np.flatnonzero(ft)
         dev = np.abs((t[k] - t[k[0]]) - (k - k[0]) * dt)
         # allow 0.1 % of a frame of jitter (and float rounding) in the time stamps
-        if dev.max() > 1e-3 * dt + 4 * np.finfo(float).eps * np.abs(t[k]).max():
+        if dev.max() > 1e-3 * dt + 4 * max(eps_t, np.finfo(float).eps) * np.abs(t[k]).max():
             raise ValueError("t_s is not uniformly spaced at 1/fps")
     runs = _runs(np.isfinite(y), breaks)
     if runs:

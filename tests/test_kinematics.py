@@ -1,0 +1,190 @@
+"""Low-pass differentiation against an exact impact trajectory (issue 4 targets).
+
+The trajectory is integrated here with scipy: free fall, then the force law
+m a = m g - k z - h v^2 from impact to rest, then rest; the pose noise is the
+issue's 0.05-0.1 px at 0.5 mm/px, sampled at 40 kHz.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from photoimpact.kinematics import (BUTTER_ORDER, default_cutoff_hz, derivative_noise,
+                                    differentiate, estimate_noise)
+
+FPS = 40000.0
+M_PER_PX = 5.0e-4
+MASS_KG, G, H_KG_M, K_N_M, V0 = 0.219, 9.81, 0.5, 1000.0, 3.5
+N_PRE, N_POST = 200, 400
+IMPACT_OFFSET = 0.37      # impact between frames
+
+
+@pytest.fixture(scope="module")
+def impact():
+    """Exact z, v, a of an impact with rest, sampled at 40 kHz."""
+    def rhs(t, s):
+        return [s[1], G - (K_N_M * s[0] + H_KG_M * s[1] ** 2) / MASS_KG]
+
+    def stopped(t, s):
+        return s[1]
+    stopped.terminal, stopped.direction = True, -1
+    sol = solve_ivp(rhs, [0, 1], [0, V0], events=stopped, rtol=1e-11, atol=1e-13,
+                    dense_output=True)
+    t_stop = sol.t_events[0][0]
+    z_stop = sol.y_events[0][0][0]
+    i_imp = N_PRE + IMPACT_OFFSET
+    n = int(N_PRE + t_stop * FPS) + N_POST
+    t = (np.arange(n) - i_imp) / FPS
+    z, v, a = np.empty(n), np.empty(n), np.empty(n)
+    pre, mid, post = t < 0, (t >= 0) & (t < t_stop), t >= t_stop
+    z[pre], v[pre], a[pre] = V0 * t[pre] + 0.5 * G * t[pre] ** 2, V0 + G * t[pre], G
+    zz = sol.sol(t[mid])
+    z[mid], v[mid] = zz
+    a[mid] = G - (K_N_M * zz[0] + H_KG_M * zz[1] ** 2) / MASS_KG
+    z[post], v[post], a[post] = z_stop, 0.0, 0.0
+    return dict(t=t, z=z, v=v, a=a, t_stop=t_stop, i_imp=i_imp,
+                i_stop=i_imp + t_stop * FPS, a_peak=float(np.abs(a[mid]).max()))
+
+
+@pytest.mark.parametrize("noise_px", [0.05, 0.1])
+def test_issue_targets_on_exact_trajectory(impact, noise_px):
+    """v0 <= 0.5 %, vz RMS <= 1 % of v0, az RMS <= 5 % of the peak away from 2 ms."""
+    rng = np.random.default_rng(int(noise_px * 100))
+    t, i_imp = impact["t"], impact["i_imp"]
+    k0 = int(math.floor(i_imp))
+    frac = i_imp - k0
+    inner = (t > 0.002) & (t < impact["t_stop"] - 0.002)
+    moving = (t >= 0) & (t < impact["t_stop"])
+    v0_err, vz_rms, az_rms = [], [], []
+    for _ in range(8):
+        z = impact["z"] + rng.normal(0.0, noise_px * M_PER_PX, len(t))
+        _, vz, az = differentiate(t, z, FPS, breaks=[i_imp, impact["i_stop"]])
+        v0 = (1 - frac) * vz[k0] + frac * vz[k0 + 1]     # as process interpolates it
+        v0_err.append(abs(v0 - V0) / V0)
+        vz_rms.append(np.sqrt(np.mean((vz[moving] - impact["v"][moving]) ** 2)) / V0)
+        az_rms.append(np.sqrt(np.mean((az[inner] - impact["a"][inner]) ** 2))
+                      / impact["a_peak"])
+    assert np.mean(v0_err) < 0.0025 and max(v0_err) < 0.005
+    assert max(vz_rms) < 0.01
+    assert max(az_rms) < 0.05
+
+
+def test_rest_is_rest_and_free_fall_is_g(impact):
+    """Away from the breaks, the ends are neither rung nor pulled to zero."""
+    rng = np.random.default_rng(3)
+    t = impact["t"]
+    z = impact["z"] + rng.normal(0.0, 0.05 * M_PER_PX, len(t))
+    zs, vz, az = differentiate(t, z, FPS, breaks=[impact["i_imp"], impact["i_stop"]])
+    rest = t > impact["t_stop"] + 0.002
+    fall = t < -0.001
+    assert np.abs(vz[rest]).max() < 0.01 * V0
+    assert abs(np.median(az[fall]) - G) < 0.4 * G     # 5 ms of 0.05 px noise: +-3 m/s^2
+    assert np.abs(zs[rest] - impact["z"][rest]).max() < 0.05 * M_PER_PX
+
+
+def test_breaks_beat_plain_filtering_at_the_impact(impact):
+    """Without the breaks the filter smears the jump of a; with them it does not."""
+    t = impact["t"]
+    z = impact["z"]
+    window = (t > 0.0005) & (t < 0.002)
+    _, _, a_plain = differentiate(t, z, FPS, cutoff_hz=250.0)
+    _, _, a_knot = differentiate(t, z, FPS, cutoff_hz=250.0,
+                                 breaks=[impact["i_imp"], impact["i_stop"]])
+    err_plain = np.abs(a_plain[window] - impact["a"][window]).max()
+    err_knot = np.abs(a_knot[window] - impact["a"][window]).max()
+    assert err_knot < 0.5 * err_plain
+
+
+def test_polynomials_are_exact():
+    """A quadratic passes unchanged: the filter and the end extensions are exact on it."""
+    t = np.arange(3000) / FPS
+    z = 0.01 + 3.0 * t - 20.0 * t ** 2
+    zs, v, a = differentiate(t, z, FPS, cutoff_hz=300.0)
+    assert np.allclose(zs, z, atol=1e-9)
+    assert np.allclose(v, 3.0 - 40.0 * t, atol=1e-5)      # 3 ppm of the speed
+    assert np.allclose(a, -40.0, atol=0.01)
+
+
+def test_nan_gaps_are_kept_and_pieces_handled():
+    t = np.arange(2000) / FPS
+    y = 2.0 * t
+    y[500:520] = np.nan
+    y[1995] = np.nan
+    ys, v, a = differentiate(t, y, FPS, cutoff_hz=400.0)
+    assert np.isnan(ys[500:520]).all() and np.isnan(v[1995])
+    ok = np.isfinite(y)
+    ok[1996:] = False           # a 4-sample piece: fitted, still finite
+    assert np.allclose(v[ok], 2.0, atol=2e-4)
+    ys1, v1, a1 = differentiate(t[:1], y[:1], FPS)
+    assert np.isnan(v1[0]) and ys1[0] == y[0]
+
+
+def test_noise_estimate_and_default_cutoff():
+    rng = np.random.default_rng(1)
+    t = np.arange(20000) / FPS
+    y = 0.05 * np.sin(2 * np.pi * 20 * t)
+    for sigma in (1e-6, 1e-4):
+        est = estimate_noise(y + rng.normal(0, sigma, len(t)))
+        assert est == pytest.approx(sigma, rel=0.05)
+    # the documented rule: noise part of a = 2 % of the scale at the default cutoff
+    fc = default_cutoff_hz(FPS, 5e-5, 200.0)
+    assert derivative_noise(5e-5, fc, FPS, 2, BUTTER_ORDER) == pytest.approx(4.0, rel=1e-6)
+    assert 100.0 < fc < 400.0
+    # measured: the noise of the second derivative of pure noise matches the formula
+    noise = rng.normal(0, 1e-4, 40000)
+    _, _, a = differentiate(np.arange(40000) / FPS, noise, FPS, cutoff_hz=300.0)
+    pred = derivative_noise(1e-4, 300.0, FPS, 2)
+    assert np.std(a[2000:-2000]) == pytest.approx(pred, rel=0.1)
+
+
+def test_uneven_time_stamps_are_rejected():
+    t = np.arange(100) / FPS
+    t[50] += 0.5 / FPS
+    with pytest.raises(ValueError):
+        differentiate(t, np.zeros(100), FPS)
+
+
+N_STRESS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def series():
+    """A million samples (25 s at 40 kHz) of a smooth motion."""
+    t = np.arange(N_STRESS) / FPS
+    return t, 0.3 * np.sin(2 * np.pi * 5 * t) + 0.01 * t
+
+
+class TestStress:
+    """Issue 6: a million samples, noise from 1e-9 to 1e3, float32 input."""
+
+    N = N_STRESS
+
+    @pytest.mark.parametrize("sigma", [1e-9, 1e3])
+    def test_extreme_noise_stays_finite(self, series, sigma):
+        t, y = series
+        rng = np.random.default_rng(7)
+        ys, v, a, info = differentiate(t, y + rng.normal(0, sigma, self.N), FPS,
+                                       return_info=True)
+        assert np.isfinite(ys).all() and np.isfinite(v).all() and np.isfinite(a).all()
+        assert info["noise"] == pytest.approx(sigma, rel=0.05)
+        v_true = 0.3 * 2 * np.pi * 5 * np.cos(2 * np.pi * 5 * t) + 0.01
+        if sigma < 1e-6:
+            # the cutoff goes to its highest allowed value and the result is exact
+            assert info["cutoff_hz"] == pytest.approx(0.1 * FPS)
+            assert np.sqrt(np.mean((v - v_true) ** 2)) < 1e-4
+        else:
+            # the cutoff goes to its floor; the noise is beaten down by the filter
+            assert info["cutoff_hz"] < 20.0
+            assert np.std(v) < 0.01 * sigma * FPS
+
+    def test_float32_matches_float64(self, series):
+        t, y = series
+        rng = np.random.default_rng(8)
+        y = (y + rng.normal(0, 1e-4, self.N))[:200000]
+        t = t[:200000]
+        _, v64, _ = differentiate(t, y, FPS, cutoff_hz=200.0)
+        _, v32, _ = differentiate(t.astype(np.float32), y.astype(np.float32), FPS,
+                                  cutoff_hz=200.0)
+        assert np.abs(v32 - v64).max() < 1e-3 * np.abs(v64).max()
