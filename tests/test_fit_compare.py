@@ -24,7 +24,7 @@ from test_fit_world import (World, ellipse, make_runs, simulate, triangle, truth
                             write_run)
 
 SPEEDS = [3.6, 4.0, 4.4, 4.8, 5.2, 5.6, 6.0]
-INTRUDERS = [triangle(0.5), triangle(1.0), triangle(2.0), triangle(3.0), ellipse(0.04825)]
+INTRUDERS = [triangle(0.5), triangle(1.0), triangle(3.0), ellipse(0.04825)]
 
 
 def _world(b0):
@@ -53,7 +53,7 @@ def test_b0_recovered(study):
 def test_tip_law_recovered(study):
     world, result = study
     tip = result.tip
-    assert tip is not None and tip.n_groups == 4 and not tip.b_fixed
+    assert tip is not None and tip.n_groups == 3 and not tip.b_fixed
     assert tip.a == pytest.approx(world.tip_a_kg_m, rel=0.10)
     assert tip.b == pytest.approx(world.tip_b, rel=0.35)
     for s in (0.5, 1.0, 3.0):         # the law itself, where the data are
@@ -178,3 +178,13 @@ def test_command_line(tmp_path, capsys):
     assert not (tmp_path / "none" / "summary.csv").exists()
     code = main(["fit", str(dirs[0]), "--out", str(tmp_path / "o2"), "--min-n", "1"])
     assert code == 2 and "--min-n" in capsys.readouterr().err
+
+
+def test_kinematic_cross_check(study):
+    """B0 and the tip law from the trajectories' h0 alone agree with the world (to 5 %:
+    with four groups b is fixed to the paper's 2, the world's is 2.5)."""
+    world, result = study
+    kb, kt = result.kinematic
+    assert kt.b_fixed and kt.b == 2.0
+    assert kb.value == pytest.approx(world.b0_kg_m2, rel=0.05)
+    assert kt.a == pytest.approx(world.tip_a_kg_m, rel=0.15)

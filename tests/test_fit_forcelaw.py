@@ -155,3 +155,29 @@ def test_one_trajectory_only(tmp_path):
     # the rotation is measured without h0 (no error cut), the reason is noted
     assert res.n_lambda == 1
     assert any("without the error cut" in m for m in res.messages)
+
+
+def test_h0_and_f_on_the_synth_truth():
+    """The synthetic world of ``photoimpact synth`` (its own f ramp, h_sub and impact
+    transient; B0 = 5, not the paper's): h0 and f(z) from its exact trajectories."""
+    from photoimpact.geometry import IntruderGeometry
+    from photoimpact.model import h0_model
+    from photoimpact.synth.dynamics import WorldParameters
+    from photoimpact.synth.dynamics import simulate as synth_simulate
+    params = WorldParameters(b0_kg_m2=5.0)
+    geom = IntruderGeometry(triangle(0.0))
+    samples, laws = [], []
+    for k, v0 in enumerate(np.linspace(2.5, 6.0, 6)):
+        tr = synth_simulate(geom, float(v0), params, np.random.default_rng(k), fps=5000.0)
+        fr = tr.frames()
+        m = (fr["t_s"] >= 0) & (fr["t_s"] <= tr.t_stop_s)
+        samples.append(TrajectorySamples(fr["z_m"][m], fr["vz_m_s"][m], fr["az_m_s2"][m]))
+        laws.append(tr.law)
+    law = fit_force_law(samples, geom.mass_kg, 9.81, z_plateau_m=2 * 0.0052)
+    h0_true = h0_model(geom, 5.0, params.tip_law)
+    assert law.h0_kg_m == pytest.approx(h0_true, rel=0.01)
+    assert law.z_plateau_m > 0.03                      # past the 1.5 h0 transient
+    f_true = np.array([laws[0].f(z) for z in law.z_m])
+    use = (law.n >= 4) & (law.z_m > laws[0].f_ramp_m)
+    assert use.sum() > 5
+    assert np.all(np.abs(law.f_N[use] / f_true[use] - 1) < 0.10)

@@ -33,15 +33,16 @@ import numpy as np
 
 from ..errors import InputError
 from .compare import (FORCELAW_COLUMNS, ROTATION_COLUMNS, SUMMARY_COLUMNS, B0Fit, FitParams,
-                      FitResult, GroupResult, TipFit, fit_b0, fit_runs, fit_tip_law,
-                      forcelaw_rows, model_fit_json, rotation_rows, summary_rows)
+                      FitResult, GroupResult, TipFit, fit_b0, fit_h0_decomposition, fit_runs,
+                      fit_tip_law, forcelaw_rows, model_fit_json, rotation_rows, summary_rows)
 from .forcelaw import ForceLaw, TrajectorySamples, fit_force_law, linear_fit
 from .io import AtomicWriter, Group, Run, group_runs, load_runs, read_run
 from .photodrag import PhotoDragRun, photo_drag_group, photo_drag_run
 from .rotation import RotationFit, RotationParams, fit_rotation, lambda_error
 
 __all__ = ["run_fit", "FitReport", "fit_runs", "FitParams", "FitResult", "GroupResult",
-           "B0Fit", "TipFit", "fit_b0", "fit_tip_law", "ForceLaw", "TrajectorySamples",
+           "B0Fit", "TipFit", "fit_b0", "fit_tip_law", "fit_h0_decomposition", "ForceLaw",
+           "TrajectorySamples",
            "fit_force_law", "linear_fit", "Run", "Group", "read_run", "load_runs", "group_runs",
            "PhotoDragRun", "photo_drag_run", "photo_drag_group", "RotationFit",
            "RotationParams", "fit_rotation", "lambda_error", "csv_text", "summary_text"]
@@ -129,6 +130,14 @@ def summary_text(result: FitResult, problems: list[str] = ()) -> str:
                      + (" (b fixed)" if t.b_fixed else ""))
     else:
         lines.append("tip law: none (no group has a measured tip)")
+    if result.kinematic is not None:
+        kb, kt = result.kinematic
+        text = (f"cross-check from h0 alone (h0 = B0 I + tip law): B0 = {_fmt(kb.value, '.4g')} "
+                f"± {_fmt(kb.stderr, '.2g')} kg/m^2")
+        if kt is not None:
+            text += (f", a = {_fmt(kt.a, '.3g')} ± {_fmt(kt.a_stderr, '.1g')} kg/m, "
+                     f"b = {_fmt(kt.b, '.3g')}" + (" (fixed)" if kt.b_fixed else ""))
+        lines.append(text)
     return "\n".join(lines)
 
 
@@ -143,6 +152,22 @@ def log_text(result: FitResult, problems: list[str]) -> str:
             fit = r.rotation.get(run.name)
             if fit is not None and not fit.measured:
                 lines.append(f"{r.name}: {run.name}: no lambda+: {fit.reason}")
+            elif fit is not None:
+                zw = fit.z_m[fit.window]
+                text = (f"{r.name}: {run.name}: lambda+ = {fit.lambda_plus_per_m:.4g} ± "
+                        f"{fit.lambda_err_per_m:.2g} 1/m over z = {zw.min():.3g}-{zw.max():.3g} m "
+                        f"({fit.n_points} points)")
+                if len(fit.error):
+                    inside = fit.error[fit.window]
+                    text += f", error estimate lambda'/lambda - 1 from {inside.min():+.2f} to " \
+                            f"{inside.max():+.2f}"
+                    cut = result.params.rotation.max_lambda_error
+                    beyond = np.flatnonzero(np.abs(fit.error) > cut)
+                    late = beyond[beyond >= fit.window.stop]
+                    if len(late) and math.isfinite(run.z_stop_m) and run.z_stop_m > 0:
+                        text += (f", exceeds {cut:g} from "
+                                 f"z/z_stop = {fit.z_m[late[0]] / run.z_stop_m:.2f}")
+                lines.append(text)
             photo = r.photo_runs.get(run.name)
             if photo is not None and photo.reason:
                 lines.append(f"{r.name}: {run.name}: no photoelastic drag: {photo.reason}")

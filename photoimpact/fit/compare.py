@@ -184,6 +184,10 @@ class FitResult:
     params : FitParams
     messages : list of str
         Study-wide notes (what was fixed, what could not be measured).
+    kinematic : tuple of (B0Fit, TipFit or None) or None
+        Cross-check from the trajectories alone: B0 and the tip law fitted jointly to
+        the groups' h0 = B0 I + a (1 - exp(-b s)) (:func:`fit_h0_decomposition`),
+        independent of the photoelastic calibration; ``None`` with too few groups.
     """
 
     groups: list
@@ -191,6 +195,7 @@ class FitResult:
     tip: TipFit | None
     params: FitParams
     messages: list = field(default_factory=list)
+    kinematic: tuple | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -351,6 +356,64 @@ def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
     return TipFit(a, b, a_err, math.nan, True, n), note
 
 
+def fit_h0_decomposition(I_m, slopes, has_tip, h0_kg_m, h0_err_kg_m
+                         ) -> tuple[B0Fit, TipFit | None] | None:
+    """B0 and the tip law from the trajectories' h0 alone: ``h0 = B0 I + a (1 - e^(-b s))``.
+
+    A cross-check of the photoelastic split that needs no force calibration: the
+    groups without a tip fix B0, those with one add the tip law. ``b`` is free
+    with at least :data:`MIN_TIP_GROUPS_FREE_B` tip groups and two more groups
+    than parameters, otherwise fixed to the paper's 2.
+
+    Parameters
+    ----------
+    I_m, slopes, h0_kg_m, h0_err_kg_m : array_like
+        Per group: shape factor [m], slope (0 for smooth noses), h0 and its error.
+    has_tip : array_like of bool
+
+    Returns
+    -------
+    (B0Fit, TipFit or None) or None
+        ``None`` when the groups cannot determine the parameters.
+    """
+    x = np.asarray(I_m, float)
+    s = np.asarray(slopes, float)
+    tipped = np.asarray(has_tip, bool)
+    y = np.asarray(h0_kg_m, float)
+    e = np.asarray(h0_err_kg_m, float)
+    sigma = e if (np.all(np.isfinite(e)) and np.all(e > 0)) else None
+    n, n_tip = len(x), int(tipped.sum())
+    if n_tip == 0:
+        if n < 1:
+            return None
+        b0, err = fit_b0(x, y, e)
+        return B0Fit(b0, err, n), None
+    free_b = n_tip >= MIN_TIP_GROUPS_FREE_B and n >= 5
+    n_par = 3 if free_b else 2
+    if n < n_par + 1:
+        return None
+
+    def model(_, b0, a, b=PAPER_TIP_B):
+        return b0 * x + np.where(tipped, a * -np.expm1(-b * s), 0.0)
+
+    p0 = [float(np.median(y / x)), 0.2] + ([PAPER_TIP_B] if free_b else [])
+    bounds = ([0.0, 0.0] + ([0.0] if free_b else []), [np.inf] * n_par)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", OptimizeWarning)
+            p, cov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=False,
+                               bounds=bounds)
+    except (RuntimeError, ValueError, OptimizeWarning):
+        return None
+    err = np.sqrt(np.diag(cov))
+    if not np.all(np.isfinite(err)):
+        return None
+    b = float(p[2]) if free_b else PAPER_TIP_B
+    b_err = float(err[2]) if free_b else math.nan
+    return (B0Fit(float(p[0]), float(err[0]), n),
+            TipFit(float(p[1]), b, float(err[1]), b_err, not free_b, n_tip))
+
+
 # ---------------------------------------------------------------------------
 # the whole analysis
 
@@ -457,7 +520,13 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
                                 + ")")
         if not math.isfinite(h0_meas):
             res.messages.append("the rotation fits ran without the error cut (h0 unknown)")
-    return FitResult(groups=results, b0=b0, tip=tip, params=params, messages=messages)
+    known = [r for r in results if math.isfinite(r.force_law.h0_kg_m)]
+    kinematic = fit_h0_decomposition([r.I_m for r in known], [r.group.slope for r in known],
+                                     [r.group.intruder.has_tip for r in known],
+                                     [r.force_law.h0_kg_m for r in known],
+                                     [r.force_law.h0_err_kg_m for r in known]) if known else None
+    return FitResult(groups=results, b0=b0, tip=tip, params=params, messages=messages,
+                     kinematic=kinematic)
 
 
 # ---------------------------------------------------------------------------
