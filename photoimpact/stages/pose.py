@@ -65,7 +65,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from ..geometry import IntruderGeometry, rotation_matrix
+from ..geometry import IntruderGeometry
+from ..scene import STANDARD_GRAVITY_M_S2
 
 # ---------------------------------------------------------------------------
 # parameters (every one can be overridden through ``track_pose(**params)``)
@@ -97,6 +98,24 @@ LEVEL_SAMPLES = 2
 #: (measured on the frame from the intruder's uniform interior): below that the edge
 #: offset is noise, or the outside is a dark gap as dark as a dark intruder.
 MIN_CONTRAST_SIGMAS = 8.0
+#: Width (Gaussian sigma) of the edge template of the static-scene estimate [px]: a
+#: pixel (1/sqrt(12)) and a ~0.6 px optical blur in quadrature. A wrong width only
+#: slows the fit's convergence: the template is symmetric.
+EDGE_TEMPLATE_SIGMA_PX = 0.7
+#: sum_j o'_j^2 of that template on whole-pixel offsets (the information per unit
+#: contrast^2), so that contrast thresholds mean the same for both estimates.
+EDGE_TEMPLATE_INFO = 0.41
+#: The static scene is trusted outside a probe's edge when it matches the frame there
+#: within this fraction of the edge contrast plus ``STATIC_MATCH_SIGMAS`` noise.
+STATIC_MATCH_FRACTION = 0.15
+STATIC_MATCH_SIGMAS = 5.0
+#: ... and only where the samples beyond the edge lie below the bed surface or at most
+#: this far above it [px] (the falling intruder covers those rows only in the last
+#: few pre-impact frames, so their median is the unloaded scene).
+STATIC_ABOVE_SURFACE_PX = 4.0
+#: Variance of the two-level area estimate in units of (noise / contrast)^2:
+#: 3 central samples plus 1.5^2 / 2 for each of the two levels.
+AREA_ESTIMATE_VARIANCE = 5.25
 #: Largest disagreement between the area and the 50 %-crossing edge estimates [px].
 MAX_ESTIMATE_DISAGREEMENT_PX = 0.5
 #: Huber tuning constant (95 % efficiency for Gaussian residuals; Huber 1964).
@@ -112,6 +131,10 @@ FINE_ITERATIONS = 2
 #: A frame is converged when the last pose step is below this [px] (and the same
 #: displacement at the outline's extremity for theta); otherwise it is redone.
 CONVERGED_STEP_PX = 0.05
+#: Frames whose last step exceeds this [px] get up to ``EXTRA_ITERATIONS`` more fine
+#: iterations, so that the result hardly depends on where the fit started (chunking).
+SETTLED_STEP_PX = 0.005
+EXTRA_ITERATIONS = 2
 #: Least number of consistent probes for a pose.
 MIN_PROBES = 12
 #: Least fraction of the in-frame probes that must be consistent for a pose.
@@ -144,10 +167,27 @@ DETECT_MAX_AREA_FACTOR = 1.6
 #: intruder's) to its typical level: several, because without a background the light
 #: may vary across the frame by more than the contrast of the intruder's surroundings.
 DETECT_THRESHOLD_FRACTIONS = (0.5, 0.3, 0.15)
+#: A blob is the intruder only if the frame is smooth inside it (see ``_uniform``):
+#: camera noise gives a few % (6 % on the synthetic dark intruder's ~180 counts, 2 %
+#: on the bright one), a dim patch of grains and gaps 15-20 % after the optics' blur,
+#: with differences that grow with distance (ratio 1.4-2.4; noise: ~1.0-1.2).
+DETECT_SMOOTH_QUANTILE = 0.9
+DETECT_MAX_ROUGHNESS = 0.1
+DETECT_MAX_NOISE_ROUGHNESS = 0.5
+DETECT_NOISE_LIKE_RATIO = 1.25
+#: Fewest pixels for the smoothness test.
+DETECT_MIN_SMOOTH_SAMPLES = 50
 #: Largest blobs examined per threshold.
 DETECT_BLOBS_PER_THRESHOLD = 2
+#: After a frame without the intruder, the search is repeated only once the frame has
+#: changed by more than this fraction of its level range (over enough pixels).
+MISS_CHANGE_FRACTION = 0.15
+#: ... or at the latest this many frames after the last search.
+MISS_RETRY_FRAMES = 50
+#: A first detection must have this fraction of its in-frame probes consistent.
+DETECT_MIN_INLIER_FRACTION = 0.7
 #: Candidates of a detection refined before giving up on the frame.
-DETECT_MAX_CANDIDATES = 4
+DETECT_MAX_CANDIDATES = 6
 #: Tilts tried as starting points of the coarse ICP when theta = 0 does not fit [rad].
 DETECT_THETAS_RAD = (0.0, math.radians(15.0), math.radians(-15.0), math.radians(30.0),
                      math.radians(-30.0))
@@ -319,6 +359,11 @@ def outline_probes(geom: IntruderGeometry, m_per_px: float, *,
                          dense_normals=dnrm, half_width_px=0.5 * geom.width_m / m_per_px)
 
 
+def _erf(x: np.ndarray) -> np.ndarray:
+    from scipy.special import erf
+    return erf(x)
+
+
 def _row_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Median of each row of ``x`` over the ``valid`` entries (NaN for an empty row).
 
@@ -455,12 +500,72 @@ class _Fitter:
     """Outline-to-edge fit of a batch of frames (numpy, vectorised over frames)."""
 
     def __init__(self, probes: OutlineProbes, polarity: float, frame_shape: tuple[int, int],
-                 params: dict):
+                 params: dict, static: np.ndarray | None = None,
+                 surface_row: float | None = None):
         self.probes = probes
         self.polarity = polarity
         self.h, self.w = frame_shape
         self.p = params
         self.lever = probes.half_width_px
+        self.static = None
+        self.surface_row = surface_row
+        if (static is not None and surface_row is not None
+                and np.shape(static) == tuple(frame_shape)):
+            self.static = np.ascontiguousarray(static, dtype=np.float32)
+        k = params["fine_half_width_px"]
+        j = np.arange(-k, k + 1, dtype=np.float64)
+        # edge template: a step blurred by the pixel and the optics, as a Gaussian
+        sig = EDGE_TEMPLATE_SIGMA_PX
+        self._tmpl = (0.5 * (1.0 + _erf(j / (math.sqrt(2.0) * sig)))).astype(np.float32)
+        self._dtmpl = (np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)).astype(
+            np.float32)
+
+    def _static_offsets(self, prof, su, sr, a, noise, e_loc, ok_loc, w_loc):
+        """Edge offsets against the unloaded scene where it matches the frame outside.
+
+        Model of a profile: ``p_j = a + (B_j - a) o(j - e)``, ``B`` the static scene
+        sampled at the same points, ``o`` the edge template; one Gauss-Newton step in
+        ``e`` from ``e = 0`` (the fit iterates). Where the grains behind the edge are
+        dark gaps the step carries little weight (``sum (B_j - a)^2 o'_j^2``) instead
+        of a wrong offset, which is what the local two-level estimate cannot do.
+        """
+        bsz, n_s, n = prof.shape
+        k = n_s // 2
+        stat = cv2.remap(self.static, su.reshape(bsz * n_s, n), sr.reshape(bsz * n_s, n),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(prof.shape)
+        # what lies behind the intruder does not show through the optics' blur: the
+        # samples up to the trial edge take the level of the first one beyond it
+        # (else a bright surface line just inside the edge would enter the model)
+        behind = stat.copy()
+        behind[:, :k + 1] = stat[:, k + 1:k + 2]
+        c = behind - a[:, None, :]                             # (B, S, N)
+        resid = prof - a[:, None, :] - c * self._tmpl[None, :, None]
+        cd = c * self._dtmpl[None, :, None]
+        info = (cd * cd).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e_st = -(resid * cd).sum(axis=1) / info
+        # the static scene must show what the frame shows outside the edge (no moved
+        # grain, no loaded grain, not the intruder itself as above the bed pre-impact)
+        ns = LEVEL_SAMPLES
+        out_f = prof[:, n_s - ns:].mean(axis=1)
+        out_s = stat[:, n_s - ns:].mean(axis=1)
+        tol = STATIC_MATCH_FRACTION * np.abs(out_s - a) + STATIC_MATCH_SIGMAS * noise[:, None]
+        # ... and something else than the intruder inside it
+        in_s = stat[:, :ns].mean(axis=1)
+        hidden = np.abs(in_s - a) > STATIC_MATCH_SIGMAS * noise[:, None]
+        # above the bed the median of the pre-impact frames may still show the falling
+        # intruder; only the bed and a few rows above it are certainly free of it
+        in_bed = sr[:, k + 1:].min(axis=1) >= self.surface_row - STATIC_ABOVE_SURFACE_PX
+        use = ((np.abs(out_f - out_s) <= tol) & hidden & in_bed
+               & (self.polarity * (out_s - a) > 0)
+               & (np.abs(e_st) <= 1.0) & np.isfinite(e_st)
+               & (info >= (self.p["min_contrast_sigmas"] * noise[:, None]) ** 2 * EDGE_TEMPLATE_INFO))
+        e = np.where(use, e_st, e_loc)
+        ok = use | ok_loc
+        # inverse variances in the same units: sigma^2 / info for the template fit,
+        # 5.25 sigma^2 / c^2 for the two-level area estimate (module docstring)
+        w = np.where(use, info, w_loc)
+        return e, ok, w, use
 
     def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool) -> _Step:
         """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
@@ -497,14 +602,20 @@ class _Fitter:
         noise = 1.4826 / math.sqrt(2.0) * _row_median(np.abs(prof[:, 0] - prof[:, 1]), inframe)
         ok &= contrast >= self.p["min_contrast_sigmas"] * np.where(np.isfinite(noise), noise,
                                                                    np.inf)[:, None]
-        cmed = _row_median(contrast, ok)
-        e = np.where(ok, e, 0.0).astype(np.float64)
         # the edge noise of a probe scales as 1/contrast (image noise over the step's
         # height); grain texture next to a dark intruder scatters the low-contrast bed
-        # probes about as much again. Weights are therefore contrast^2 (inverse
-        # variance), and the Huber weights act on residuals standardised the same way.
-        cn = np.where(ok, contrast, 0.0) / np.where(np.isfinite(cmed), cmed, 1.0)[:, None]
-        w0 = (cn * cn).astype(np.float64)
+        # probes about as much again. Weights are therefore inverse variances
+        # (contrast^2), and the Huber weights act on residuals standardised the same way.
+        w_in = np.where(ok, contrast * contrast, 0.0) / AREA_ESTIMATE_VARIANCE
+        if area and self.static is not None:
+            a_lvl = prof[:, :LEVEL_SAMPLES].mean(axis=1)
+            e, ok_st, w_in, _ = self._static_offsets(prof, su, sr, a_lvl, noise, e, ok, w_in)
+            ok = ok_st & inframe
+            w_in = np.where(ok, w_in, 0.0)
+        wmed = _row_median(w_in, ok)
+        e = np.where(ok, e, 0.0).astype(np.float64)
+        w0 = (w_in / np.where(np.isfinite(wmed) & (wmed > 0), wmed, 1.0)[:, None]).astype(np.float64)
+        cn = np.sqrt(w0)
         # Jacobian of the normal displacement: (n_x, n_z, n . d p / d theta / lever),
         # d p / d theta = (r_z, -r_x); theta is scaled by the lever so all columns are px
         j2 = (nx * rz - nz * rx) / self.lever
@@ -568,10 +679,23 @@ class _Fitter:
         for half_width, area in schedule:
             last = self.step(frames, pose, half_width, area)
             pose += last.delta
+
+        def step_px(st):
+            return np.maximum(np.abs(st.delta[:, :2]).max(axis=1),
+                              np.abs(st.delta[:, 2]) * self.lever)
+
+        # frames whose last step was not yet small get more fine steps (alone)
+        half_width, area = schedule[-1]
+        for _ in range(EXTRA_ITERATIONS):
+            redo = np.flatnonzero(last.ok & (step_px(last) > SETTLED_STEP_PX))
+            if len(redo) == 0:
+                break
+            st = self.step(frames[redo], pose[redo], half_width, area)
+            pose[redo] += st.delta
+            for f in fields(_Step):
+                getattr(last, f.name)[redo] = getattr(st, f.name)
         tol = self.p["converged_step_px"]
-        step_px = np.maximum(np.abs(last.delta[:, :2]).max(axis=1),
-                             np.abs(last.delta[:, 2]) * self.lever)
-        good = (last.ok & (step_px <= tol) & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
+        good = (last.ok & (step_px(last) <= tol) & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
                 & (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX))
         return pose, last, good
 
@@ -596,7 +720,10 @@ def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tu
     """Point-to-line ICP of the dense outline onto blob contour points (u, r).
 
     Returns the pose, the RMS distance of the matched outline points [px] and the
-    fraction of in-frame outline points that found a contour point within reach.
+    fraction of matches: in-frame outline points that found a contour point within
+    reach, times contour points that found an outline point (both must be explained:
+    a blob that merged with something else, or a pose that explains only part of the
+    blob, scores low).
     """
     tree = cKDTree(contour)
     h, w = shape
@@ -623,6 +750,12 @@ def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tu
         rms = float(np.sqrt(np.mean((e - jac @ delta) ** 2)))
         if np.abs(delta[:2]).max() < 0.05 and abs(delta[2]) * probes.half_width_px < 0.05:
             break
+    pts = _rotate(probes.dense_points, pose[2:3])[0] + pose[:2]
+    inside = (pts[:, 0] >= 1) & (pts[:, 0] <= w - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= h - 2)
+    if inside.sum() < 10:
+        return pose, np.inf, 0.0
+    back, _ = cKDTree(pts[inside]).query(contour)
+    frac *= float(np.mean(back <= max(3.0, 0.5 * max_dist0)))
     return pose, rms, frac
 
 
@@ -666,6 +799,40 @@ def _blob_candidates(blob: np.ndarray, f: int, probes: OutlineProbes,
         if np.isfinite(rms) and rms < 0.75 * f and frac > 0.8:
             break
     return out
+
+
+def _uniform(frame: np.ndarray, blob: np.ndarray, f: int) -> bool:
+    """True when the frame is smooth inside a blob, as on the intruder (noise only) and
+    unlike a dim patch of grains and gaps.
+
+    The roughness is the ``DETECT_SMOOTH_QUANTILE`` quantile of the differences between
+    horizontal neighbours inside the (eroded) blob, relative to its median level in
+    the raw frame (camera counts, black level included). A
+    blob below ``DETECT_MAX_ROUGHNESS`` is smooth; a rougher one (a very dark intruder
+    in a noisy camera) still passes when its differences do not grow with distance
+    (those 3 px apart at most ``DETECT_NOISE_LIKE_RATIO`` times those 1 px apart):
+    white noise, not the blurred texture of grains.
+    """
+    inner = cv2.erode(blob, np.ones((3, 3), np.uint8))
+    ys, xs = np.nonzero(inner)
+    if len(ys) < DETECT_MIN_SMOOTH_SAMPLES:
+        return False
+    img = frame
+    # full-resolution pixels at the centres of the blob's cells
+    r = np.clip(ys * f + f // 2, 0, img.shape[0] - 1)
+    c = np.clip(xs * f + f // 2, 0, img.shape[1] - 2)
+    a, b = img[r, c].astype(np.float32), img[r, c + 1].astype(np.float32)
+    level = float(np.median(np.abs(a)))
+    if level <= 0:
+        return False
+    rough = float(np.quantile(np.abs(a - b), DETECT_SMOOTH_QUANTILE))
+    if rough <= DETECT_MAX_ROUGHNESS * level:
+        return True
+    c3 = np.clip(c, 0, img.shape[1] - 4)
+    rough3 = float(np.quantile(np.abs(img[r, c3].astype(np.float32) - img[r, c3 + 3]),
+                               DETECT_SMOOTH_QUANTILE))
+    return (rough <= DETECT_MAX_NOISE_ROUGHNESS * level
+            and rough3 <= DETECT_NOISE_LIKE_RATIO * rough)
 
 
 def detect_pose(frame: np.ndarray, probes: OutlineProbes, appearance: str, *,
@@ -721,7 +888,10 @@ def detect_pose(frame: np.ndarray, probes: OutlineProbes, appearance: str, *,
         for lab in 1 + np.argsort(-areas)[:DETECT_BLOBS_PER_THRESHOLD]:
             if not (min_area <= stats[lab, cv2.CC_STAT_AREA] <= max_area):
                 continue
-            cands.extend(_blob_candidates((labels == lab).astype(np.uint8), f, probes, (h, w)))
+            blob = (labels == lab).astype(np.uint8)
+            if not _uniform(frame, blob, f):
+                continue
+            cands.extend(_blob_candidates(blob, f, probes, (h, w)))
     cands.sort(key=lambda c: c[0])
     out: list[np.ndarray] = []
     for score, pose in cands:  # drop near-duplicates
@@ -798,12 +968,16 @@ class PoseTracker:
         self._hist_f: list[int] = []
         self._hist_p: list[np.ndarray] = []
         self._run = 0  # consecutive tracked frames up to the last one
+        self._miss = None  # downsampled frame of the last failed detection
+        self._miss_age = 0
         self.next_frame = 0
 
     # ----------------------------------------------------------------- helpers
     def _fit(self, shape) -> _Fitter:
         if self._fitter is None or (self._fitter.h, self._fitter.w) != tuple(shape):
-            self._fitter = _Fitter(self.probes, self.polarity, tuple(shape), self.p)
+            self._fitter = _Fitter(self.probes, self.polarity, tuple(shape), self.p,
+                                   static=getattr(self.background, "static", None),
+                                   surface_row=getattr(self.background, "surface_row", None))
         return self._fitter
 
     def _schedule(self, first_half_width: int | None) -> list[tuple[int, bool]]:
@@ -857,9 +1031,36 @@ class PoseTracker:
             capture = True
         return max(1, size), capture
 
+    def _unchanged_since_miss(self, frame: np.ndarray) -> bool:
+        """True when the frame looks like the last one in which nothing was found.
+
+        A long stretch without the intruder (before it enters) then costs a downsampled
+        comparison per frame instead of a full search: the search runs again once the
+        frame has changed, over more than half the least visible intruder area, by more
+        than ``MISS_CHANGE_FRACTION`` of the frame's level range.
+        """
+        f = max(1, int(round(2.0 * self.probes.half_width_px / DETECT_WIDTH_PX)))
+        h, w = frame.shape
+        hs, ws = max(1, h // f), max(1, w // f)
+        small = cv2.resize(np.asarray(frame[: hs * f, : ws * f], np.float32), (ws, hs),
+                           interpolation=cv2.INTER_AREA)
+        last = self._miss
+        self._miss_age += 1
+        if last is None or last.shape != small.shape or self._miss_age > MISS_RETRY_FRAMES:
+            self._miss, self._miss_age = small, 0
+            return False
+        lo, hi = np.percentile(last, [0.5, 99.5])
+        changed = np.abs(small - last) > MISS_CHANGE_FRACTION * max(hi - lo, 1e-6)
+        if changed.sum() * f * f > 0.5 * self.p["min_visible_fraction"] * self.area_px:
+            self._miss, self._miss_age = small, 0
+            return False
+        return True
+
     def _detect_one(self, frame: np.ndarray) -> tuple[np.ndarray, _Step | None, bool]:
         """Coarse search + refinement of one frame."""
         fit = self._fit(frame.shape)
+        if self._miss is not None and self._unchanged_since_miss(frame):
+            return np.full(3, np.nan), None, False
         cands = detect_pose(frame, self.probes, self.appearance, area_px=self.area_px,
                             background=self.background,
                             min_visible_fraction=self.p["min_visible_fraction"])
@@ -868,8 +1069,12 @@ class PoseTracker:
             + self._schedule(None) + self._schedule(None)
         for cand in cands[:DETECT_MAX_CANDIDATES]:
             pose, st, good = fit.refine(frame[None], cand[None], sched)
-            if good[0]:
+            # a first detection must explain most of the visible outline: a straight
+            # edge of the scene (the bed surface) can hold one side of a wrong pose
+            if good[0] and st.n_inliers[0] >= DETECT_MIN_INLIER_FRACTION * st.n_inframe[0]:
+                self._miss = None
                 return pose[0], st, True
+        self._unchanged_since_miss(frame)  # remember what this miss looked like
         return np.full(3, np.nan), None, False
 
     # ----------------------------------------------------------------- main loop
@@ -1005,3 +1210,321 @@ def track_pose(stack_or_chunks, geom: IntruderGeometry, m_per_px: float, appeara
         parts.append(tracker.update(arr, s))
         expected = s + len(arr)
     return PoseTrack.concatenate(parts)
+
+
+# ---------------------------------------------------------------------------
+# impact and stop
+
+#: Frames of free fall before contact used for the impact fit (a parabola: nothing
+#: but gravity acts on the intruder before its lowest point reaches the bed).
+DEFAULT_IMPACT_FIT_FRAMES = 60
+#: Frames whose lowest point lies closer than this above the bed surface are left out
+#: of the impact fit [px]: there the intruder's edge and the surface line merge in the
+#: optics' blur (a flat bottom is then hardly measurable).
+DEFAULT_IMPACT_GUARD_PX = 2.0
+#: Fewest frames for the parabola (fewer: straight line through the last ones).
+MIN_IMPACT_FIT_FRAMES = 5
+#: Residuals of the impact fit beyond this many robust sigmas are dropped (once).
+IMPACT_REJECT_SIGMAS = 4.0
+#: Time over which the speed is measured for the stop [s]: 1 ms, ~40 frames at the
+#: paper's 40 kHz, short against the 20-150 ms of a stop (Clark et al. 2015, Fig. 2).
+DEFAULT_STOP_WINDOW_S = 1.0e-3
+#: The intruder is at rest when its speed stays below this many standard deviations of
+#: the speed's noise (measured on the track) ...
+DEFAULT_STOP_SPEED_SIGMAS = 5.0
+#: ... for at least this long [s].
+DEFAULT_MIN_REST_S = 2.0e-3
+
+
+@dataclass(frozen=True)
+class ImpactFit:
+    """The impact instant found from the track.
+
+    Attributes
+    ----------
+    frame : float
+        Fractional frame index at which the lowest point reaches the bed surface.
+    t_s : ndarray
+        Time of every frame relative to impact [s].
+    v0_px_per_frame : float
+        Vertical speed of the centre of mass at impact from the free-fall parabola
+        [px/frame] (``v0 [m/s] = v0_px_per_frame * m_per_px * fps``).
+    n_fit : int
+        Frames that entered the fit.
+    residual_px : float
+        RMS residual of the fit [px].
+    """
+
+    frame: float
+    t_s: np.ndarray
+    v0_px_per_frame: float
+    n_fit: int
+    residual_px: float
+
+
+def lowest_rows(track: PoseTrack, geom: IntruderGeometry, m_per_px: float,
+                frames: np.ndarray | None = None) -> np.ndarray:
+    """Image row of the outline's lowest point in the given frames (NaN where not seen).
+
+    Uses :meth:`IntruderGeometry.lowest_depth_m` at each frame's tilt.
+    """
+    idx = np.arange(len(track)) if frames is None else np.asarray(frames, int)
+    out = np.full(len(idx), np.nan)
+    for i, k in enumerate(idx):
+        if track.visible[k]:
+            out[i] = track.r_px[k] + geom.lowest_depth_m(float(track.theta_rad[k])) / m_per_px
+    return out
+
+
+def _free_fall_fit(x: np.ndarray, y: np.ndarray, accel: float) -> tuple[np.ndarray, np.ndarray]:
+    """``y = c0 + c1 x + accel x^2 / 2`` with known ``accel``, by least squares with
+    outlier rejection; returns the polynomial (highest power first) and the kept mask."""
+    yy = y - 0.5 * accel * x * x
+    keep = np.ones(len(x), bool)
+    lin = np.polyfit(x, yy, 1)
+    for _ in range(3):
+        res = yy - np.polyval(lin, x)
+        scale = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep]))) + 1e-9
+        new = np.abs(res) <= IMPACT_REJECT_SIGMAS * scale
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        lin = np.polyfit(x[keep], yy[keep], 1)
+    return np.array([0.5 * accel, lin[0], lin[1]]), keep
+
+
+def fit_impact(track: PoseTrack, geom: IntruderGeometry, m_per_px: float, surface_row: float,
+               fps: float, *, gravity_m_s2: float = STANDARD_GRAVITY_M_S2,
+               fit_frames: int = DEFAULT_IMPACT_FIT_FRAMES,
+               guard_px: float = DEFAULT_IMPACT_GUARD_PX, source: str = "frames"
+               ) -> ImpactFit:
+    """The instant the intruder's lowest point reaches the bed surface.
+
+    The row of the lowest point of the tilted outline (``r + lowest_depth_m(theta) /
+    m_per_px``) is fitted, over the last ``fit_frames`` visible frames before it comes
+    within ``guard_px`` of ``surface_row``, with the free-fall parabola (acceleration
+    ``gravity_m_s2``, so only the position and the speed are fitted; outliers
+    rejected), and the parabola is solved for ``surface_row``: the impact instant,
+    interpolated between frames. The centre of mass's row is fitted the same way
+    for the speed at impact. The fit uses only frames before contact
+    because the bed decelerates the intruder as soon as it touches. With fewer than
+    ``MIN_IMPACT_FIT_FRAMES`` such frames a straight line through the frames on
+    both sides of the crossing is used.
+
+    Parameters
+    ----------
+    track : PoseTrack
+    geom : IntruderGeometry
+    m_per_px : float
+        Scale [m/px].
+    surface_row : float
+        Row of the undisturbed bed surface (``bed.surface_row``).
+    fps : float
+        Frame rate [1/s].
+    gravity_m_s2 : float
+        Gravitational acceleration (``bed.gravity_m_s2``).
+    fit_frames : int
+        Most free-fall frames in the fit.
+    guard_px : float
+        Frames closer than this to the surface are left out of the parabola [px].
+    source : str
+        Name of the stack for error messages.
+
+    Returns
+    -------
+    ImpactFit
+
+    Raises
+    ------
+    InputError
+        When the intruder is never seen, never reaches the bed surface, is already
+        in the bed when first seen, or the fit fails.
+    """
+    vis = np.flatnonzero(track.visible)
+    if len(vis) == 0:
+        raise InputError(f"{source}: the intruder was not found in any frame")
+    # a first pass at the median tilt locates the crossing; exact rows around it
+    th_med = float(np.nanmedian(track.theta_rad[vis]))
+    approx = track.r_px[vis] + geom.lowest_depth_m(th_med) / m_per_px
+    margin = 0.25 * geom.width_m / m_per_px  # tilt changes the lowest point by less
+    cand = np.flatnonzero(approx >= surface_row - margin)
+    if len(cand) == 0:
+        raise InputError(f"{source}: the intruder never reaches the bed surface (row "
+                         f"{surface_row:g}; its lowest point gets to row {np.max(approx):.1f})")
+    lo = max(0, cand[0] - fit_frames - 10)
+    window = vis[lo:]
+    low = lowest_rows(track, geom, m_per_px, window)
+    below = np.flatnonzero(low >= surface_row)
+    if len(below) == 0:
+        raise InputError(f"{source}: the intruder never reaches the bed surface (row "
+                         f"{surface_row:g}; its lowest point gets to row {np.nanmax(low):.1f})")
+    k_after = int(window[below[0]])
+    before = window[:below[0]]
+    if len(before) == 0 or k_after == vis[0]:
+        raise InputError(f"{source}: the intruder is already in the bed when first seen "
+                         f"(frame {k_after}): the impact is not in the recording")
+    low_before = low[:below[0]]
+    use = low_before < surface_row - guard_px
+    fx, fy = before[use][-fit_frames:].astype(float), low_before[use][-fit_frames:]
+    rx = track.r_px[before[use][-fit_frames:]]
+    k_before = int(before[-1])
+    impact = np.nan
+    v0 = np.nan
+    resid = np.nan
+    n_fit = 0
+    g_px = gravity_m_s2 / (m_per_px * fps * fps)   # [px/frame^2]
+    if len(fx) >= MIN_IMPACT_FIT_FRAMES:
+        x0 = fx[-1]
+        coef, keep = _free_fall_fit(fx - x0, fy, g_px)
+        roots = np.roots(coef - np.array([0.0, 0.0, surface_row]))
+        roots = np.real(roots[np.abs(np.imag(roots)) < 1e-9]) + x0
+        # the root in the gap between the last free-fall frame and the first in the bed
+        ok = roots[(roots >= fx[-1] - 1.0) & (roots <= k_after + 1.0)]
+        if len(ok):
+            impact = float(ok.min())
+            n_fit = int(keep.sum())
+            resid = float(np.sqrt(np.mean((fy[keep] - np.polyval(coef, fx[keep] - x0)) ** 2)))
+            cr, _ = _free_fall_fit(fx - x0, rx, g_px)
+            v0 = float(np.polyval(np.polyder(cr), impact - x0))
+    if not np.isfinite(impact):
+        # too few free-fall frames (or a failed parabola): straight line across the crossing
+        y0 = lowest_rows(track, geom, m_per_px, [k_before])[0]
+        y1 = low[below[0]]
+        if not (np.isfinite(y0) and np.isfinite(y1) and y1 > y0):
+            raise InputError(f"{source}: cannot locate the impact between frames {k_before} "
+                             f"and {k_after}")
+        impact = k_before + (surface_row - y0) / (y1 - y0) * (k_after - k_before)
+        v0 = (track.r_px[k_after] - track.r_px[k_before]) / (k_after - k_before)
+        n_fit = 2
+        resid = 0.0
+    if not (np.isfinite(impact) and np.isfinite(v0)):
+        raise InputError(f"{source}: the impact fit failed near frame {k_after}")
+    t_s = (np.arange(len(track)) - impact) / float(fps)
+    return ImpactFit(frame=impact, t_s=t_s, v0_px_per_frame=v0, n_fit=n_fit,
+                     residual_px=resid)
+
+
+def find_impact(track: PoseTrack, geom: IntruderGeometry, m_per_px: float,
+                surface_row: float, fps: float, **kwargs) -> tuple[float, np.ndarray]:
+    """Impact frame (fractional) and the time of every frame since impact [s].
+
+    See :func:`fit_impact` for the method, parameters and errors.
+
+    Returns
+    -------
+    impact_frame : float
+    t_s : ndarray
+    """
+    fit = fit_impact(track, geom, m_per_px, surface_row, fps, **kwargs)
+    return fit.frame, fit.t_s
+
+
+def _fill_gaps(y: np.ndarray) -> np.ndarray:
+    """Linear interpolation over NaN entries (ends held)."""
+    good = np.isfinite(y)
+    if good.all() or not good.any():
+        return y
+    idx = np.arange(len(y))
+    return np.interp(idx, idx[good], y[good])
+
+
+def find_stop(track: PoseTrack, impact_frame: float, fps: float, *,
+              window_s: float = DEFAULT_STOP_WINDOW_S,
+              speed_sigmas: float = DEFAULT_STOP_SPEED_SIGMAS,
+              min_rest_s: float = DEFAULT_MIN_REST_S) -> tuple[float, float]:
+    """The instant after which the intruder stays at rest.
+
+    The speed of the centre of mass is the slope of a straight line fitted to ``u`` and
+    ``r`` over ``window_s`` (Savitzky-Golay derivative). The noise of that speed follows
+    from the position noise, measured on the track itself (median absolute second
+    difference). The intruder is at rest from the first frame after impact from which
+    the speed stays below ``speed_sigmas`` times that noise for ``min_rest_s``. The
+    stop instant is then refined between frames by fitting the arrival at rest,
+    ``s(t) = s_stop - a (t_stop - t)^2 / 2`` before ``t_stop`` and ``s_stop`` after it
+    (constant deceleration to rest), to the position along the last motion.
+
+    Parameters
+    ----------
+    track : PoseTrack
+    impact_frame : float
+        From :func:`find_impact`.
+    fps : float
+        Frame rate [1/s].
+    window_s : float
+        Speed window [s].
+    speed_sigmas : float
+        Rest threshold in standard deviations of the speed noise.
+    min_rest_s : float
+        Least duration of the rest [s].
+
+    Returns
+    -------
+    stop_frame : float
+        Fractional frame index of the stop (NaN if the intruder does not come to
+        rest within the recording).
+    t_stop_s : float
+        Stop time since impact [s] (NaN likewise).
+    """
+    from scipy.signal import savgol_filter
+
+    n = len(track)
+    start = max(0, int(math.ceil(impact_frame))) if np.isfinite(impact_frame) else 0
+    w = max(5, int(round(window_s * fps)) | 1)
+    n_rest = max(2, int(math.ceil(min_rest_s * fps)))
+    u = _fill_gaps(track.u_px.astype(float))
+    r = _fill_gaps(track.r_px.astype(float))
+    seen = np.flatnonzero(track.visible)
+    if len(seen) == 0 or n - start < w + n_rest:
+        return np.nan, np.nan
+    last = int(seen[-1]) + 1
+    u, r = u[start:last], r[start:last]
+    m = len(u)
+    if m < w + n_rest:
+        return np.nan, np.nan
+    vu = savgol_filter(u, w, 1, deriv=1, mode="interp")
+    vr = savgol_filter(r, w, 1, deriv=1, mode="interp")
+    speed = np.hypot(vu, vr)
+    # position noise from second differences (the motion's own curvature per frame^2 is
+    # far smaller), speed noise of a w-point linear fit
+    d2 = np.concatenate([np.diff(u, 2), np.diff(r, 2)])
+    sigma_x = 1.4826 * np.median(np.abs(d2)) / math.sqrt(6.0)
+    sigma_v = sigma_x * math.sqrt(12.0 / (w * (w * w - 1.0)))
+    thr = speed_sigmas * max(sigma_v, 1e-9)
+    slow = speed < thr
+    # first frame from which n_rest frames in a row are slow
+    run = np.convolve(slow.astype(int), np.ones(n_rest, int), mode="valid")
+    full = np.flatnonzero(run == n_rest)
+    if len(full) == 0:
+        return np.nan, np.nan
+    f0 = int(full[0])
+    if f0 == 0:
+        stop = float(start)
+        return stop, (stop - impact_frame) / fps if np.isfinite(impact_frame) else np.nan
+    # refine: constant deceleration into rest, fitted along the direction of the last motion
+    lo, hi = max(0, f0 - 2 * w), min(m, f0 + 2 * w)
+    d = np.array([u[hi - 1] - u[lo], r[hi - 1] - r[lo]])
+    d = d / max(np.hypot(*d), 1e-12)
+    s = d[0] * u[lo:hi] + d[1] * r[lo:hi]
+    t = np.arange(lo, hi, dtype=float)
+
+    def sse(ts):
+        x = np.minimum(t - ts, 0.0) ** 2
+        a_mat = np.stack([np.ones_like(x), x], axis=1)
+        coef, *_ = np.linalg.lstsq(a_mat, s, rcond=None)
+        return float(np.sum((a_mat @ coef - s) ** 2))
+
+    grid = np.arange(max(lo, f0 - 1.5 * w), min(hi - 1, f0 + w), 0.25)
+    if len(grid) == 0:
+        ts = float(f0)
+    else:
+        costs = np.array([sse(g) for g in grid])
+        j = int(np.argmin(costs))
+        ts = float(grid[j])
+        if 0 < j < len(grid) - 1:  # parabola through the three best grid points
+            c0, c1, c2 = costs[j - 1:j + 2]
+            den = c0 - 2 * c1 + c2
+            if den > 0:
+                ts += 0.25 * 0.5 * (c0 - c2) / den
+    stop = start + ts
+    t_stop = (stop - impact_frame) / fps if np.isfinite(impact_frame) else np.nan
+    return float(stop), float(t_stop)
