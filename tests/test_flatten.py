@@ -110,8 +110,8 @@ def test_signal_has_the_same_amplitude_under_dim_and_bright_light(scene, backgro
     ratio_raw = amplitude(raw, bright) / amplitude(raw, dim)
     assert abs(ratio_raw - 1) > 0.25            # unflattened, the light dominates
     assert abs(ratio_flat - 1) < 0.03
-    # flattened brightness is in units of the unloaded grains' level: SIGNAL / GRAIN
-    assert amplitude(flat, dim) == pytest.approx(SIGNAL / GRAIN, rel=0.05)
+    # flattened brightness is in units of the contrast of unloaded grains and gaps
+    assert amplitude(flat, dim) == pytest.approx(SIGNAL / (GRAIN - GAP), rel=0.05)
 
 
 def test_illumination_follows_the_light_and_black_level_is_found(scene, background):
@@ -135,6 +135,21 @@ def test_unloaded_bed_flattens_to_noise(scene, background):
     diff = (frames[1:].astype(np.float64) - frames[:-1]) / np.sqrt(2)
     noise = diff[:, SURFACE + 10:] * background.inv_illumination[SURFACE + 10:]
     assert flat.std() == pytest.approx(noise.std() * np.sqrt(1 + np.pi / (2 * 20)), rel=0.1)
+
+
+def test_unit_does_not_depend_on_the_black_level(scene, background):
+    """Under a uniform light no material's level tells the black level; the unit of
+    flattened brightness (the grain-gap contrast) is the same as under uneven light."""
+    rng = np.random.default_rng(5)
+    frames = np.array([camera(scene["t"], np.ones((H, W)), rng) for _ in range(8)])
+    bg = estimate_background(frames, surface_row=SURFACE)
+    bed = bg.illumination[SURFACE + 10:]
+    assert bed.max() / bed.min() < 1.03
+    # the unit does not depend on the black level: the grain-gap contrast
+    contrast = LIT_DN * (GRAIN - GAP)
+    assert np.median(bed) == pytest.approx(contrast, rel=0.03)
+    assert np.median(background.illumination[SURFACE + 10:] / scene["light"][SURFACE + 10:]) \
+        == pytest.approx(contrast, rel=0.03)
 
 
 def test_surface_row_detected(scene, background):

@@ -52,25 +52,29 @@ Method
    which a third of outlying blocks cannot mislead), then blocks beyond
    ``OUTLIER_Z`` robust deviations are rejected at each degree up to
    ``degree``. Blocks within ``smooth_px`` of the surface row are left out
-   (grains stick out of the surface). ``illumination = coef_grains * L``: the
-   brightness of an unloaded grain above black, in counts, a smooth positive
-   field over the whole frame (held within the range it takes on the fitted
-   blocks where no block constrains it). On the synthetic world's stacks
+   (grains stick out of the surface). ``illumination = (coef_grains -
+   coef_gaps) * L``: the contrast between an unloaded grain and the gaps beside
+   it, in counts, a smooth positive field over the whole frame (held within the
+   range it takes on the fitted blocks where no block constrains it). This unit
+   does not depend on the black level, so that a calibration stack and an
+   impact stack of one set-up share it even when their black levels are found
+   with different errors (in a bed without visible gaps the unit is the grain
+   level above black). On the synthetic world's stacks
    (light varying by +-25 %) it follows the true light to 1-2 % r.m.s. and finds
    the black level to a few counts; only the last pixels of the frame's corners,
    where the polynomial extrapolates, may be off by up to 5-10 %.
 3. **Flattening.** ``flattened = (frame - static) / illumination`` in float32
    for any input dtype (no integer arithmetic, so no overflow). Unloaded grains
    give 0 plus noise; a grain lit by its load gives its brightening in units of
-   the local unloaded grain brightness, the same number under the dim and the
-   bright part of the light. Only the window asked for is computed.
+   the local grain-gap contrast, the same number under the dim and the bright
+   part of the light. Only the window asked for is computed.
 4. **Bright pixels.** A pixel is *bright* when it exceeds its unloaded value by
    more than ``threshold`` times the local background brightness, i.e. when
    ``flattened > threshold`` (the paper's "10 % greater than the background
-   intensity", Sec. II A). The local background is the smooth unloaded grain
-   brightness rather than the pixel's own static value, which in the dark gaps
-   between grains is close to the black level, where 10 % of it is within the
-   noise.
+   intensity", Sec. II A), the background brightness being measured by the
+   illumination field (the local grain-gap contrast) rather than by the pixel's
+   own static value, which in the dark gaps between grains is close to the black
+   level, where 10 % of it is within the noise.
 """
 
 from __future__ import annotations
@@ -80,6 +84,7 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 __all__ = ["Background", "estimate_background", "flatten", "bright_mask",
            "MIN_PRE_IMPACT_FRAMES", "FALLBACK_QUANTILE"]
@@ -98,6 +103,10 @@ FALLBACK_QUANTILE = 0.75
 #: ``BED_BLOCK_FACTOR`` times larger): the light is sampled finely where there is
 #: no texture, and every block is far smaller than the light's variations.
 DEFAULT_BLOCK_PX = 16
+#: With the grain size known, lit-background blocks are this many grain diameters
+#: on a side (16 px at the paper's 10 px per grain), and at least MIN_BLOCK_PX.
+BLOCK_GRAIN_DIAMETERS = 1.6
+MIN_BLOCK_PX = 6
 #: Bed blocks are this many times ``smooth_px`` on a side: at the paper's ~10 px
 #: per grain a block then holds about ten grains, whose levels spread by ~10 %
 #: from grain to grain.
@@ -110,9 +119,13 @@ ILLUMINATION_CLIP_LOG = 0.1
 DEFAULT_ILLUMINATION_DEGREE = 3
 #: Blocks whose residual exceeds this many robust standard deviations are rejected.
 OUTLIER_Z = 4.0
-#: The fitted black level may go this fraction of the bed's grain level below zero
-#: (a camera that subtracts its dark level leaves a small negative residual).
-BLACK_LEVEL_MIN_FRACTION = 0.1
+#: A fitted black level whose standard error exceeds this fraction of the grains'
+#: level is not used (0 is assumed, with a warning): an error of 5 % of the grain
+#: level bends the flattened brightness by ~2.5 % across a +-25 % light.
+BLACK_LEVEL_MAX_SE_FRACTION = 0.05
+#: Step of the numerical curvature of the black level's profile likelihood, as a
+#: fraction of the grains' level.
+BLACK_LEVEL_STEP_FRACTION = 0.01
 #: Concentration steps (fits to the better half of the blocks) before outlier rejection.
 N_TRIM_STEPS = 4
 #: The gaps between grains enter the fit as a second material of the bed when their
@@ -123,7 +136,7 @@ GAP_CONTRAST_MAX = 0.8
 UNIFORM_BLOCK_MAX_CV = 0.03
 #: Fewest uniform non-background blocks above the bed that enter the fit as a
 #: third material (the intruder).
-MIN_OBJECT_BLOCKS = 8
+MIN_OBJECT_BLOCKS = 4
 #: Floor of a group's robust relative scatter in the fit (noise-free images).
 MIN_RELATIVE_SCATTER = 0.005
 #: A row belongs to the textured bed when its relative texture (mean absolute
@@ -141,8 +154,8 @@ class Background:
     static : ndarray of float32, shape (H, W)
         The unloaded scene [counts]: median of the pre-impact frames.
     illumination : ndarray of float32, shape (H, W)
-        Smooth illumination field > 0 [counts]: the brightness of an
-        unloaded grain above black at each pixel.
+        Smooth illumination field > 0 [counts]: the contrast between an
+        unloaded grain and the gaps at each pixel (module docstring, step 2).
     black_level : float
         Camera black level found by the illumination fit [counts].
     surface_row : float or None
@@ -405,10 +418,11 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
     # two materials seen under one smoothly varying light identify the black level;
     # with one material only it stays as given
     fit_offset = black_level is None and n_g >= 2
+    black_se = None
     if fit_offset:
         from scipy.optimize import minimize_scalar
         level = float(np.median(y_raw[use & (gi == 0)]))
-        lo = -BLACK_LEVEL_MIN_FRACTION * level
+        lo = 0.0
         for _ in range(4):
             hi = 0.99 * float(np.min(y_raw[use]))
             new_off = float(minimize_scalar(cost, bounds=(lo, hi),
@@ -419,6 +433,18 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
             off = new_off
             if done:
                 break
+        # standard error from the curvature of the profile likelihood; a black level
+        # the image does not determine is not used
+        step = BLACK_LEVEL_STEP_FRACTION * level
+        c = [cost(min(max(off + k * step, lo), hi), gi, n_g, use, scales) for k in (-1, 0, 1)]
+        curvature = (c[0] - 2.0 * c[1] + c[2]) / step ** 2
+        black_se = 1.0 / math.sqrt(curvature) if curvature > 0 else math.inf
+        if not black_se <= BLACK_LEVEL_MAX_SE_FRACTION * level:
+            warnings.warn(f"background: the black level is not determined by the image "
+                          f"({off:.4g} +- {black_se:.3g} counts); 0 assumed (give "
+                          "black_level to set it)", stacklevel=3)
+            fit_offset, off = False, 0.0
+            coef, use, scales = robust_fit(gi, n_g, off, use, scales, [degree])
     a = coef[n_g:]
     yg = _norm_coords(h, np.arange(h, dtype=np.float64))
     xg = _norm_coords(w, np.arange(w, dtype=np.float64))
@@ -431,14 +457,25 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
     fitted = terms[use] @ a
     log_l = np.clip(log_l, fitted.min() - ILLUMINATION_CLIP_LOG,
                     fitted.max() + ILLUMINATION_CLIP_LOG)
-    illumination = np.exp(coef[0] + log_l)        # group 0: the bed when there is one
-    how = "fitted" if fit_offset else ("given" if black_level is not None else "assumed")
+    # the unit: the contrast between unloaded grains and gaps when both are seen (it
+    # does not depend on the black level, so stacks of one set-up share the unit
+    # even where the black level is found with different errors), else the grain
+    # level above black (group 0: the bed when there is one)
+    unit = math.exp(coef[0])
+    if "gaps" in names:
+        unit -= math.exp(coef[names.index("gaps")])
+    illumination = unit * np.exp(log_l)
+    how = (f"fitted, +-{black_se:.2g}" if fit_offset
+           else "given" if black_level is not None
+           else "assumed: not determined by the image" if black_se is not None else "assumed")
+    unit_name = "grain-gap contrast" if "gaps" in names else "grain level above black"
     note = (f"illumination: degree-{degree} log-polynomial fitted to {int(use.sum())} blocks "
-            f"({'+'.join(names)}), black level {off:.4g} ({how})")
+            f"({'+'.join(names)}), black level {off:.4g} ({how}), unit {unit_name}")
     return illumination.astype(np.float32), off, note
 
 
-def estimate_background(frames_pre, *, smooth_px: int = DEFAULT_BLOCK_PX,
+def estimate_background(frames_pre, *, smooth_px: int | None = None,
+                        grain_px: float | None = None,
                         degree: int = DEFAULT_ILLUMINATION_DEGREE,
                         surface_row: float | None = None, black_level: float | None = None,
                         all_frames=None, appearance: str = "dark",
@@ -452,9 +489,13 @@ def estimate_background(frames_pre, *, smooth_px: int = DEFAULT_BLOCK_PX,
         Frames before impact, any dtype (a :class:`~photoimpact.frames.FrameStack`
         slice or the stack itself works); at most ``MAX_BACKGROUND_FRAMES``
         evenly spaced ones are used.
-    smooth_px : int
+    smooth_px : int, optional
         Side of the lit-background blocks of the illumination fit [px]; bed
         blocks are ``BED_BLOCK_FACTOR`` times larger (module docstring).
+        Default: ``BLOCK_GRAIN_DIAMETERS * grain_px`` when ``grain_px`` is
+        given, else ``DEFAULT_BLOCK_PX``.
+    grain_px : float, optional
+        Mean grain diameter [px] (``bed.grain_diameter_m / camera.m_per_px``).
     degree : int
         Degree of the polynomial of log illumination.
     surface_row : float, optional
@@ -477,6 +518,9 @@ def estimate_background(frames_pre, *, smooth_px: int = DEFAULT_BLOCK_PX,
     -------
     Background
     """
+    if smooth_px is None:
+        smooth_px = (max(MIN_BLOCK_PX, int(round(BLOCK_GRAIN_DIAMETERS * grain_px)))
+                     if grain_px else DEFAULT_BLOCK_PX)
     if appearance not in ("dark", "bright"):
         raise ValueError(f"appearance must be 'dark' or 'bright', got {appearance!r}")
     if frames_pre is not None and np.ndim(frames_pre) == 2:
@@ -493,12 +537,37 @@ def estimate_background(frames_pre, *, smooth_px: int = DEFAULT_BLOCK_PX,
 
 # ---------------------------------------------------------------------------------------------
 # per-frame work
+#
+# The two loops below are compiled with numba: one pass over the window, reading
+# each pixel once in its own dtype, where numpy needs a cast, a subtraction and a
+# multiplication with a float32 temporary (about twice the time on this stage's
+# windows, which are memory-bound). ``nogil`` lets a driver run chunks in threads.
+
+
+@njit(cache=True, nogil=True)
+def _flatten_kernel(frames, static, inv, out):        # pragma: no cover - compiled
+    n, h, w = frames.shape
+    for k in range(n):
+        for i in range(h):
+            for j in range(w):
+                out[k, i, j] = (np.float32(frames[k, i, j]) - static[i, j]) * inv[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _greater_kernel(frames, ref, out):                # pragma: no cover - compiled
+    n, h, w = frames.shape
+    for k in range(n):
+        for i in range(h):
+            for j in range(w):
+                out[k, i, j] = np.float32(frames[k, i, j]) > ref[i, j]
 
 
 def _window(frames, background: Background, rows, cols):
     frames = np.asarray(frames)
     if frames.ndim not in (2, 3):
         raise ValueError(f"frames must be (H, W) or (n, H, W), got shape {frames.shape}")
+    if not isinstance(rows, slice) or not isinstance(cols, slice):
+        raise TypeError("rows and cols must be slices")
     static = background.static[rows, cols]
     if frames.shape[-2:] == background.static.shape:
         win = frames[..., rows, cols]
@@ -507,7 +576,18 @@ def _window(frames, background: Background, rows, cols):
     else:
         raise ValueError(f"frames of shape {frames.shape[-2:]} match neither the background "
                          f"{background.static.shape} nor the window {static.shape}")
+    if win.dtype.kind not in "uif" or win.dtype.itemsize > 8:
+        raise TypeError(f"frames of dtype {win.dtype} cannot be flattened")
     return win, static
+
+
+def _out_array(out, shape, dtype):
+    if out is None:
+        return np.empty(shape, dtype)
+    if out.shape != shape or out.dtype != dtype:
+        raise ValueError(f"out must be {np.dtype(dtype).name} of shape {shape}, got "
+                         f"{out.dtype.name} {out.shape}")
+    return out
 
 
 def flatten(frames, background: Background, rows=slice(None), cols=slice(None), *,
@@ -518,10 +598,11 @@ def flatten(frames, background: Background, rows=slice(None), cols=slice(None), 
     ----------
     frames : ndarray, shape (H, W) or (n, H, W)
         Whole frames in any dtype (uint8, uint16, float32, ...), or frames
-        already cut to the window ``[rows, cols]``.
+        already cut to the window ``[rows, cols]``; memory-mapped frames are
+        read only where the window lies.
     background : Background
     rows, cols : slice
-        The window (basic slices; only its pixels are computed).
+        The window (only its pixels are computed).
     out : ndarray of float32, optional
         Output array of the window's shape, reused to avoid an allocation.
 
@@ -529,18 +610,20 @@ def flatten(frames, background: Background, rows=slice(None), cols=slice(None), 
     -------
     ndarray of float32
         Same leading shape as ``frames``, window-sized: 0 + noise on unloaded
-        grains, the brightening as a fraction of the local unloaded bed
-        brightness elsewhere.
+        grains, the brightening in units of the local grain-gap contrast
+        elsewhere. Computed in float32: integer frames never wrap around.
     """
     win, static = _window(frames, background, rows, cols)
-    # the subtraction is done in float32: integer frames never wrap around
-    res = np.subtract(win, static, dtype=np.float32, out=out, casting="unsafe")
-    res *= background.inv_illumination[rows, cols]
+    res = _out_array(out, win.shape, np.float32)
+    if win.size:
+        _flatten_kernel(win.reshape((-1,) + win.shape[-2:]), static,
+                        background.inv_illumination[rows, cols],
+                        res.reshape((-1,) + win.shape[-2:]))
     return res
 
 
 def bright_mask(frames, background: Background, threshold: float, rows=slice(None),
-                cols=slice(None)) -> np.ndarray:
+                cols=slice(None), *, out: np.ndarray | None = None) -> np.ndarray:
     """Pixels brighter than their unloaded value by ``threshold`` of the local background.
 
     Equivalent to ``flatten(frames, background, rows, cols) > threshold``
@@ -552,9 +635,12 @@ def bright_mask(frames, background: Background, threshold: float, rows=slice(Non
         Whole frames or frames already cut to the window.
     background : Background
     threshold : float
-        Fraction of the local background brightness (``photoelastic.bright_threshold``).
+        Fraction of the local background brightness, as measured by the
+        illumination field (``photoelastic.bright_threshold``).
     rows, cols : slice
         The window.
+    out : ndarray of bool, optional
+        Output array of the window's shape.
 
     Returns
     -------
@@ -563,4 +649,8 @@ def bright_mask(frames, background: Background, threshold: float, rows=slice(Non
     """
     win, static = _window(frames, background, rows, cols)
     ref = static + np.float32(threshold) * background.illumination[rows, cols]
-    return np.greater(win, ref)
+    res = _out_array(out, win.shape, np.bool_)
+    if win.size:
+        _greater_kernel(win.reshape((-1,) + win.shape[-2:]), ref,
+                        res.reshape((-1,) + win.shape[-2:]))
+    return res
