@@ -44,7 +44,7 @@ from scipy import ndimage
 
 from .errors import InputError
 from .scene import Photoelastic
-from .stages.g2 import fit_noise_model, g2_floor_map, g2_image
+from .stages.g2 import CLIP_NEGATIVE, fit_noise_model, g2_floor_map, g2_image
 
 #: Gaussian smoothing of the flattened frames for grain detection [grain diameters].
 DETECT_SMOOTH_GRAINS = 0.15
@@ -214,7 +214,7 @@ def find_loaded_grains(flat_loaded: np.ndarray, grain_px: float, noise_sigma: fl
 
 def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: float,
                     surface_row: float | None = None, bright_threshold: float | None = None,
-                    clip_negative: bool = False, source: str = "calibration"):
+                    clip_negative: bool = CLIP_NEGATIVE, source: str = "calibration"):
     """Fit the G^2 -> force calibration (module docstring).
 
     Parameters
@@ -231,7 +231,8 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
     bright_threshold : float, optional
         Carried into the returned :class:`~photoimpact.scene.Photoelastic`.
     clip_negative : bool
-        G^2 of ``max(flat, 0)`` (must match ``process``).
+        G^2 of ``max(flat, 0)`` (:data:`photoimpact.stages.g2.CLIP_NEGATIVE`; must
+        match ``process``).
     source : str
         Name for error messages.
 

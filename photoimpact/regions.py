@@ -70,8 +70,9 @@ EDGE_WIDTH_GRAINS = 1.0
 #: (Sec. II A: "1.5 intruder radii from the bottom edge").
 CLUSTER_DEPTH_HALF_WIDTHS = 1.5
 #: Largest turn of the outline's normal [rad] joined by a straight miter when the
-#: outline is offset; sharper corners get a fan of normals (a round join).
-MAX_MITER_TURN_RAD = math.radians(10.0)
+#: outline is offset; sharper corners get a fan of normals (a round join). A miter
+#: of 5 deg overshoots the true offset by 0.1 % of the offset distance.
+MAX_MITER_TURN_RAD = math.radians(5.0)
 #: Chord tolerance [px] when the drawn outline is thinned for the strips (the
 #: outline's sub-pixel vertices are far denser than needed for scan conversion).
 STRIP_TOLERANCE_PX = 0.02

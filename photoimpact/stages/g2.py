@@ -85,6 +85,12 @@ DEFAULT_DEAD_ZONE_SIGMAS = 2.0
 MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
 #: Level bins of the noise-model fit.
 NOISE_FIT_BINS = 24
+#: G^2 is taken of the positive part of the flattened frame: between crossed
+#: polarisers the photoelastic light only ever brightens a grain, so negative values
+#: are noise, the (dark) intruder and its blurred edge, or grains it displaced. On
+#: the synthetic stacks the dark intruder's edge otherwise leaks ~6 units of G^2
+#: per side into bands starting 1.5 px out (more than a 1 N chain gives).
+CLIP_NEGATIVE = True
 #: Patch methods of :func:`region_forces`.
 PATCH_METHODS = ("peaks", "tiles", "region")
 
@@ -348,7 +354,7 @@ class RegionForce:
 
 
 def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
-                      g2_floor=0.0, clip_negative: bool = False):
+                      g2_floor=0.0, clip_negative: bool = CLIP_NEGATIVE):
     """G^2 of a region's pixels, summed into 1-px bins of its arc coordinate.
 
     Parameters
@@ -447,7 +453,8 @@ def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks") ->
 def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0),
                   g2_floor=0.0, patch_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                  clip_negative: bool = False, names=("left", "right", "tip")) -> dict:
+                  clip_negative: bool = CLIP_NEGATIVE,
+                  names=("left", "right", "tip")) -> dict:
     """Photoelastic force on each force region of one frame.
 
     Parameters
@@ -591,7 +598,7 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
 
 
 def g2_floor_map(static, illumination, noise: NoiseModel, *, static_variance_factor=0.0,
-                 clip_negative: bool = False) -> np.ndarray:
+                 clip_negative: bool = CLIP_NEGATIVE) -> np.ndarray:
     """Mean G^2 per pixel of the noise on flattened frames, as a map.
 
     Parameters
@@ -630,7 +637,7 @@ def g2_floor_map(static, illumination, noise: NoiseModel, *, static_variance_fac
     return acc.astype(np.float32)
 
 
-def g2_noise_floor(flat_frames, *, clip_negative: bool = False) -> float:
+def g2_noise_floor(flat_frames, *, clip_negative: bool = CLIP_NEGATIVE) -> float:
     """Mean G^2 per pixel of flattened frames that show no load (noise only).
 
     Parameters
