@@ -44,6 +44,12 @@ def _style(i: int) -> dict:
     return {"color": f"C{i % 10}", "marker": MARKERS[i % len(MARKERS)]}
 
 
+def _legend(ax, **kwargs) -> None:
+    """A legend, only when something is labelled."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def _save(fig, writer: AtomicWriter, name: str) -> str:
     fig.tight_layout()
     fig.savefig(writer.path_for(name), format="png", dpi=FIGURE_DPI)
@@ -73,7 +79,7 @@ def fig_trajectories(result, writer):
         ax.grid(alpha=0.3)
     axes[0].invert_yaxis()
     axes[-1].set_xlabel("time since impact t [ms]")
-    axes[0].legend(fontsize=7, loc="best")
+    _legend(axes[0], fontsize=7, loc="best")
     axes[0].set_title("one trajectory per intruder, impact speeds near the median")
     return _save(fig, writer, "trajectories.png")
 
@@ -91,7 +97,7 @@ def fig_stop(result, writer):
     a2.set_xlabel("impact energy m v0²/2 [J]")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    a1.legend(fontsize=7)
+    _legend(a1, fontsize=7)
     return _save(fig, writer, "stop.png")
 
 
@@ -114,7 +120,7 @@ def fig_forcelaw(result, writer):
     a2.set_xlabel("depth z [m]")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    a1.legend(fontsize=7)
+    _legend(a1, fontsize=7)
     a2.set_title("dashed: h0, the plateau after the nose is submerged", fontsize=9)
     return _save(fig, writer, "forcelaw.png")
 
@@ -179,7 +185,7 @@ def fig_h0_vs_s(result, writer, curves):
     ax.set_xlabel("nose slope s")
     ax.set_ylabel("drag coefficient [kg/m]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     return _save(fig, writer, "h0_vs_s.png")
 
 
@@ -205,7 +211,7 @@ def fig_h0_vs_I(result, writer):
     ax.set_xlabel("shape factor I [m]")
     ax.set_ylabel("collisional drag h0 (sides for triangles) [kg/m]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax, fontsize=7)
     return _save(fig, writer, "h0_vs_I.png")
 
 
@@ -236,7 +242,7 @@ def fig_gamma_lambda(result, writer, curves):
     a2.set_xlabel("nose slope s")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-        a.legend(fontsize=7)
+        _legend(a, fontsize=7)
     return _save(fig, writer, "gamma_lambda.png")
 
 
@@ -275,7 +281,7 @@ def fig_ln_theta(result, writer):
     for a in (a1, a2):
         a.grid(alpha=0.3)
         if any_fit:
-            a.legend(fontsize=7)
+            _legend(a, fontsize=7)
     return _save(fig, writer, "ln_theta.png")
 
 

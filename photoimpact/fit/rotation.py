@@ -117,7 +117,7 @@ class RotationFit:
         Short class of ``reason`` without the run's numbers, for summaries.
     z_m, ln_theta : ndarray
         Depth and ln|theta| of all samples after the last sign change with |theta|
-        above the floor (for the figure).
+        above the floor (for the figure; the window is a part of them).
     error_z_m, error : ndarray
         The error estimate lambda'+/lambda+ - 1 along the trajectory.
     window : slice
@@ -276,24 +276,27 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
     change = np.flatnonzero(sign[1:] != sign[:-1])
     start = int(nonzero[change[-1] + 1]) if len(change) else 0
     seg = slice(start, len(th))
-    above = (abs_th[seg] > floor) & (z[seg] >= z_min_m)
+    above = abs_th[seg] > floor
     zs, ths, vs = z[seg][above], abs_th[seg][above], v[seg][above]
     fs = None if f is None else f[seg][above]
-    if len(zs) < 2:
+    if len(zs) < 2 or not np.any(zs >= z_min_m):
         out.kind = "never above the noise floor"
         out.reason = (f"|theta| never rises above its floor {math.degrees(floor):.3g} deg "
                       f"after its last sign change and deeper than {z_min_m:.3g} m")
         return out
     ln_th = np.log(ths)        # ths > floor > 0: finite
     out.z_m, out.ln_theta = zs, ln_th
-    moving = vs > 0
+    moving = (vs > 0) & (zs >= z_min_m)
     cut_ok = math.isfinite(h0_kg_m) and math.isfinite(mass_kg) and fs is not None \
         and np.isfinite(fs).any()
     if cut_ok:
         gamma = gamma_per_m2
         if gamma is None or not math.isfinite(gamma):
-            lam_first = linear_fit(zs, ln_th)[1]
+            deep = zs >= z_min_m
+            lam_first = linear_fit(zs[deep], ln_th[deep])[1] if deep.sum() > 2 else math.nan
             gamma = lam_first ** 2 - (h0_kg_m / mass_kg) * lam_first
+        cut_ok = math.isfinite(gamma)
+    if cut_ok:
         err = lambda_error(zs, vs, h0_kg_m=h0_kg_m, mass_kg=mass_kg,
                            gravity_m_s2=gravity_m_s2, gamma_per_m2=gamma,
                            f_N=np.nan_to_num(fs, nan=mass_kg * gravity_m_s2))
