@@ -538,56 +538,91 @@ def estimate_background(frames_pre, *, smooth_px: int | None = None,
 # ---------------------------------------------------------------------------------------------
 # per-frame work
 #
-# The two loops below are compiled with numba: one pass over the window, reading
-# each pixel once in its own dtype, where numpy needs a cast, a subtraction and a
-# multiplication with a float32 temporary (about twice the time on this stage's
-# windows, which are memory-bound). ``nogil`` lets a driver run chunks in threads.
+# The loops below are compiled with numba: one pass over the window, reading each
+# pixel once in its own dtype, where numpy needs a cast, a subtraction and a
+# multiplication with float32 temporaries. They take the whole C-contiguous frames
+# and background with the window's offsets and work on row slices, which the
+# compiler knows to be contiguous and vectorises (about five times faster than a
+# loop over a strided window view). ``nogil`` lets a driver run chunks in threads.
 
 
 @njit(cache=True, nogil=True)
-def _flatten_kernel(frames, static, inv, out):        # pragma: no cover - compiled
-    n, h, w = frames.shape
+def _flatten_c(frames, fr0, fc0, static, inv, sr0, sc0, out):  # pragma: no cover
+    n, h, w = out.shape
     for k in range(n):
         for i in range(h):
+            f = frames[k, fr0 + i, fc0:fc0 + w]
+            s = static[sr0 + i, sc0:sc0 + w]
+            v = inv[sr0 + i, sc0:sc0 + w]
+            o = out[k, i]
             for j in range(w):
-                out[k, i, j] = (np.float32(frames[k, i, j]) - static[i, j]) * inv[i, j]
+                o[j] = (np.float32(f[j]) - s[j]) * v[j]
 
 
 @njit(cache=True, nogil=True)
-def _greater_kernel(frames, ref, out):                # pragma: no cover - compiled
-    n, h, w = frames.shape
+def _bright_c(frames, fr0, fc0, static, illum, sr0, sc0, thr, out):  # pragma: no cover
+    n, h, w = out.shape
     for k in range(n):
         for i in range(h):
+            f = frames[k, fr0 + i, fc0:fc0 + w]
+            s = static[sr0 + i, sc0:sc0 + w]
+            v = illum[sr0 + i, sc0:sc0 + w]
+            o = out[k, i]
             for j in range(w):
-                out[k, i, j] = np.float32(frames[k, i, j]) > ref[i, j]
+                o[j] = np.float32(f[j]) > s[j] + thr * v[j]
 
 
-def _window(frames, background: Background, rows, cols):
+def _window_bounds(rows, cols, shape):
+    if not isinstance(rows, slice) or not isinstance(cols, slice):
+        raise TypeError("rows and cols must be slices")
+    r0, r1, rs = rows.indices(shape[0])
+    c0, c1, cs = cols.indices(shape[1])
+    if rs != 1 or cs != 1:
+        raise ValueError("window slices must have step 1")
+    return r0, max(r0, r1), c0, max(c0, c1)
+
+
+def _prepare(frames, background: Background, rows, cols, out, out_dtype):
+    """Frames as C-contiguous (n, H', W') blocks, the offsets of the window in the
+    frames and in the background, and the output array."""
     frames = np.asarray(frames)
     if frames.ndim not in (2, 3):
         raise ValueError(f"frames must be (H, W) or (n, H, W), got shape {frames.shape}")
-    if not isinstance(rows, slice) or not isinstance(cols, slice):
-        raise TypeError("rows and cols must be slices")
-    static = background.static[rows, cols]
-    if frames.shape[-2:] == background.static.shape:
-        win = frames[..., rows, cols]
-    elif frames.shape[-2:] == static.shape:
-        win = frames                      # frames already cut to the window
+    if frames.dtype.kind not in "uif" or frames.dtype.itemsize > 8:
+        raise TypeError(f"frames of dtype {frames.dtype} cannot be flattened")
+    full = background.static.shape
+    r0, r1, c0, c1 = _window_bounds(rows, cols, full)
+    win = (r1 - r0, c1 - c0)
+    if frames.shape[-2:] == full:
+        f_off = (r0, c0)
+    elif frames.shape[-2:] == win:
+        f_off = (0, 0)                    # frames already cut to the window
     else:
         raise ValueError(f"frames of shape {frames.shape[-2:]} match neither the background "
-                         f"{background.static.shape} nor the window {static.shape}")
-    if win.dtype.kind not in "uif" or win.dtype.itemsize > 8:
-        raise TypeError(f"frames of dtype {win.dtype} cannot be flattened")
-    return win, static
-
-
-def _out_array(out, shape, dtype):
+                         f"{full} nor the window {win}")
+    lead = frames.shape[:-2]
+    shape = lead + win
     if out is None:
-        return np.empty(shape, dtype)
-    if out.shape != shape or out.dtype != dtype:
-        raise ValueError(f"out must be {np.dtype(dtype).name} of shape {shape}, got "
-                         f"{out.dtype.name} {out.shape}")
-    return out
+        out = np.empty(shape, out_dtype)
+    elif out.shape != shape or out.dtype != out_dtype or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous {np.dtype(out_dtype).name} array of "
+                         f"shape {shape}, got {out.dtype.name} {out.shape}")
+    f3 = frames.reshape((-1,) + frames.shape[-2:])
+    o3 = out.reshape((-1,) + win)
+    return f3, f_off, (r0, c0), o3, out
+
+
+def _blocks(f3):
+    """C-contiguous pieces of an (n, H, W) array: itself, its frames, or copies."""
+    if f3.flags.c_contiguous:
+        yield slice(None), f3
+        return
+    for k in range(f3.shape[0]):
+        frame = f3[k]
+        if frame.flags.c_contiguous:
+            yield slice(k, k + 1), frame[None]
+        else:                             # a strided window: copy its rows
+            yield slice(k, k + 1), np.ascontiguousarray(frame)[None]
 
 
 def flatten(frames, background: Background, rows=slice(None), cols=slice(None), *,
@@ -602,9 +637,9 @@ def flatten(frames, background: Background, rows=slice(None), cols=slice(None), 
         read only where the window lies.
     background : Background
     rows, cols : slice
-        The window (only its pixels are computed).
+        The window (step 1; only its pixels are computed).
     out : ndarray of float32, optional
-        Output array of the window's shape, reused to avoid an allocation.
+        C-contiguous output of the window's shape, reused to avoid an allocation.
 
     Returns
     -------
@@ -613,12 +648,12 @@ def flatten(frames, background: Background, rows=slice(None), cols=slice(None), 
         grains, the brightening in units of the local grain-gap contrast
         elsewhere. Computed in float32: integer frames never wrap around.
     """
-    win, static = _window(frames, background, rows, cols)
-    res = _out_array(out, win.shape, np.float32)
-    if win.size:
-        _flatten_kernel(win.reshape((-1,) + win.shape[-2:]), static,
-                        background.inv_illumination[rows, cols],
-                        res.reshape((-1,) + win.shape[-2:]))
+    f3, (fr0, fc0), (sr0, sc0), o3, res = _prepare(frames, background, rows, cols, out,
+                                                   np.float32)
+    if o3.size:
+        for part, block in _blocks(f3):
+            _flatten_c(block, fr0, fc0, background.static, background.inv_illumination,
+                       sr0, sc0, o3[part])
     return res
 
 
@@ -626,8 +661,9 @@ def bright_mask(frames, background: Background, threshold: float, rows=slice(Non
                 cols=slice(None), *, out: np.ndarray | None = None) -> np.ndarray:
     """Pixels brighter than their unloaded value by ``threshold`` of the local background.
 
-    Equivalent to ``flatten(frames, background, rows, cols) > threshold``
-    (module docstring, step 4) without the float32 intermediate.
+    ``frame > static + threshold * illumination``, i.e.
+    ``flatten(frames, background, rows, cols) > threshold`` (module docstring,
+    step 4) without the float32 intermediate.
 
     Parameters
     ----------
@@ -638,19 +674,19 @@ def bright_mask(frames, background: Background, threshold: float, rows=slice(Non
         Fraction of the local background brightness, as measured by the
         illumination field (``photoelastic.bright_threshold``).
     rows, cols : slice
-        The window.
+        The window (step 1).
     out : ndarray of bool, optional
-        Output array of the window's shape.
+        C-contiguous output of the window's shape.
 
     Returns
     -------
     ndarray of bool
         Window-sized.
     """
-    win, static = _window(frames, background, rows, cols)
-    ref = static + np.float32(threshold) * background.illumination[rows, cols]
-    res = _out_array(out, win.shape, np.bool_)
-    if win.size:
-        _greater_kernel(win.reshape((-1,) + win.shape[-2:]), ref,
-                        res.reshape((-1,) + win.shape[-2:]))
+    f3, (fr0, fc0), (sr0, sc0), o3, res = _prepare(frames, background, rows, cols, out,
+                                                   np.bool_)
+    if o3.size:
+        for part, block in _blocks(f3):
+            _bright_c(block, fr0, fc0, background.static, background.illumination, sr0, sc0,
+                      np.float32(threshold), o3[part])
     return res
