@@ -301,6 +301,26 @@ def fit_b0(I_m, h_kg_m, h_err_kg_m) -> tuple[float, float]:
     return b0, err
 
 
+def _curve_fit(model, x, y, p0, sigma, bounds=(-np.inf, np.inf)):
+    """``scipy.optimize.curve_fit`` with errors that are not smaller than the data's.
+
+    With known ``sigma`` the standard errors are the larger of the ones from the
+    given errors (``absolute_sigma=True``) and the ones scaled by the residual
+    scatter (Birge ratio); few points (one degree of freedom) can fit by chance
+    far better than their errors allow, which must not shrink the parameters'
+    errors. Without ``sigma``, the residual scatter alone.
+    """
+    p, cov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=sigma is not None,
+                       bounds=bounds)
+    err = np.sqrt(np.diag(cov))
+    if sigma is not None:
+        dof = len(y) - len(p)
+        if dof > 0:
+            chi2 = float(np.sum(((y - model(x, *p)) / sigma) ** 2))
+            err = err * max(1.0, math.sqrt(chi2 / dof))
+    return p, err
+
+
 def _tip_model(s, a, b):
     return a * -np.expm1(-b * s)
 
@@ -331,10 +351,8 @@ def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", OptimizeWarning)
-                p, cov = curve_fit(_tip_model, s, h, p0=(max(float(h.max()), 1e-6), PAPER_TIP_B),
-                                   sigma=sigma, absolute_sigma=False,
-                                   bounds=([0.0, 0.0], [np.inf, np.inf]))
-            errs = np.sqrt(np.diag(cov))
+                p, errs = _curve_fit(_tip_model, s, h, (max(float(h.max()), 1e-6), PAPER_TIP_B),
+                                     sigma, bounds=([0.0, 0.0], [np.inf, np.inf]))
             if np.all(np.isfinite(p)) and np.all(np.isfinite(errs)):
                 return TipFit(float(p[0]), float(p[1]), float(errs[0]), float(errs[1]),
                               False, n), note
@@ -350,9 +368,9 @@ def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
         a = float(h[0] / basis[0])
         a_err = float(e[0] / basis[0]) if math.isfinite(e[0]) else math.nan
     else:
-        p, cov = curve_fit(lambda x, a_: _tip_model(x, a_, b), s, h, p0=(float(h.mean()),),
-                           sigma=sigma, absolute_sigma=False)
-        a, a_err = float(p[0]), float(math.sqrt(cov[0, 0]))
+        p, errs = _curve_fit(lambda x, a_: _tip_model(x, a_, b), s, h, (float(h.mean()),),
+                             sigma)
+        a, a_err = float(p[0]), float(errs[0])
     return TipFit(a, b, a_err, math.nan, True, n), note
 
 
@@ -401,11 +419,9 @@ def fit_h0_decomposition(I_m, slopes, has_tip, h0_kg_m, h0_err_kg_m
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", OptimizeWarning)
-            p, cov = curve_fit(model, x, y, p0=p0, sigma=sigma, absolute_sigma=False,
-                               bounds=bounds)
+            p, err = _curve_fit(model, x, y, p0, sigma, bounds=bounds)
     except (RuntimeError, ValueError, OptimizeWarning):
         return None
-    err = np.sqrt(np.diag(cov))
     if not np.all(np.isfinite(err)):
         return None
     b = float(p[2]) if free_b else PAPER_TIP_B
