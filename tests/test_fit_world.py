@@ -306,3 +306,12 @@ def test_no_valid_run_is_input_error(tmp_path):
     with pytest.raises(InputError, match="no usable run"):
         run_fit([tmp_path / "r"], tmp_path / "out")
     assert not (tmp_path / "out" / "summary.csv").exists()
+
+
+def test_same_run_twice_counts_once(tmp_path):
+    from photoimpact.fit import load_runs
+    dirs, _ = make_runs(tmp_path / "a", World(), [triangle(1.0)], [3.0])
+    other, _ = make_runs(tmp_path / "b", World(), [triangle(1.0)], [3.0])   # same name
+    runs, problems = load_runs([dirs[0], dirs[0], other[0]])
+    assert len(runs) == 2 and not problems
+    assert runs[0].name != runs[1].name

@@ -241,13 +241,19 @@ def load_runs(paths) -> tuple[list[Run], list[str]]:
     Returns
     -------
     runs : list of Run
-        The usable runs, names made unique (``name``, ``name~2`` ...).
+        The usable runs, each directory once, names made unique (``name``,
+        ``name~2`` ...).
     problems : list of str
         One line per run left out.
     """
     runs, problems = [], []
     seen: dict[str, int] = {}
+    read: set[Path] = set()
     for p in expand_run_dirs(paths):
+        key = Path(p).resolve()
+        if key in read:                 # the same directory given twice counts once
+            continue
+        read.add(key)
         try:
             run = read_run(p)
         except InputError as exc:
@@ -298,6 +304,15 @@ def group_runs(runs: list[Run]) -> list[Group]:
 # ---------------------------------------------------------------------------
 # atomic writing
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
 class AtomicWriter:
     """Write several output files so that none is left half-written.
 
@@ -318,6 +333,7 @@ class AtomicWriter:
                                    dir=self.out_dir)
         os.close(fd)
         tmp = Path(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)      # mkstemp makes 0600; outputs get the usual mode
         self._pending.append((tmp, self.out_dir / name))
         return tmp
 
