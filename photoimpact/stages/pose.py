@@ -113,6 +113,11 @@ STATIC_MATCH_SIGMAS = 5.0
 #: this far above it [px] (the falling intruder covers those rows only in the last
 #: few pre-impact frames, so their median is the unloaded scene).
 STATIC_ABOVE_SURFACE_PX = 4.0
+#: A probe is not used when the bed surface row lies between these offsets along its
+#: outward normal [px] (from just inside the edge to two pixels beyond it).
+SURFACE_STRADDLE_PX = (0.5, 2.5)
+#: The static-scene model must fit a profile within this many noise sigmas (RMS).
+STATIC_FIT_SIGMAS = 3.0
 #: Variance of the two-level area estimate in units of (noise / contrast)^2:
 #: 3 central samples plus 1.5^2 / 2 for each of the two levels.
 AREA_ESTIMATE_VARIANCE = 5.25
@@ -131,10 +136,17 @@ FINE_ITERATIONS = 2
 #: A frame is converged when the last pose step is below this [px] (and the same
 #: displacement at the outline's extremity for theta); otherwise it is redone.
 CONVERGED_STEP_PX = 0.05
+#: With the prediction as prior, a frame still carries the track when its last step
+#: is below this [px] (probes switching on and off near the bed surface can keep the
+#: fit from settling; such a frame is not reported, see ``converged_step_px``).
+TRACK_STEP_PX = 0.5
 #: Frames whose last step exceeds this [px] get up to ``EXTRA_ITERATIONS`` more fine
 #: iterations, so that the result hardly depends on where the fit started (chunking).
 SETTLED_STEP_PX = 0.005
 EXTRA_ITERATIONS = 2
+#: Weight of the prediction as a prior of the fit, in units of one median probe:
+#: (0.1 px / 1 px)^2, a probe of ~0.1 px error against a prediction good to ~1 px.
+PRIOR_WEIGHT = 0.01
 #: Least number of consistent probes for a pose.
 MIN_PROBES = 12
 #: Least fraction of the in-frame probes that must be consistent for a pose.
@@ -501,14 +513,15 @@ class _Fitter:
 
     def __init__(self, probes: OutlineProbes, polarity: float, frame_shape: tuple[int, int],
                  params: dict, static: np.ndarray | None = None,
-                 surface_row: float | None = None):
+                 surface_row: float | None = None, black_level: float = 0.0):
         self.probes = probes
         self.polarity = polarity
         self.h, self.w = frame_shape
         self.p = params
         self.lever = probes.half_width_px
         self.static = None
-        self.surface_row = surface_row
+        self.surface_row = None if surface_row is None else float(surface_row)
+        self.black_level = float(black_level)
         if (static is not None and surface_row is not None
                 and np.shape(static) == tuple(frame_shape)):
             self.static = np.ascontiguousarray(static, dtype=np.float32)
@@ -556,7 +569,15 @@ class _Fitter:
         # above the bed the median of the pre-impact frames may still show the falling
         # intruder; only the bed and a few rows above it are certainly free of it
         in_bed = sr[:, k + 1:].min(axis=1) >= self.surface_row - STATIC_ABOVE_SURFACE_PX
-        use = ((np.abs(out_f - out_s) <= tol) & hidden & in_bed
+        # the model must fit the profile to within its noise (photon noise grows with
+        # the level: scaled from the intruder's own noise); it does not where the
+        # static scene changes sharply just beyond the edge (the bed surface a pixel
+        # away, which the optics blur into the edge) or where grains moved or light up
+        post = resid + e_st[:, None, :] * cd
+        level = np.maximum(prof - self.black_level, 1.0)
+        var = noise[:, None, None] ** 2 * level / np.maximum(a - self.black_level, 1.0)[:, None, :]
+        fits = (post * post).mean(axis=1) <= STATIC_FIT_SIGMAS ** 2 * var.mean(axis=1)
+        use = ((np.abs(out_f - out_s) <= tol) & hidden & in_bed & fits
                & (self.polarity * (out_s - a) > 0)
                & (np.abs(e_st) <= 1.0) & np.isfinite(e_st)
                & (info >= (self.p["min_contrast_sigmas"] * noise[:, None]) ** 2 * EDGE_TEMPLATE_INFO))
@@ -567,8 +588,15 @@ class _Fitter:
         w = np.where(use, info, w_loc)
         return e, ok, w, use
 
-    def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool) -> _Step:
+    def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool,
+             prior: np.ndarray | None = None) -> _Step:
         """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
+
+        ``prior`` (B, 3), the prediction from the previous frames, enters as a weak
+        prior (``PRIOR_WEIGHT``): it holds the directions that the visible probes do
+        not fix (e.g. the depth of a flat-bottomed intruder while its bottom crosses
+        the bed surface and only its vertical walls are measured) and is negligible
+        in the others.
 
         Arrays are (frames, probes) throughout, one array per vector component:
         numpy reductions over short trailing axes are slow.
@@ -598,6 +626,13 @@ class _Fitter:
         prof = _sample(frames, su, sr)                        # (B, S, N)
         e, contrast, ok = _edge_offsets(prof, self.polarity, half_width, area)
         ok &= inframe
+        if area and self.surface_row is not None:
+            # the bed surface line just beyond an edge blurs into it and drags every
+            # estimate; probes whose first pixels outside straddle it are not used
+            ra = pz - SURFACE_STRADDLE_PX[0] * nz
+            rb = pz + SURFACE_STRADDLE_PX[1] * nz
+            sr0 = self.surface_row
+            ok &= ~((np.minimum(ra, rb) <= sr0 + 0.5) & (np.maximum(ra, rb) >= sr0 - 0.5))
         # image noise from the two innermost samples (both on the uniform intruder)
         noise = 1.4826 / math.sqrt(2.0) * _row_median(np.abs(prof[:, 0] - prof[:, 1]), inframe)
         ok &= contrast >= self.p["min_contrast_sigmas"] * np.where(np.isfinite(noise), noise,
@@ -632,6 +667,10 @@ class _Fitter:
             m[:, iu[1], iu[0]] = m6
             return m
 
+        if prior is not None:
+            lam = PRIOR_WEIGHT
+            d_prior = (prior - pose).astype(np.float64)
+            d_prior[:, 2] *= self.lever
         for rnd in range(IRLS_ROUNDS + 1):
             a_mat = normal_matrix(w)
             g = np.matmul(jac, (w * e)[..., None])
@@ -639,6 +678,9 @@ class _Fitter:
             # as large standard errors below
             tr = a_mat[:, 0, 0] + a_mat[:, 1, 1] + a_mat[:, 2, 2]
             a_safe = a_mat + eye * (1e-9 * tr + 1e-12)[:, None, None]
+            if prior is not None:
+                a_safe = a_safe + lam * eye
+                g = g + lam * d_prior[..., None]
             delta = np.linalg.solve(a_safe, g)[..., 0]          # (B, 3)
             res = e - (nx * delta[:, 0:1] + nz * delta[:, 1:2] + j2 * delta[:, 2:3])
             if rnd == IRLS_ROUNDS:
@@ -671,13 +713,17 @@ class _Fitter:
         return _Step(delta=np.where(good[:, None], delta, 0.0), sigma=sig, rms=rms,
                      n_inliers=n_in, n_inframe=n_vis, ok=good)
 
-    def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]]
-               ) -> tuple[np.ndarray, _Step, np.ndarray]:
-        """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence."""
+    def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
+               prior: bool = False) -> tuple[np.ndarray, _Step, np.ndarray]:
+        """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence.
+
+        With ``prior``, ``pose0`` (a prediction) is the prior of every step.
+        """
         pose = pose0.astype(np.float64).copy()
+        pri = pose0.astype(np.float64) if prior else None
         last = None
         for half_width, area in schedule:
-            last = self.step(frames, pose, half_width, area)
+            last = self.step(frames, pose, half_width, area, pri)
             pose += last.delta
 
         def step_px(st):
@@ -690,18 +736,25 @@ class _Fitter:
             redo = np.flatnonzero(last.ok & (step_px(last) > SETTLED_STEP_PX))
             if len(redo) == 0:
                 break
-            st = self.step(frames[redo], pose[redo], half_width, area)
+            st = self.step(frames[redo], pose[redo], half_width, area,
+                           None if pri is None else pri[redo])
             pose[redo] += st.delta
             for f in fields(_Step):
-                getattr(last, f.name)[redo] = getattr(st, f.name)
+                if f.name != "step_px":
+                    getattr(last, f.name)[redo] = getattr(st, f.name)
         tol = self.p["converged_step_px"]
+        last.step_px = step_px(last)
+        if prior:  # the prior bounds what the probes leave open
+            return pose, last, last.ok & (last.step_px <= TRACK_STEP_PX)
         good = (last.ok & (step_px(last) <= tol) & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
                 & (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX))
         return pose, last, good
 
     def precise(self, st: _Step) -> np.ndarray:
         """Frames whose pose is fixed well enough to be reported."""
-        return (np.all(st.sigma[:, :2] <= self.p["max_pose_sigma_px"], axis=1)
+        settled = np.ones(len(st.sigma), bool) if st.step_px is None else \
+            st.step_px <= self.p["converged_step_px"]
+        return (settled & np.all(st.sigma[:, :2] <= self.p["max_pose_sigma_px"], axis=1)
                 & (st.sigma[:, 2] <= self.p["max_theta_sigma_rad"]))
 
     def partly_out(self, pose: np.ndarray) -> np.ndarray:
@@ -920,6 +973,7 @@ _PARAM_DEFAULTS = dict(
     max_accel_m_s2=DEFAULT_MAX_ACCEL_M_S2,
     fps=None,
     min_visible_fraction=DEFAULT_MIN_VISIBLE_FRACTION,
+    surface_row=None,
 )
 
 
@@ -945,7 +999,8 @@ class PoseTracker:
         ``max_pose_sigma_px``, ``max_theta_sigma_rad``, ``converged_step_px``, ``batch_frames``,
         ``max_accel_m_s2``, ``fps`` (frame rate, sizes the batches with
         ``max_accel_m_s2``; without it batches grow only with the tracked history),
-        ``min_visible_fraction``.
+        ``min_visible_fraction``, ``surface_row`` (the bed surface row; default the
+        background's: edge probes whose outside straddles it are left out).
     """
 
     def __init__(self, geom: IntruderGeometry, m_per_px: float, appearance: str,
@@ -975,9 +1030,13 @@ class PoseTracker:
     # ----------------------------------------------------------------- helpers
     def _fit(self, shape) -> _Fitter:
         if self._fitter is None or (self._fitter.h, self._fitter.w) != tuple(shape):
+            surface = self.p["surface_row"]
+            if surface is None:
+                surface = getattr(self.background, "surface_row", None)
             self._fitter = _Fitter(self.probes, self.polarity, tuple(shape), self.p,
                                    static=getattr(self.background, "static", None),
-                                   surface_row=getattr(self.background, "surface_row", None))
+                                   surface_row=surface,
+                                   black_level=getattr(self.background, "black_level", 0.0))
         return self._fitter
 
     def _schedule(self, first_half_width: int | None) -> list[tuple[int, bool]]:
@@ -1116,7 +1175,7 @@ class PoseTracker:
             idx = np.arange(g, g + bsz)
             pred = self._predict(idx.astype(float))
             cap = self.p["capture_half_width_px"] if capture else None
-            pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap))
+            pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True)
             n_ok = bsz if good.all() else int(np.argmin(good))
             if n_ok:
                 self._store(out, i, pose[:n_ok], st, fit)
@@ -1127,7 +1186,7 @@ class PoseTracker:
             # from the last good pose; if that fails too, the next frame is a detection
             pose1, st1, good1 = fit.refine(frames[i:i + 1], pred[:1],
                                            self._schedule(self.p["capture_half_width_px"])
-                                           + self._schedule(None))
+                                           + self._schedule(None), prior=True)
             if good1[0]:
                 self._store(out, i, pose1, st1, fit)
                 self._remember(idx[:1], pose1)
