@@ -17,6 +17,8 @@ sees a series that continues with the value, slope and curvature it had at the
 end, so it neither rings nor forces the acceleration to zero there (as odd,
 point-reflective padding does). Filtering a polynomial of degree < 2N (N the
 Butterworth order) leaves it unchanged, so the extension itself is not distorted.
+The filter runs on the deviation from a cubic trend with the padded series' value
+and slope at both ends, so that it does not start up on a slope.
 
 Default cutoff
 --------------
@@ -298,7 +300,19 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
     i_tail = np.arange(b, b + n_pad, dtype=float)
     padded = np.concatenate([poly.polyval((i_head - head[0]) / head[1], head[2]), y[a:b],
                              poly.polyval((i_tail - tail[0]) / tail[1], tail[2])])
-    smooth = signal.sosfiltfilt(sos, padded)
+    # The filter starts from the steady state of a constant input: a series that
+    # starts or ends on a slope makes it ring (amplitude ~ slope / (2 pi f_c)), and
+    # the padding damps that less than its second derivative needs (0.5 % of the
+    # deceleration at the ends when v / |a| = 10 s). So the deviation from the cubic
+    # with the padded series' value and slope at both ends is filtered, and the
+    # cubic, which the filter passes unchanged (degree < 2N), is added back.
+    s0 = poly.polyval((i_head[0] - head[0]) / head[1], poly.polyder(head[2])) / head[1]
+    s1 = poly.polyval((i_tail[-1] - tail[0]) / tail[1], poly.polyder(tail[2])) / tail[1]
+    span = len(padded) - 1.0
+    u = np.arange(len(padded)) / span
+    trend = ((2 * u - 3) * u * u + 1) * padded[0] + (u - 1) ** 2 * u * (span * s0) \
+        + (3 - 2 * u) * u * u * padded[-1] + (u - 1) * u * u * (span * s1)
+    smooth = signal.sosfiltfilt(sos, padded - trend) + trend
     d1 = np.gradient(smooth, dt)
     d2 = np.gradient(d1, dt)
     sl = slice(n_pad, n_pad + n)
@@ -388,10 +402,15 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         raise ValueError(f"t_s and y must be 1-D of the same length, got {t.shape} and {y.shape}")
     n = len(y)
     if fps is None:
-        dts = np.diff(t[np.isfinite(t)])
-        if len(dts) == 0:
+        k = np.flatnonzero(np.isfinite(t))
+        if len(k) < 2:
             raise ValueError("fps is needed for a single sample")
-        fps = 1.0 / float(np.median(dts))
+        # from the whole span, not the median step: the steps of rounded (e.g.
+        # float32) time stamps are quantised to their resolution, the span is not
+        span = float(t[k[-1]] - t[k[0]])
+        if not span > 0:
+            raise ValueError("t_s must increase")
+        fps = (k[-1] - k[0]) / span
     fps = float(fps)
     dt = 1.0 / fps
     ft = np.isfinite(t)
