@@ -54,6 +54,15 @@ PAPER_TIP_B = 2.0
 #: two-level Richardson extrapolation of :func:`J1` the error is ~1e-10 relative for
 #: the paper's triangles (truncation ~h^3, round-off ~1e-16 |J| / h).
 J1_STEP_RAD = 1.0e-3
+#: The default step is also kept below this fraction of a triangle's half opening angle
+#: atan(1/s) (at larger tilts one side stops leading and J changes form; s > 500 only).
+J1_TRIANGLE_STEP_FRACTION = 0.5
+#: ... and below this fraction of (W/2)/L for an ellipse: its nearly vertical sides,
+#: with a radius of curvature L^2/(W/2) at the junction, stop leading over a length
+#: that grows as (theta L / (W/2))^2 relative to the nose, which the Richardson steps
+#: do not remove once theta L/(W/2) is not small (1.8 % error in J1 at L/W = 1000 with
+#: the plain step; < 1e-7 with this cap, measured in tests/test_stress.py).
+J1_ELLIPSE_STEP_FRACTION = 0.02
 #: J1 is known to ~1e-10 of its natural scale (lever arm x leading length, see
 #: :func:`J1`); a computed |J1| below this fraction of that scale is round-off of an
 #: exact zero (a flat nose has J = 0 for every tilt) and is reported as 0.
@@ -344,7 +353,7 @@ def torque_integral_J(geom: IntruderGeometry, theta_rad: float, tip: TipLaw | No
 
 
 def J1(geom: IntruderGeometry, *, tip: TipLaw | None = None, b0_kg_m2: float = 1.0,
-       step_rad: float = J1_STEP_RAD) -> float:
+       step_rad: float | None = None) -> float:
     """``J1 = dJ/dtheta`` at ``theta = 0`` [m^2] (Clark et al. Eq. J-expansion).
 
     Parameters
@@ -354,8 +363,10 @@ def J1(geom: IntruderGeometry, *, tip: TipLaw | None = None, b0_kg_m2: float = 1
         As in :func:`torque_integral_J`.
     b0_kg_m2 : float
         As in :func:`torque_integral_J`.
-    step_rad : float
-        Largest tilt step of the finite differences [rad].
+    step_rad : float, optional
+        Largest tilt step of the finite differences [rad]; default
+        :data:`J1_STEP_RAD`, made smaller for very long noses
+        (:data:`J1_TRIANGLE_STEP_FRACTION`, :data:`J1_ELLIPSE_STEP_FRACTION`).
 
     Returns
     -------
@@ -374,6 +385,14 @@ def J1(geom: IntruderGeometry, *, tip: TipLaw | None = None, b0_kg_m2: float = 1
     For an ellipse, ``J1`` is that of the polygon (relative error ~1e-5 at the
     default 0.1 mm segments).
     """
+    if step_rad is None:
+        step_rad = J1_STEP_RAD
+        it = geom.intruder
+        if it.shape == "triangle" and it.slope > 0:
+            step_rad = min(step_rad, J1_TRIANGLE_STEP_FRACTION * math.atan(1.0 / it.slope))
+        elif it.shape == "ellipse":
+            step_rad = min(step_rad, J1_ELLIPSE_STEP_FRACTION * geom.width_m / 2.0
+                           / it.nose_length_m)
     step_rad = _check_positive("step_rad", step_rad)
     b0_kg_m2 = _check_positive("b0_kg_m2", b0_kg_m2)
 
