@@ -215,6 +215,12 @@ def test_bright_mask_finds_exactly_the_raised_pixels(known_background):
     np.testing.assert_array_equal(flatten(frames, bg) > threshold, expected)
 
 
+def test_non_finite_frames_are_refused():
+    frames = np.full((6, 40, 60), np.nan, np.float32)
+    with pytest.raises(ValueError, match="NaN"):
+        estimate_background(frames, surface_row=10)
+
+
 def test_background_validates_its_fields():
     with pytest.raises(ValueError):
         Background(static=np.zeros((4, 5)), illumination=np.zeros((4, 5)))

@@ -517,6 +517,12 @@ def estimate_background(frames_pre, *, smooth_px: int | None = None,
     Returns
     -------
     Background
+
+    Raises
+    ------
+    ValueError
+        Frames with NaN or infinite values, no frame, or a frame too small for
+        the illumination fit.
     """
     if smooth_px is None:
         smooth_px = (max(MIN_BLOCK_PX, int(round(BLOCK_GRAIN_DIAMETERS * grain_px)))
@@ -527,6 +533,9 @@ def estimate_background(frames_pre, *, smooth_px: int | None = None,
         frames_pre = np.asarray(frames_pre)[None]
     static, method = _static_scene(frames_pre, all_frames, appearance, min_pre_frames,
                                    fallback_quantile)
+    if not np.all(np.isfinite(static)):
+        raise ValueError(f"frames hold NaN or infinite values "
+                         f"({int(np.sum(~np.isfinite(static)))} pixels of the static scene)")
     if surface_row is None:
         surface_row = detect_surface_row(static, min_run_px=smooth_px)
     illumination, offset, note = _fit_illumination(static, float(surface_row), smooth_px,
