@@ -105,3 +105,49 @@ def mean_cluster_size(sizes) -> float:
     s = np.asarray(sizes, float)
     s = s[np.isfinite(s)]
     return float(s.mean()) if len(s) else math.nan
+
+
+def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
+                        grain_diameter_m: float, background, bright_threshold: float,
+                        margin_px: float | None = None,
+                        min_edge: float | None = None) -> np.ndarray:
+    """Cluster size of each frame of a run of frames (NaN where a frame does not qualify).
+
+    Parameters
+    ----------
+    frames : sequence of ndarray (H, W)
+    u_px, r_px, theta_rad : array_like
+        Pose of each frame.
+    geom : IntruderGeometry
+    m_per_px, grain_diameter_m : float
+    background : photoimpact.stages.flatten.Background
+    bright_threshold : float
+        ``photoelastic.bright_threshold``.
+    margin_px : float, optional
+        Gap between the outline and the zones.
+    min_edge : float, optional
+        Default :func:`min_edge_px` at this resolution.
+
+    Returns
+    -------
+    ndarray
+    """
+    from ..regions import DEFAULT_MARGIN_PX, region_template, union_window
+    from .flatten import bright_mask
+
+    tpl = region_template(geom, m_per_px, grain_diameter_m,
+                          DEFAULT_MARGIN_PX if margin_px is None else margin_px)
+    mn = min_edge_px(grain_diameter_m, m_per_px) if min_edge is None else float(min_edge)
+    out = np.full(len(u_px), np.nan)
+    for k in range(len(u_px)):
+        frame = frames[k]
+        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape,
+                         ("edge", "cluster"))
+        if not regs:
+            continue
+        rows, cols = union_window(regs, frame.shape, halo=0)
+        if rows.stop <= rows.start:
+            continue
+        bright = bright_mask(frame, background, bright_threshold, rows, cols)
+        out[k] = cluster_size(bright, regs, mn, origin=(rows.start, cols.start))
+    return out

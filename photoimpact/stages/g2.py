@@ -46,9 +46,10 @@ gaps between them and under the bright part of the light. :func:`region_forces`
 subtracts the floor of every patch, inverts the curve as an odd function (a
 noise-only patch then averages to zero force) and sets to zero the patches whose
 G^2 is within ``dead_zone_sigmas`` standard deviations of the noise (the summed
-G^2 of white noise over N pixels has variance ``5.125 s^4 N``, the stencil's
-kernel autocorrelation), which at ~F^4 near zero load would otherwise turn
-noise into force.
+G^2 of white noise over N pixels has variance ``5.125 s^4 N``, from the stencil's
+kernel autocorrelation; about twice that, relative to its mean, when the negative
+values are clipped), which at ~F^4 near zero load would otherwise turn noise into
+force.
 """
 
 from __future__ import annotations
@@ -78,9 +79,16 @@ PATCH_PEAK_LENGTH = 2.0
 G2_SUM_VAR_PER_PX = 2.0 * (G2_PER_NOISE_VARIANCE ** 2 + 2.0 * sum(w * w for w in G2_WEIGHTS))
 #: In units of the floor: var(sum G^2) = this * sum_x floor(x)^2.
 G2_SUM_VAR_PER_FLOOR2 = G2_SUM_VAR_PER_PX / G2_PER_NOISE_VARIANCE ** 2
+#: The same for G^2 of ``max(noise, 0)``: the clipped values' differences are more
+#: strongly correlated; Monte Carlo of unit white noise gives 4.1 (12 x 12 px patches)
+#: to 4.6 (40 x 40 px) (2.0 and 2.2 unclipped, against the formula's 2.28).
+G2_SUM_VAR_PER_FLOOR2_CLIPPED = 4.6
 #: Patches whose floor-subtracted G^2 is within this many noise standard deviations
-#: of zero count as unloaded.
-DEFAULT_DEAD_ZONE_SIGMAS = 2.0
+#: of zero count as unloaded. The summed G^2 of noise is skewed (a sum of squares):
+#: at 2 sigma, 5 % of noise-only patches lie above and 2.4 % below on the synthetic
+#: bed, a net positive force; at 3 sigma the excess is a tenth of that, and a grain
+#: under 0.4 N (G^2 ~ 10 sigma) is still far above it.
+DEFAULT_DEAD_ZONE_SIGMAS = 3.0
 #: Noise of a per-pixel median of N frames relative to one frame's, squared (pi / 2N).
 MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
 #: Level bins of the noise-model fit.
@@ -91,6 +99,11 @@ NOISE_FIT_BINS = 24
 #: the synthetic stacks the dark intruder's edge otherwise leaks ~6 units of G^2
 #: per side into bands starting 1.5 px out (more than a 1 N chain gives).
 CLIP_NEGATIVE = True
+#: Patches: a peak of the smoothed profile gets its own patch when it stands this
+#: many noise standard deviations above zero.
+PATCH_PEAK_SIGMAS = 3.0
+#: Tilt grid [rad] on which :func:`vertical_force` evaluates the sides' normals.
+VERTICAL_GRID_RAD = 1.0e-3
 #: Patch methods of :func:`region_forces`.
 PATCH_METHODS = ("peaks", "tiles", "region")
 
@@ -187,31 +200,37 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, flo
 
 
 @njit(cache=True, nogil=True)
-def _segment(prof, patch_len, smooth_len, min_sep, peak_len, bounds):
+def _segment(prof, var, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, bounds):
     """Cut a profile into patches; writes bin boundaries into ``bounds``, returns their count.
 
-    Patches are [bounds[k], bounds[k+1]). Each peak of the smoothed profile (peaks
-    closer than ``min_sep`` bins keep the higher) gets a patch ``peak_len`` long
-    centred on it, shortened to the minimum of the profile towards a neighbouring
-    peak when they are closer; the stretches between peak patches are cut into
-    pieces of at most ``patch_len``.
+    Patches are [bounds[k], bounds[k+1]). Each peak of the smoothed profile that
+    stands ``peak_sigmas`` noise standard deviations above zero (``var``: the noise
+    variance of each bin; peaks closer than ``min_sep`` bins keep the higher) gets a
+    patch ``peak_len`` long centred on it, shortened to the minimum of the profile
+    towards a neighbouring peak when they are closer; the stretches between peak
+    patches are cut into pieces of at most ``patch_len``. (Centring patches on
+    peaks of pure noise would bias them upwards.)
     """
     n = prof.shape[0]
     half = max(int(smooth_len // 2), 0)
     ps = np.empty(n)
+    sd = np.empty(n)
     for k in range(n):
         lo, hi = max(0, k - half), min(n, k + half + 1)
         s = 0.0
+        v = 0.0
         for q in range(lo, hi):
             s += prof[q]
+            v += var[q]
         ps[k] = s / (hi - lo)
-    # local maxima (plateaus count once, at their first bin), above zero
+        sd[k] = math.sqrt(v) / (hi - lo)
+    # local maxima (plateaus count once, at their first bin), significant
     cand = np.empty(n, np.int64)
     nc = 0
     for k in range(n):
         left = ps[k - 1] if k > 0 else -np.inf
         right = ps[k + 1] if k < n - 1 else -np.inf
-        if ps[k] > 0.0 and ps[k] > left and ps[k] >= right:
+        if ps[k] > peak_sigmas * sd[k] and ps[k] > 0.0 and ps[k] > left and ps[k] >= right:
             cand[nc] = k
             nc += 1
     order = np.argsort(-ps[cand[:nc]])
@@ -412,7 +431,8 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
     return prof, flo, flo2, float(total)
 
 
-def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks") -> np.ndarray:
+def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks",
+                 noise_var=None) -> np.ndarray:
     """Boundaries of the grain-sized patches along a G^2 profile (1-px bins).
 
     Parameters
@@ -421,6 +441,9 @@ def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks") ->
         G^2 per bin (after the noise floor).
     patch_px : float
         Patch length [px] (about one grain diameter).
+    noise_var : ndarray (n_bins,), optional
+        Noise variance of each bin's G^2; peaks must stand
+        :data:`PATCH_PEAK_SIGMAS` of it above zero (default: no noise).
     method : str
         ``"peaks"``: patches centred on the profile's peaks (module docstring);
         ``"tiles"``: fixed tiles of ``patch_px`` from the start of the arc;
@@ -443,10 +466,11 @@ def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks") ->
     if method != "peaks":
         raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
     bounds = np.empty(n + 2, np.int64)
-    m = _segment(np.ascontiguousarray(profile, float), float(patch_px),
+    var = np.zeros(n) if noise_var is None else np.ascontiguousarray(noise_var, float)
+    m = _segment(np.ascontiguousarray(profile, float), var, float(patch_px),
                  float(PATCH_SMOOTH_FRACTION * patch_px),
                  float(PATCH_MIN_PEAK_SEPARATION * patch_px),
-                 float(PATCH_PEAK_LENGTH * patch_px), bounds)
+                 float(PATCH_PEAK_LENGTH * patch_px), float(PATCH_PEAK_SIGMAS), bounds)
     return np.unique(bounds[:m])
 
 
@@ -493,6 +517,7 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         patch_px = conv.patch_px
     if conv.has_curve and (patch_px is None or not patch_px > 0):
         raise ValueError("patch_px is needed for the calibration curve")
+    var_per_floor2 = G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2
     out = {}
     for name in names:
         region = regions.get(name)
@@ -506,13 +531,13 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
                                                    clip_negative=clip_negative)
         signal = prof - flo
         if conv.has_curve and method != "region":
-            bounds = patch_bounds(signal, patch_px, method)
+            bounds = patch_bounds(signal, patch_px, method, noise_var=var_per_floor2 * flo2)
         else:
             bounds = np.array([0, len(signal)])
         csum = np.concatenate([[0.0], np.cumsum(signal)])
         g_patch = csum[bounds[1:]] - csum[bounds[:-1]]
         c2 = np.concatenate([[0.0], np.cumsum(flo2)])
-        sd = np.sqrt(G2_SUM_VAR_PER_FLOOR2 * (c2[bounds[1:]] - c2[bounds[:-1]]))
+        sd = np.sqrt(var_per_floor2 * (c2[bounds[1:]] - c2[bounds[:-1]]))
         g_eff = np.where(np.abs(g_patch) <= dead_zone_sigmas * sd, 0.0, g_patch)
         f_patch = conv.force(g_eff)
         force = float(f_patch.sum())
@@ -620,8 +645,9 @@ def g2_floor_map(static, illumination, noise: NoiseModel, *, static_variance_fac
 
     Notes
     -----
-    For ``clip_negative`` the floor is that of ``max(n1, 0) - max(n2, 0)`` for
-    independent Gaussians: ``E = s^2 (1 - 1/pi)`` per difference instead of ``2 s^2``.
+    For ``clip_negative`` each squared difference ``(max(n1, 0) - max(n2, 0))^2`` of
+    independent centred Gaussians has the mean ``(v1 + v2)/2 - sqrt(v1 v2)/pi``
+    instead of ``v1 + v2``.
     """
     var = noise.variance(np.asarray(static, np.float64)) * (1.0 + static_variance_factor)
     var /= np.asarray(illumination, np.float64) ** 2
@@ -630,10 +656,14 @@ def g2_floor_map(static, illumination, noise: NoiseModel, *, static_variance_fac
     acc = np.zeros((h, w))
     wh, wv, w1, w2 = G2_WEIGHTS
     for (dr, dc), wt in (((0, 1), wh), ((1, 0), wv), ((1, 1), w1), ((1, -1), w2)):
-        acc += wt * (pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
-                     + pad[1 - dr:1 - dr + h, 1 - dc:1 - dc + w])
-    if clip_negative:
-        acc *= (1.0 - 1.0 / math.pi) / 2.0
+        va = pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        vb = pad[1 - dr:1 - dr + h, 1 - dc:1 - dc + w]
+        if clip_negative:
+            # E[(max(a,0) - max(b,0))^2] = (va + vb)/2 - sqrt(va vb)/pi for
+            # independent centred Gaussians
+            acc += wt * (0.5 * (va + vb) - np.sqrt(va * vb) / math.pi)
+        else:
+            acc += wt * (va + vb)
     return acc.astype(np.float32)
 
 
@@ -688,21 +718,120 @@ def vertical_force(F_left, F_right, F_tip, theta, geom) -> np.ndarray:
     fr = np.broadcast_to(np.asarray(F_right, float), th.shape)
     ft = np.broadcast_to(np.nan_to_num(np.asarray(F_tip, float), nan=0.0), th.shape)
     out = np.full(th.shape, np.nan)
-    cache: dict = {}
-    for k, t in enumerate(th):
-        if not math.isfinite(t):
-            continue
-        key = round(float(t), 4)          # 1e-4 rad: the up-components change by < 1e-4
-        if key not in cache:
-            surf = geom.surface(key, leading_only=False)
-            up = surf.normals[:, 1]       # upward component of the inward normal -n (z down)
-            w = np.clip(surf.cos_phi, 0.0, None) ** 2 * surf.lengths_m
-            comps = []
-            for code in (SECTION_LEFT, SECTION_RIGHT):
-                sel = surf.section == code
-                ws = w[sel] if w[sel].sum() > 0 else surf.lengths_m[sel]
-                comps.append(float((ws * up[sel]).sum() / ws.sum()))
-            cache[key] = comps
-        cl, cr = cache[key]
-        out[k] = fl[k] * cl + fr[k] * cr + ft[k]
+    ok = np.isfinite(th)
+    if not ok.any():
+        return out if np.ndim(theta) else out[0]
+    # the up-components on a grid of tilts, interpolated (smooth in theta: the error of
+    # a 1 mrad grid is ~1e-7); geom.surface is too slow to call per frame
+    lo, hi = float(th[ok].min()), float(th[ok].max())
+    grid = np.linspace(lo, hi, max(2, int(math.ceil((hi - lo) / VERTICAL_GRID_RAD)) + 1))
+    comps = np.zeros((len(grid), 2))
+    for k, t in enumerate(grid):
+        surf = geom.surface(float(t), leading_only=False)
+        up = surf.normals[:, 1]       # upward component of the inward normal -n (z down)
+        w = np.clip(surf.cos_phi, 0.0, None) ** 2 * surf.lengths_m
+        for j, code in enumerate((SECTION_LEFT, SECTION_RIGHT)):
+            sel = surf.section == code
+            ws = w[sel] if w[sel].sum() > 0 else surf.lengths_m[sel]
+            comps[k, j] = float((ws * up[sel]).sum() / ws.sum())
+    cl = np.interp(th[ok], grid, comps[:, 0])
+    cr = np.interp(th[ok], grid, comps[:, 1])
+    out[ok] = fl[ok] * cl + fr[ok] * cr + ft[ok]
     return out if np.ndim(theta) else out[0]
+
+
+@dataclass
+class FrameForces:
+    """Photoelastic forces of a run of frames (one value per frame, NaN where none).
+
+    Attributes
+    ----------
+    F_left_N, F_right_N, F_tip_N : ndarray
+        Region forces [N] (``F_tip_N`` all NaN for a nose without a tip).
+    F_z_N : ndarray
+        Upward component of their sum [N], patch by patch (:func:`region_forces`).
+    g2_left, g2_right, g2_tip : ndarray
+        Raw summed G^2 of the regions.
+    out_of_range : ndarray of bool
+        Some patch above the calibrated range in that frame.
+    coverage : ndarray
+        Smallest coverage of the force regions (< 1: partly out of the frame).
+    """
+
+    F_left_N: np.ndarray
+    F_right_N: np.ndarray
+    F_tip_N: np.ndarray
+    F_z_N: np.ndarray
+    g2_left: np.ndarray
+    g2_right: np.ndarray
+    g2_tip: np.ndarray
+    out_of_range: np.ndarray
+    coverage: np.ndarray
+
+
+def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
+                 grain_diameter_m: float, background, calibration, g2_floor=None,
+                 margin_px: float | None = None, method: str = "peaks",
+                 dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
+                 clip_negative: bool = CLIP_NEGATIVE) -> FrameForces:
+    """Regions, flattening and forces for a run of frames (e.g. one chunk).
+
+    For each frame the regions are placed from its pose, only their window is
+    flattened, and :func:`region_forces` measures them.
+
+    Parameters
+    ----------
+    frames : sequence of ndarray (H, W)
+        The frames (any dtype), e.g. a chunk from :meth:`FrameStack.chunks`.
+    u_px, r_px, theta_rad : array_like
+        Pose of each frame (NaN: no forces).
+    geom : IntruderGeometry
+    m_per_px, grain_diameter_m : float
+    background : photoimpact.stages.flatten.Background
+    calibration : G2ToForce or Photoelastic
+    g2_floor : ndarray (H, W) or float, optional
+        Noise floor map (:func:`g2_floor_map`); default 0.
+    margin_px : float, optional
+        Gap between outline and regions; default
+        :data:`photoimpact.regions.DEFAULT_MARGIN_PX`.
+    method, dead_zone_sigmas, clip_negative
+        See :func:`region_forces`.
+
+    Returns
+    -------
+    FrameForces
+    """
+    from ..regions import DEFAULT_MARGIN_PX, region_template, union_window
+    from .flatten import flatten
+
+    conv = calibration if isinstance(calibration, G2ToForce) else G2ToForce(calibration)
+    tpl = region_template(geom, m_per_px, grain_diameter_m,
+                          DEFAULT_MARGIN_PX if margin_px is None else margin_px)
+    names = ("left", "right", "tip") if geom.has_tip else ("left", "right")
+    n = len(u_px)
+    cols = {k: np.full(n, np.nan) for k in ("l", "r", "t", "z", "gl", "gr", "gt", "cov")}
+    oor = np.zeros(n, bool)
+    floor_map = None if g2_floor is None or np.ndim(g2_floor) == 0 else g2_floor
+    floor_val = 0.0 if g2_floor is None or np.ndim(g2_floor) != 0 else float(g2_floor)
+    for k in range(n):
+        frame = frames[k]
+        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape, names)
+        if not regs:
+            continue
+        rows, cw = union_window(regs, frame.shape)
+        if rows.stop <= rows.start:
+            continue
+        flat = flatten(frame, background, rows, cw)
+        fl = floor_map[rows, cw] if floor_map is not None else floor_val
+        out = region_forces(flat, regs, conv, origin=(rows.start, cw.start), g2_floor=fl,
+                            method=method, dead_zone_sigmas=dead_zone_sigmas,
+                            clip_negative=clip_negative, names=names)
+        for key, g2key, name in (("l", "gl", "left"), ("r", "gr", "right"), ("t", "gt", "tip")):
+            if name in out:
+                cols[key][k] = out[name].force_N
+                cols[g2key][k] = out[name].g2_sum
+        cols["z"][k] = float(np.nansum([o.fz_up_N for o in out.values()]))
+        oor[k] = any(o.out_of_range for o in out.values())
+        cols["cov"][k] = min(o.coverage for o in out.values())
+    return FrameForces(cols["l"], cols["r"], cols["t"], cols["z"], cols["gl"], cols["gr"],
+                       cols["gt"], oor, cols["cov"])

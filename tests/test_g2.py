@@ -1,0 +1,272 @@
+"""G^2 stencil, forces per grain-sized patch, noise floor, and F_z against the synthetic truth."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import tifffile
+from scipy import signal
+
+from photoimpact.calibration import fit_calibration
+from photoimpact.geometry import IntruderGeometry
+from photoimpact.regions import regions_for_frame, union_window
+from photoimpact.scene import Photoelastic, load_scene
+from photoimpact.stages.flatten import estimate_background
+from photoimpact.stages.g2 import (G2_SUM_VAR_PER_FLOOR2, MEDIAN_VARIANCE_FACTOR, G2ToForce,
+                                   NoiseModel, fit_noise_model, frame_forces, g2_floor_map,
+                                   g2_image, patch_bounds, region_forces, region_g2_profile,
+                                   vertical_force)
+
+M_PER_PX = 5.0e-4
+GRAIN_M = 0.0052
+
+
+# ---------------------------------------------------------------------------- stencil
+
+def test_stencil_on_analytic_images():
+    rr, cc = np.mgrid[0:20, 0:30].astype(float)
+    a, b = 0.7, -1.3
+    # a plane: every direction's derivative is exact, G2 = 2 (a^2 + b^2)
+    assert np.allclose(g2_image(a * cc + b * rr + 5.0), 2 * (a * a + b * b), rtol=1e-14)
+    # u^2: dh = d1 = -d2 = 4u, G2 = 16u^2/4 + 2 * 16u^2/8 = 8u^2
+    assert np.allclose(g2_image(cc ** 2), 8 * cc[1:-1, 1:-1] ** 2, rtol=1e-14)
+    # a single bright pixel: its four neighbours across get 1/4, the diagonals 1/8
+    img = np.zeros((5, 5))
+    img[2, 2] = 2.0
+    g = g2_image(img)
+    assert g[0, 1] == 1.0 and g[1, 0] == 1.0 and g[0, 0] == 0.5 and g[1, 1] == 0.0
+
+
+@pytest.mark.parametrize("dtype,top", [(np.uint16, 65535), (np.uint8, 255), (np.uint16, 4095)])
+def test_stencil_is_exact_on_saturated_integer_frames(dtype, top):
+    """A saturated edge: 0.5 top^2, which wraps around in the frame's own integer type."""
+    img = np.zeros((6, 8), dtype)
+    img[:, 4:] = top
+    g = g2_image(img)
+    expect = 0.25 * top ** 2 + 2 * 0.125 * top ** 2
+    assert g.dtype == np.float64
+    assert np.array_equal(g[:, 2], np.full(4, expect)) and np.array_equal(g[:, 3], g[:, 2])
+    assert np.array_equal(g[:, [0, 1, 4, 5]], np.zeros((4, 4)))
+    naive = ((img[1:-1, 2:] - img[1:-1, :-2]) ** 2 // 4)        # what integer codes do
+    assert naive[0, 2] != 0.25 * top ** 2                         # wrapped
+    assert np.allclose(g2_image(img.astype(np.float32)), expect * (g > 0), rtol=1e-7)
+
+
+def test_float32_and_float64_agree():
+    rng = np.random.default_rng(0)
+    img = rng.normal(0, 1, (64, 64))
+    g64, g32 = g2_image(img), g2_image(img.astype(np.float32))
+    assert g32.dtype == np.float32
+    assert np.allclose(g32, g64, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_region_sum_equals_image_sum_on_the_mask(paper_triangle, clip):
+    """Only region pixels are computed, and they match the whole-image stencil."""
+    geom = paper_triangle(1.5)
+    rng = np.random.default_rng(1)
+    flat = rng.normal(0, 1, (584, 256)).astype(np.float32)
+    regs = regions_for_frame(geom, 127.3, 150.2, 0.05, M_PER_PX, GRAIN_M, flat.shape)
+    full = np.zeros(flat.shape)
+    full[1:-1, 1:-1] = g2_image(np.maximum(flat, 0) if clip else flat)
+    rows, cols = union_window({n: regs[n] for n in ("left", "right", "tip")}, flat.shape)
+    for name in ("left", "right", "tip"):
+        reg = regs[name]
+        prof, flo, flo2, total = region_g2_profile(flat[rows, cols], reg,
+                                                   (rows.start, cols.start), g2_floor=0.5,
+                                                   clip_negative=clip)
+        expect = full[reg.rows, reg.cols][reg.mask].sum()
+        assert total == pytest.approx(expect, rel=1e-6) and prof.sum() == pytest.approx(total)
+        assert flo.sum() == pytest.approx(0.5 * reg.n_px) and flo2.sum() == pytest.approx(
+            0.25 * reg.n_px)
+    reg = regs["left"]
+    with pytest.raises(ValueError):          # a window without the halo
+        region_g2_profile(flat[reg.rows, reg.cols], reg, (reg.rows.start, reg.cols.start))
+
+
+# ---------------------------------------------------------------------------- patches
+
+def test_patches_keep_each_grain_whole():
+    """Bumps one grain wide land in one patch each; empty stretches are cut ~1 grain long."""
+    x = np.arange(170) + 0.5
+    patch = 10.4
+    prof = sum(h * np.exp(-0.5 * ((x - c) / 3.0) ** 2) for c, h in ((40, 5.0), (52, 1.0),
+                                                                     (120, 30.0)))
+    b = patch_bounds(prof, patch)
+    assert b[0] == 0 and b[-1] == len(prof) and np.all(np.diff(b) > 0)
+    which = np.searchsorted(b, [40, 52, 120], side="right") - 1
+    for c, k, half in zip((40, 52, 120), which, (3, 3, 6)):
+        lo, hi = b[k], b[k + 1]
+        assert lo <= c - half and c + half <= hi      # the bump's core is inside
+    assert len(set(which)) == 3                       # 12 px apart: two grains, two patches
+    assert np.diff(b).max() <= 2.0 * patch + 1
+    tiles = patch_bounds(prof, patch, "tiles")
+    assert np.ptp(np.diff(tiles)) <= 1 and len(tiles) - 1 == round(170 / patch)
+    assert patch_bounds(prof, patch, "region").tolist() == [0, 170]
+
+
+def test_inverse_calibration_curve():
+    g = np.array([0.05, 0.4, 2.3, 12.0, 50.0, 140.0])
+    f = np.array([0.3, 0.48, 0.75, 1.2, 1.9, 3.0])
+    conv = G2ToForce(Photoelastic(newton_per_g2=0.02, curve_g2=tuple(g), curve_force_N=tuple(f),
+                                  g2_range=(0.05, 140.0), patch_px=10.4))
+    assert np.allclose(conv.force(g), f, rtol=1e-12)
+    grid = np.linspace(0, 200, 2001)
+    out = conv.force(grid)
+    assert np.all(np.diff(out) > 0) and out[0] == 0.0
+    assert np.allclose(conv.force(-grid), -out)                     # odd: noise averages out
+    slope = (f[-1] - f[-2]) / (g[-1] - g[-2])
+    assert conv.force(180.0) == pytest.approx(3.0 + 40.0 * slope)   # along the last secant
+    lin = G2ToForce(Photoelastic(newton_per_g2=0.02))
+    assert lin.force(50.0) == pytest.approx(1.0) and not lin.has_curve
+
+
+# ---------------------------------------------------------------------------- noise
+
+def test_noise_model_and_floor_map():
+    """Poisson-Gaussian frames: the model, the floor map and the patch-sum variance."""
+    rng = np.random.default_rng(4)
+    h, w = 120, 160
+    rr, cc = np.mgrid[0:h, 0:w]
+    illum = 400.0 * (1 + 0.25 * np.cos(cc / 50.0) * np.sin(rr / 40.0))
+    scene = 100.0 + illum * (0.4 + 0.6 * (np.sin(cc / 3.1) * np.cos(rr / 2.7) > 0))
+    gain, read = 0.25, 6.0           # variance = read^2 + gain (counts - offset)
+
+    def frames(n):
+        var = read ** 2 + gain * (scene - 100.0)
+        return scene + rng.normal(0, 1, (n, h, w)) * np.sqrt(var)
+
+    model = fit_noise_model(frames(12))
+    assert model.gain == pytest.approx(gain, rel=0.05)
+    assert model.variance(scene).mean() == pytest.approx((read ** 2 + gain * (scene - 100)).mean(),
+                                                         rel=0.03)
+    static = np.median(frames(31), axis=0)
+    floor = g2_floor_map(static, illum, model, static_variance_factor=MEDIAN_VARIANCE_FACTOR / 31,
+                         clip_negative=False)
+    sums, g2s = [], []
+    for f in frames(20):
+        g = g2_image((f - static) / illum)
+        g2s.append(g.mean())
+        sums.append(g[20:32, 20:32].sum())
+    assert np.mean(g2s) == pytest.approx(floor[1:-1, 1:-1].mean(), rel=0.03)
+    # the patch sum's noise: at most the large-patch formula, within edge effects
+    pred = math.sqrt(G2_SUM_VAR_PER_FLOOR2 * (floor[21:33, 21:33] ** 2).sum())
+    assert 0.6 * pred < np.std(sums) < 1.2 * pred
+    clipped = g2_floor_map(static, illum, model, static_variance_factor=MEDIAN_VARIANCE_FACTOR / 31,
+                           clip_negative=True)
+    f = frames(1)[0]
+    meas = g2_image(np.maximum((f - static) / illum, 0)).mean()
+    assert meas == pytest.approx(clipped[1:-1, 1:-1].mean(), rel=0.05)
+    assert NoiseModel(4.0, 0.5).variance([-100.0, 10.0]).tolist() == [0.0, 9.0]
+
+
+# ---------------------------------------------------------------------------- F_z
+
+def test_vertical_force_uses_each_sides_normal(paper_triangle, paper_ellipse):
+    s = 1.5
+    geom = paper_triangle(s)
+    assert vertical_force(1.0, 0.0, 0.0, 0.0, geom) == pytest.approx(1 / math.sqrt(1 + s * s))
+    th = 0.1
+    left = (s * math.sin(th) + math.cos(th)) / math.sqrt(1 + s * s)
+    right = (-s * math.sin(th) + math.cos(th)) / math.sqrt(1 + s * s)
+    fz = vertical_force([2.0, 0.0], [0.0, 3.0], [0.5, np.nan], [th, th], geom)
+    assert fz == pytest.approx([2 * left + 0.5, 3 * right])
+    # a half-circle nose: cos^2-weighted normal of a quarter circle, 8/(3 pi)
+    circle = paper_ellipse(0.0965 / 2)
+    assert vertical_force(1.0, 0.0, 0.0, 0.0, circle) == pytest.approx(8 / (3 * math.pi),
+                                                                        rel=1e-3)
+
+
+@pytest.fixture(scope="module")
+def synth_stack(tmp_path_factory):
+    """A small synthetic impact (s = 1.5, 4 m/s) with its calibration: 300 x 256, 20 kHz."""
+    from photoimpact.synth.driver import scene_with_overrides, synthesize
+
+    out = tmp_path_factory.mktemp("impact")
+    scene = scene_with_overrides(load_scene("pipelines/triangle_s1.5.toml"), fps=20000.0,
+                                 surface_row=40.0)
+    synthesize(scene, 4.0, 3, out, duration_s=0.02, height_px=300, width_px=256, progress=False)
+    return out
+
+
+def _measure(d, calibration_kind):
+    scene = load_scene(d / "scene.toml")
+    geom = IntruderGeometry(scene.intruder)
+    truth = pd.read_csv(d / "truth.csv")
+    cal = tifffile.imread(d / "calibration.tif")
+    loads = pd.read_csv(d / "calibration.csv").force_N.to_numpy()
+    photo, _ = fit_calibration(cal, loads, grain_diameter_m=scene.bed.grain_diameter_m,
+                               m_per_px=scene.camera.m_per_px, surface_row=scene.bed.surface_row)
+    if calibration_kind == "linear":
+        photo = Photoelastic(newton_per_g2=photo.newton_per_g2)
+    frames = tifffile.imread(d / "frames.tif")
+    impact = int(np.argmax(truth.t_s.to_numpy() >= 0))
+    pre = frames[:impact - 1]
+    bg = estimate_background(pre, surface_row=scene.bed.surface_row)
+    floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(pre),
+                         static_variance_factor=MEDIAN_VARIANCE_FACTOR / len(pre))
+    sel = slice(impact, len(truth))
+    # a test of the force stage: the true pose places the regions
+    ff = frame_forces(frames[sel], truth.u_com_px.to_numpy()[sel],
+                      truth.r_com_px.to_numpy()[sel], truth.theta_rad.to_numpy()[sel],
+                      geom=geom, m_per_px=scene.camera.m_per_px,
+                      grain_diameter_m=scene.bed.grain_diameter_m, background=bg,
+                      calibration=photo, g2_floor=floor)
+    return scene, truth[sel], ff
+
+
+def _lowpassed_slope(fps, measured, true, fast):
+    sos = signal.butter(4, 250.0, fs=fps, output="sos")
+    lm, lt = signal.sosfiltfilt(sos, measured), signal.sosfiltfilt(sos, true)
+    return float((lm[fast] * lt[fast]).sum() / (lt[fast] ** 2).sum()), np.corrcoef(lm, lt)[0, 1]
+
+
+def test_fz_from_g2_matches_the_truth(synth_stack):
+    """Low-passed F_z for v > 2.5 m/s (the paper's photoelastic drag): slope 1 +- 8 %.
+
+    Measured on this stack: 0.995 with the curve per patch, 0.62 with a single
+    newton_per_g2 (benchmarks/bench_g2.py measures it on 584 x 256, 40 kHz stacks).
+    """
+    scene, truth, ff = _measure(synth_stack, "curve")
+    fast = truth.vz_m_s.to_numpy() > 2.5
+    assert fast.sum() > 200
+    slope, corr = _lowpassed_slope(scene.camera.fps, ff.F_z_N, truth.F_z_N.to_numpy(), fast)
+    assert slope == pytest.approx(1.0, abs=0.08)
+    assert corr > 0.95
+    # each section follows its own truth
+    for name in ("left", "right", "tip"):
+        meas = getattr(ff, f"F_{name}_N")
+        true = truth[f"F_{name}_N"].to_numpy()
+        assert np.corrcoef(meas, true)[0, 1] > 0.75, name
+        assert meas[fast].mean() == pytest.approx(true[fast].mean(), rel=0.2), name
+    assert np.allclose(vertical_force(ff.F_left_N, ff.F_right_N, ff.F_tip_N,
+                                      truth.theta_rad.to_numpy(),
+                                      IntruderGeometry(scene.intruder)), ff.F_z_N, atol=1e-6)
+    # one linear factor for every region misreads the force badly
+    _, _, ff_lin = _measure(synth_stack, "linear")
+    slope_lin, _ = _lowpassed_slope(scene.camera.fps, ff_lin.F_z_N, truth.F_z_N.to_numpy(), fast)
+    assert slope_lin < 0.8 and abs(slope_lin - 1) > 3 * abs(slope - 1)
+
+
+def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
+    """Pre-impact bed: noise only; the floor and the dead zone leave no force."""
+    scene = load_scene(synth_stack / "scene.toml")
+    geom = IntruderGeometry(scene.intruder)
+    frames = tifffile.imread(synth_stack / "frames.tif", key=range(0, 40))
+    bg = estimate_background(frames[:30], surface_row=scene.bed.surface_row)
+    floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(frames[:30]),
+                         static_variance_factor=MEDIAN_VARIANCE_FACTOR / 30)
+    photo = Photoelastic(newton_per_g2=0.02, curve_g2=(0.05, 0.4, 2.3, 12.0),
+                         curve_force_N=(0.3, 0.48, 0.75, 1.2), g2_range=(0.05, 12.0),
+                         patch_px=10.4)
+    # an imaginary intruder deep in the unloaded bed
+    n = 10
+    ff = frame_forces(frames[30:40], np.full(n, 127.0), np.full(n, 120.0), np.zeros(n),
+                      geom=geom, m_per_px=M_PER_PX, grain_diameter_m=GRAIN_M, background=bg,
+                      calibration=photo, g2_floor=floor)
+    assert np.abs(ff.F_z_N).max() < 0.35 and abs(ff.F_z_N.mean()) < 0.05
+    res = region_forces(np.zeros((600, 300), np.float32),
+                        regions_for_frame(geom, 127.0, 120.0, 0.0, M_PER_PX, GRAIN_M, (584, 256)),
+                        photo)
+    assert all(r.force_N == 0.0 and r.n_patches >= 1 for r in res.values())
