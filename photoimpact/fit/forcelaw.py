@@ -286,7 +286,10 @@ def fit_force_law(samples: list[TrajectorySamples], mass_kg: float, gravity_m_s2
             n_few += 1
             continue
         v2 = v2_mean[use, b]
-        if float(np.ptp(v2)) < min_v2_range_m2_s2:
+        # identical v^2 give no slope whatever the threshold (the centred regressor
+        # would be the rounding of their mean: h = 0 with a zero error)
+        spread = float(np.ptp(v2))
+        if spread < min_v2_range_m2_s2 or spread <= 0.0:
             n_spread += 1
             continue
         f, h, f_err, h_err = linear_fit(v2, load_mean[use, b])
@@ -301,7 +304,8 @@ def fit_force_law(samples: list[TrajectorySamples], mass_kg: float, gravity_m_s2
                             "trajectories")
     if n_spread:
         law.messages.append(f"{n_spread} depth bin(s) left out: no spread of v^2 across the "
-                            f"trajectories (range < {min_v2_range_m2_s2:g} m^2/s^2; give "
+                            f"trajectories (range < {min_v2_range_m2_s2:g} m^2/s^2 or all "
+                            "equal; give "
                             "trajectories of different impact speeds)")
     if len(law.z_m) == 0:
         law.messages.append("no depth bin could be fitted: f(z), h(z) and h0 are unknown")
