@@ -270,8 +270,9 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
     noise = tilt_noise_rad(th)
     floor = max(p.theta_floor_rad, p.noise_factor * noise)
     out.theta_noise_rad, out.floor_rad = noise, floor
-    # the last sign change between non-zero samples (exact zeros are below any floor)
-    nonzero = np.flatnonzero(th != 0.0)
+    # the last sign change between samples above the floor: those below it (exact
+    # zeros, 1e-12 rad) are never fitted, and their sign is noise
+    nonzero = np.flatnonzero(abs_th > floor)
     sign = np.sign(th[nonzero])
     change = np.flatnonzero(sign[1:] != sign[:-1])
     start = int(nonzero[change[-1] + 1]) if len(change) else 0
