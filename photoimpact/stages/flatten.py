@@ -46,7 +46,9 @@ Method
    its profile likelihood (bounded scalar search). Two materials of different
    brightness under an uneven light identify it (the dark intruder and the gaps
    most strongly: a wrong black level bends their levels against the lit
-   background's); with one material it is taken as given (default 0). The fit
+   background's); with one material, or when the profile's curvature gives a
+   standard error above ``BLACK_LEVEL_MAX_SE_FRACTION`` of the grain level, it
+   is taken as given (default 0, with a warning). The fit
    is robust: outliers are first sought against a plane, with concentration
    steps on the better half of each material's blocks (least trimmed squares,
    which a third of outlying blocks cannot mislead), then blocks beyond
@@ -59,10 +61,11 @@ Method
    does not depend on the black level, so that a calibration stack and an
    impact stack of one set-up share it even when their black levels are found
    with different errors (in a bed without visible gaps the unit is the grain
-   level above black). On the synthetic world's stacks
-   (light varying by +-25 %) it follows the true light to 1-2 % r.m.s. and finds
-   the black level to a few counts; only the last pixels of the frame's corners,
-   where the polynomial extrapolates, may be off by up to 5-10 %.
+   level above black). On the synthetic world's stacks (light varying by
+   +-25 %) it follows the true light to 1-2 % r.m.s. and finds the black level
+   to a few counts with a dark intruder in view (to ~20 counts of 100 without
+   one, from grains, gaps and lit background alone); only the last pixels of the
+   frame's corners, where the polynomial extrapolates, may be off by 5-10 %.
 3. **Flattening.** ``flattened = (frame - static) / illumination`` in float32
    for any input dtype (no integer arithmetic, so no overflow). Unloaded grains
    give 0 plus noise; a grain lit by its load gives its brightening in units of
