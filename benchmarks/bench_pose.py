@@ -124,8 +124,9 @@ def main() -> int:
         r = _evaluate(run, frames, bg, {})
         mm = scene.camera.m_per_px * 1e3
         print(f"visible {r['visible']}/{r['frames']}, partly out {r['partly_out']}")
-        print(f"x RMS {r['rms_x_px']:.4f} px ({r['rms_x_px'] * mm:.4f} mm), max {r['max_x_px']:.3f} px")
-        print(f"z RMS {r['rms_z_px']:.4f} px ({r['rms_z_px'] * mm:.4f} mm), max {r['max_z_px']:.3f} px")
+        for c in ("x", "z"):
+            print(f"{c} RMS {r[f'rms_{c}_px']:.4f} px ({r[f'rms_{c}_px'] * mm:.4f} mm), "
+                  f"max {r[f'max_{c}_px']:.3f} px")
         print(f"theta RMS {r['rms_theta_deg']:.4f} deg, max {r['max_theta_deg']:.3f} deg")
         if "impact_error" in r:
             print("impact:", r["impact_error"])
@@ -163,7 +164,8 @@ def main() -> int:
                 if n_probes is not None:
                     pose_mod.DEFAULT_N_PROBES = saved
             imp = (f"{r.get('impact_err_frames', math.nan):+7.3f} "
-                   f"{r.get('v0_err_pct', math.nan):+7.3f} {r.get('t_stop_err_ms', math.nan):+8.3f}")
+                   f"{r.get('v0_err_pct', math.nan):+7.3f} "
+                   f"{r.get('t_stop_err_ms', math.nan):+8.3f}")
             print(f"{name:34s} {r['ms_per_frame']:7.4f} {r['rms_x_px']:7.4f} {r['rms_z_px']:7.4f} "
                   f"{r['rms_theta_deg']:7.4f} {imp}")
     if not args.keep:

@@ -5,64 +5,89 @@ dark or bright pixels) and the tilt ``theta`` [rad] (SPEC.md sign). It is found 
 fitting the known outline (:class:`~photoimpact.geometry.IntruderGeometry`) to the
 intensity edges of the frame:
 
-1. **Outline probes.** Points are spread at equal arc length along the outline
-   (``point_spacing_px`` apart), leaving out corners and the rounded tip, where the
-   edge has no single normal. Each carries its outward normal.
-2. **Edge profiles.** For a trial pose, the frame is sampled (bilinear,
-   :func:`cv2.remap`) along each probe's normal at whole-pixel offsets
-   ``-K..K``. The two innermost samples give the intruder's level ``a``, the two
-   outermost the local outside level ``b``; both are local, so a smooth uneven
-   illumination cancels. The sub-pixel edge offset is the *area* estimate
-   ``e = (K - 1.5) - sum_j (p_j - a) / (b - a)`` over the central samples: for a
-   straight edge it is exactly the position where the (anti-aliased, optically or
-   motion blurred) profile is half way between the two levels, i.e. the 50 % point,
-   and, unlike a threshold crossing, it has no bias that depends on where the edge
-   falls between two pixel centres. The 50 % crossing of the same profile is also
-   located; a probe whose two estimates disagree, whose contrast has the wrong sign
-   for the scene's ``appearance`` or is far below the frame's typical contrast (a dark
-   gap between grains next to a dark intruder, a bright loaded grain next to a bright
-   one), is dropped.
-3. **Robust Gauss-Newton.** The offsets are the residuals of the outline's rigid
+1. **Outline probes.** About ``DEFAULT_N_PROBES`` points at equal arc length along
+   the outline, leaving out corners and the rounded tip, where the edge has no
+   single normal. Each carries its outward normal.
+2. **Edge profiles.** For a trial pose, the frame is sampled (bilinear) along each
+   probe's normal at whole-pixel offsets ``-K..K`` (``K = 3``). The two innermost
+   samples give the intruder's level ``a``, the two outermost the local outside
+   level ``b``; both are local, so a smooth uneven illumination cancels. The
+   sub-pixel edge offset is the *area* estimate ``e = 1.5 - sum_j (p_j - a) /
+   (b - a)`` over the three central samples: for a straight edge it is exactly the
+   position where the (anti-aliased, optically or motion blurred) profile is half
+   way between the two levels, i.e. the 50 % point, and, unlike a threshold
+   crossing, it has no bias that depends on where the edge falls between two pixel
+   centres. The 50 % crossing of the same profile is also located; a probe whose two
+   estimates disagree, whose contrast has the wrong sign for the scene's
+   ``appearance`` or is below ``MIN_CONTRAST_SIGMAS`` times the image noise (a dark
+   gap between grains next to a dark intruder, a bright loaded grain next to a
+   bright one), is dropped, and so is a probe whose first pixels outside straddle
+   the bed surface line (which the optics blur into the edge).
+3. **Against the unloaded scene.** In the bed, grains and gaps just outside the
+   edge make ``b`` a poor guess of what lies right at the edge. When a
+   :class:`~photoimpact.stages.flatten.Background` is given, its static scene
+   ``B`` (the median of the pre-impact frames) models the profile instead:
+   ``p_j = a + (B_j - a) o(j - e)``, ``o`` a blurred-step template; one
+   Gauss-Newton step gives ``e``, weighted by ``sum_j (B_j - a)^2 o'_j^2``, so a
+   dark gap behind the edge counts little instead of pulling it. It is used only
+   where ``B`` matches the frame outside the edge, differs from the intruder inside
+   it (above the bed the pre-impact median may still show the falling intruder),
+   and fits the profile within the noise (no loaded or moved grain).
+4. **Robust Gauss-Newton.** The offsets are the residuals of the outline's rigid
    motion: ``e_i = n_i . (du, dr) + dtheta * n_i . d p_i / d theta``. The 3 x 3
-   normal equations are solved with Huber weights re-estimated from the residuals'
-   median absolute deviation (IRLS), which takes out probes dragged by grain
-   texture or by force chains touching the nose; each probe is weighted by its
-   contrast squared (its edge noise goes as 1 / contrast), so the low-contrast
-   probes next to grains count less than those against the lit background. The
-   frame is re-sampled at the new pose and the fit repeated.
-4. **Tracking.** Each frame starts from the extrapolation of the previous frames;
-   frames are processed in batches, all numpy work vectorised over the batch. The
-   first frame (or the first after the intruder was lost) is found by a coarse
-   search: the largest dark (bright) blob of a downsampled frame is matched to the
-   outline by point-to-line ICP, and only that initial guess comes from the blob.
-5. **Visibility.** Probes whose profile leaves the frame are not used; a frame in
+   normal equations are solved with inverse-variance weights (contrast^2 / 5.25
+   for the area estimate, the template information for the static model) and Huber
+   weights on the standardised residuals, rescaled from their median absolute
+   deviation (IRLS); this takes out probes dragged by grain texture or by force
+   chains touching the nose. The prediction from the previous frames is a weak
+   prior, which holds what the visible probes leave open (the depth of a flat
+   bottom crossing the surface line while only vertical walls are measured). The
+   frame is re-sampled at the new pose while the step is larger than
+   ``SETTLED_STEP_PX``.
+5. **Tracking.** Each frame starts from the linear extrapolation of the previous
+   frames, in batches whose length keeps the extrapolation error within the fine
+   profiles' reach for an acceleration up to ``max_accel_m_s2``. The per-probe
+   work of a batch is one compiled loop (numba). The first frame (or the first
+   after the intruder was lost) is found by a coarse search: smooth, uniformly dark
+   (bright) blobs of a downsampled frame are matched to the outline by
+   point-to-line ICP, and the candidates are refined with wide capture profiles;
+   the blob gives only the initial guess.
+6. **Visibility.** Probes whose profile leaves the frame are not used; a frame in
    which part of the outline lies outside the image is flagged ``partly_out``. A
-   frame where no blob of at least ``min_visible_fraction`` of the intruder's area
-   is found, or where the fit does not hold (too few consistent probes, a pose that
-   the visible probes do not fix), has a NaN pose and ``visible = False``.
+   frame without the intruder, or whose visible probes do not fix the pose to
+   ``max_pose_sigma_px`` / ``max_theta_sigma_rad`` (e.g. only a circular nose in
+   view, whose rotation about its centre is invisible), has a NaN pose and
+   ``visible = False``.
 
 :func:`find_impact` gives the impact instant (``t_s = 0``): the lowest point of
-the tilted outline reaches ``bed.surface_row``; :func:`find_stop` the instant after
-which the intruder stays at rest.
+the tilted outline reaches ``bed.surface_row``, from the free-fall parabola of the
+frames before; :func:`fit_impact` also gives the speed at impact. :func:`find_stop`
+gives the instant after which the intruder stays at rest.
+
+Accuracy and speed on the paper's camera (256 x 584 px, 0.5 mm/px, 40 kHz) are
+printed by ``benchmarks/bench_pose.py``.
 
 Examples
 --------
 >>> from photoimpact.geometry import IntruderGeometry
->>> track = track_pose(frames, IntruderGeometry(scene.intruder),     # doctest: +SKIP
-...                    scene.camera.m_per_px, scene.intruder.appearance)
->>> impact_frame, t_s = find_impact(track, geom, m_per_px, scene.bed.surface_row,
-...                                 scene.camera.fps)                 # doctest: +SKIP
+>>> geom = IntruderGeometry(scene.intruder)                         # doctest: +SKIP
+>>> track = track_pose(frames, geom, scene.camera.m_per_px,         # doctest: +SKIP
+...                    scene.intruder.appearance, background=bg, fps=scene.camera.fps)
+>>> impact_frame, t_s = find_impact(track, geom, scene.camera.m_per_px,
+...                                 scene.bed.surface_row, scene.camera.fps)  # doctest: +SKIP
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Iterable, Iterator
+from typing import Iterator
 
 import cv2
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
+from scipy.special import erf
 
 from ..errors import InputError
 from ..geometry import IntruderGeometry
@@ -84,8 +109,8 @@ MAX_POINT_SPACING_PX = 8.0
 DEFAULT_CORNER_MARGIN_PX = 3.0
 #: A stretch of outline that turns by more than this within +-corner margin is a corner [deg].
 CORNER_TURN_DEG = 15.0
-#: Half length K of a fine edge profile [px]: 2 level samples on each side plus a
-#: central window of 5 that holds an edge blurred by up to ~1.5 px (optics + motion).
+#: Half length K of a fine edge profile [px]: 2 level samples on each side of a
+#: central window of 3 that holds the edge (blurred by ~1 px: pixel, optics, motion).
 FINE_HALF_WIDTH_PX = 3
 #: Half length of the capture profiles used while the pose may still be off by
 #: several pixels (first iteration of a batch, first detection) [px].
@@ -131,8 +156,11 @@ REJECT_SIGMAS = 4.0
 MIN_RESIDUAL_SCALE_PX = 0.02
 #: IRLS re-weightings per sampling of the frame.
 IRLS_ROUNDS = 2
-#: Fine Gauss-Newton iterations per batch (each one re-samples the frame).
-FINE_ITERATIONS = 2
+#: Fine Gauss-Newton iterations per batch (each one re-samples the frame). One is
+#: enough from a good prediction: the edge estimates are linear in the offset within
+#: the fine window, so a step leaves a few % of the error it corrects; frames whose
+#: step was large get more (``SETTLED_STEP_PX``).
+FINE_ITERATIONS = 1
 #: A frame is converged when the last pose step is below this [px] (and the same
 #: displacement at the outline's extremity for theta); otherwise it is redone.
 CONVERGED_STEP_PX = 0.05
@@ -141,9 +169,9 @@ CONVERGED_STEP_PX = 0.05
 #: fit from settling; such a frame is not reported, see ``converged_step_px``).
 TRACK_STEP_PX = 0.5
 #: Frames whose last step exceeds this [px] get up to ``EXTRA_ITERATIONS`` more fine
-#: iterations, so that the result hardly depends on where the fit started (chunking).
-SETTLED_STEP_PX = 0.005
-EXTRA_ITERATIONS = 2
+#: iterations (alone), so that the result hardly depends on where the fit started.
+SETTLED_STEP_PX = 0.02
+EXTRA_ITERATIONS = 3
 #: Weight of the prediction as a prior of the fit, in units of one median probe:
 #: (0.1 px / 1 px)^2, a probe of ~0.1 px error against a prediction good to ~1 px.
 PRIOR_WEIGHT = 0.01
@@ -159,13 +187,15 @@ MAX_TRACK_SIGMA_PX = 1.0
 #: view, whose rotation about its centre is invisible) are reported as NaN.
 MAX_POSE_SIGMA_PX = 0.1
 MAX_THETA_SIGMA_RAD = math.radians(0.1)
-#: Most frames tracked together in one vectorised batch.
+#: Most frames tracked together in one batch.
 DEFAULT_BATCH_FRAMES = 32
-#: Bound on the intruder's acceleration used to size batches [m/s^2]: the synthetic and
-#: the lab's impacts stop from 2-6 m/s within 5-25 cm (mean deceleration <= ~200 m/s^2,
-#: Clark et al. 2015 Fig. 2); peaks at impact are a few times larger.
+#: Bound on the intruder's acceleration used to size batches [m/s^2]: impacts at
+#: 2-6 m/s stop within 5-25 cm (the synthetic world's range, issue 3), a mean
+#: deceleration below ~200 m/s^2; peaks at impact are a few times larger. A frame
+#: that the prediction misses anyway is redone alone with a capture step.
 DEFAULT_MAX_ACCEL_M_S2 = 800.0
-#: Largest prediction error allowed when sizing a batch [px] (well inside the capture window).
+#: Largest prediction error allowed when sizing a batch with a capture step first [px]
+#: (well inside the capture window); a third of it without (the fine profiles' reach).
 MAX_PREDICTION_ERROR_PX = 1.5
 #: Frames of history used to extrapolate the pose.
 PREDICTION_HISTORY_FRAMES = 8
@@ -205,10 +235,6 @@ DETECT_THETAS_RAD = (0.0, math.radians(15.0), math.radians(-15.0), math.radians(
                      math.radians(-30.0))
 #: ICP iterations of the coarse detection.
 ICP_ITERATIONS = 30
-
-
-def _ceil_int(x: float) -> int:
-    return int(math.ceil(x))
 
 
 # ---------------------------------------------------------------------------
@@ -371,24 +397,6 @@ def outline_probes(geom: IntruderGeometry, m_per_px: float, *,
                          dense_normals=dnrm, half_width_px=0.5 * geom.width_m / m_per_px)
 
 
-def _erf(x: np.ndarray) -> np.ndarray:
-    from scipy.special import erf
-    return erf(x)
-
-
-def _row_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Median of each row of ``x`` over the ``valid`` entries (NaN for an empty row).
-
-    Written out because :func:`numpy.nanmedian` goes through masked arrays for small
-    inputs and costs ~0.4 ms per call, more than the whole fit of a frame.
-    """
-    srt = np.sort(np.where(valid, x, np.inf), axis=-1)
-    k = valid.sum(axis=-1)
-    lo = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[..., None], axis=-1)[..., 0]
-    hi = np.take_along_axis(srt, np.maximum(k // 2, 0)[..., None], axis=-1)[..., 0]
-    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
-
-
 def _rotate(body: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Body (x, z) -> world orientation for each theta; body (N, 2), theta (B,) -> (B, N, 2).
 
@@ -400,102 +408,341 @@ def _rotate(body: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------
-# sampling and edge estimates
+# the robust Gauss-Newton step (compiled)
+#
+# Written as one compiled loop rather than vectorised numpy: per frame it touches only
+# ~100 probes x 7 samples, so numpy's per-call overhead (~100 array operations per
+# step) dominated; compiled, a frame costs a few microseconds.
+
+@njit(cache=True, nogil=True)
+def _bilinear(img, u, r):
+    """Bilinear interpolation of ``img`` at (u, r) inside [0, W-1] x [0, H-1]."""
+    h, w = img.shape
+    u0 = min(int(math.floor(u)), w - 2)
+    r0 = min(int(math.floor(r)), h - 2)
+    fu = u - u0
+    fr = r - r0
+    top = (1.0 - fu) * img[r0, u0] + fu * img[r0, u0 + 1]
+    bot = (1.0 - fu) * img[r0 + 1, u0] + fu * img[r0 + 1, u0 + 1]
+    return (1.0 - fr) * top + fr * bot
 
 
-def _sample(frames: np.ndarray, maps_u: np.ndarray, maps_r: np.ndarray) -> np.ndarray:
-    """Bilinear samples of each frame at (u, r); frames (B, H, W), maps (B, S, N) -> float32.
+@njit(cache=True, nogil=True)
+def _solve3(a, g, out):
+    """Solve the symmetric 3 x 3 system ``a x = g`` into ``out`` by the adjugate;
+    returns the determinant (the inverse is ``adj / det``, written into ``a``).
 
-    :func:`cv2.remap` does the interpolation (fixed-point weights of 1/32 px, far below
-    the edge noise); the frames of a C-contiguous batch are sampled in one call by
-    stacking them vertically (coordinates outside a frame are masked by the caller).
-    """
-    b, h, w = frames.shape
-    if frames.dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
-        frames = frames.astype(np.float32)
-    _, s, n = maps_u.shape
-    if frames.flags.c_contiguous and b * h < 32000 and b > 1:
-        rows = maps_r + (np.arange(b, dtype=np.float32) * h)[:, None, None]
-        res = cv2.remap(frames.reshape(b * h, w), maps_u.reshape(b * s, n),
-                        rows.reshape(b * s, n), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-        return res.reshape(b, s, n).astype(np.float32, copy=False)
-    out = np.empty(maps_u.shape, np.float32)
-    for k in range(b):
-        out[k] = cv2.remap(np.ascontiguousarray(frames[k]), maps_u[k], maps_r[k],
-                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out
+    Written out: numba's LAPACK calls cost more than the whole 3 x 3 algebra."""
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    c10 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+    c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    c12 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+    c20 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+    c21 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+    c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    inv = 1.0 / det
+    a[0, 0], a[0, 1], a[0, 2] = c00 * inv, c10 * inv, c20 * inv
+    a[1, 0], a[1, 1], a[1, 2] = c01 * inv, c11 * inv, c21 * inv
+    a[2, 0], a[2, 1], a[2, 2] = c02 * inv, c12 * inv, c22 * inv
+    for k in range(3):
+        out[k] = a[k, 0] * g[0] + a[k, 1] * g[1] + a[k, 2] * g[2]
+    return det
 
 
-def _edge_offsets(profiles: np.ndarray, polarity: float, half_width: int, area: bool
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sub-pixel edge offset along each profile.
+@njit(cache=True, nogil=True)
+def _median_of(x, n):
+    """Median of the first ``n`` entries of ``x`` (NaN for none)."""
+    if n == 0:
+        return np.nan
+    return np.median(x[:n])
 
-    Parameters
-    ----------
-    profiles : ndarray, shape (B, 2K+1, N)
-        Samples at offsets -K..K along the outward normal of each of N probes.
-    polarity : float
-        +1 when the outside is brighter than the intruder (dark intruder), -1 otherwise.
-    half_width : int
-        K.
-    area : bool
-        True: the area (first-moment) estimate over the central samples, checked
-        against the 50 % crossing next to the trial point; False: the 50 % crossing
-        nearest to the trial point anywhere in the profile (capture profiles).
 
-    Returns
-    -------
-    offset : ndarray
-        Edge position along the normal relative to the trial point [px] (0 where none).
-    contrast : ndarray
-        ``polarity * (outside - inside)`` level difference.
-    ok : ndarray of bool
-        The profile has an edge of the right polarity inside its central window.
-    """
+@njit(cache=True, nogil=True)
+def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, pts, nrm, lever,
+                 half_width, area, polarity, surface_row, has_surface, black_level,
+                 tmpl, dtmpl, min_contrast_sigmas, min_probes, min_inlier_fraction,
+                 out_delta, out_sigma, out_rms, out_nin, out_nvis, out_ok):
+    """One sampling of each frame at its trial pose and the robust solve; see
+    :meth:`_Fitter.step` for the method. Entry ``b`` is frame ``frames[frame_idx[b]]``
+    at ``pose[b]``. Results go to the ``out_*`` arrays."""
+    nb = pose.shape[0]
+    n = pts.shape[0]
     ns = LEVEL_SAMPLES
-    p = profiles
-    n_s = p.shape[1]
-    a = p[:, 0].copy()
-    b = p[:, n_s - 1].copy()
-    for j in range(1, ns):
-        a += p[:, j]
-        b += p[:, n_s - 1 - j]
-    a /= ns
-    b /= ns
-    contrast = polarity * (b - a)
-    pos_c = contrast > 0
-    inv = np.where(pos_c, 1.0, 0.0) / np.where(pos_c, b - a, 1.0)
-    k = half_width
-    if area:
-        q = [(p[:, j] - a) * inv for j in range(ns - 1, n_s - ns + 1)]  # central +- one
-        centre = q[1]
-        for qj in q[2:-1]:
-            centre = centre + qj
-        offset = (half_width - ns + 0.5) - centre
-        # 50 % crossing on the side of the trial point where the profile passes 1/2
-        q0, qm, qp = q[k - ns + 1], q[k - ns], q[k - ns + 2]
-        below = q0 <= 0.5
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cross = (0.5 - q0) / np.where(below, qp - q0, q0 - qm)
-        rising = np.where(below, qp > 0.5, qm < 0.5)
-        ok = (pos_c & rising & (np.abs(offset - cross) <= MAX_ESTIMATE_DISAGREEMENT_PX)
-              & (np.abs(offset) <= half_width - ns - 0.5))
-        return np.where(ok, offset, 0.0), contrast, ok
-    d = (p - a[:, None]) * inv[:, None] - 0.5
-    rising = (d[:, :-1] <= 0) & (d[:, 1:] > 0)
-    j = np.arange(-half_width, half_width, dtype=np.float32)[None, :, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pos = j - d[:, :-1] / (d[:, 1:] - d[:, :-1])
-    dist = np.where(rising, np.abs(pos), np.inf)
-    kk = np.argmin(dist, axis=1)[:, None]
-    cross = np.take_along_axis(pos, kk, axis=1)[:, 0]
-    ok = np.isfinite(np.take_along_axis(dist, kk, axis=1)[:, 0]) & pos_c
-    return np.where(ok, cross, 0.0), contrast, ok
+    n_s = 2 * half_width + 1
+    h, w = frames.shape[1], frames.shape[2]
+    prof = np.empty((n, n_s))
+    stat = np.empty(n_s)
+    rx = np.empty(n)
+    rz = np.empty(n)
+    nx = np.empty(n)
+    nz = np.empty(n)
+    inframe = np.zeros(n, np.bool_)
+    e = np.zeros(n)
+    wgt0 = np.zeros(n)
+    ok = np.zeros(n, np.bool_)
+    contrast = np.zeros(n)
+    scratch = np.empty(n)
+    res = np.zeros(n)
+    wts = np.zeros(n)
+    a_mat = np.zeros((3, 3))
+    gvec = np.zeros(3)
+    sol = np.zeros(3)
+    for b in range(nb):
+        img = frames[frame_idx[b]]
+        c = math.cos(pose[b, 2])
+        s = math.sin(pose[b, 2])
+        n_vis = 0
+        # --- profiles
+        for i in range(n):
+            # body -> world (photoimpact.geometry.rotation_matrix)
+            rx[i] = pts[i, 0] * c + pts[i, 1] * s
+            rz[i] = pts[i, 1] * c - pts[i, 0] * s
+            nx[i] = nrm[i, 0] * c + nrm[i, 1] * s
+            nz[i] = nrm[i, 1] * c - nrm[i, 0] * s
+            px = rx[i] + pose[b, 0]
+            pz = rz[i] + pose[b, 1]
+            du = abs(half_width * nx[i])
+            dr = abs(half_width * nz[i])
+            inframe[i] = (px - du >= 0.0) and (px + du <= w - 1) and (pz - dr >= 0.0) \
+                and (pz + dr <= h - 1)
+            if inframe[i]:
+                n_vis += 1
+                for j in range(n_s):
+                    o = j - half_width
+                    prof[i, j] = _bilinear(img, px + o * nx[i], pz + o * nz[i])
+        # image noise from the two innermost samples (both on the uniform intruder)
+        m = 0
+        for i in range(n):
+            if inframe[i]:
+                scratch[m] = abs(prof[i, 0] - prof[i, 1])
+                m += 1
+        noise = 1.4826 / math.sqrt(2.0) * _median_of(scratch, m)
+        if not np.isfinite(noise):
+            noise = np.inf
+        # --- edge offsets
+        m = 0
+        for i in range(n):
+            ok[i] = False
+            e[i] = 0.0
+            wgt0[i] = 0.0
+            if not inframe[i]:
+                continue
+            a = 0.0
+            bb = 0.0
+            for j in range(ns):
+                a += prof[i, j]
+                bb += prof[i, n_s - 1 - j]
+            a /= ns
+            bb /= ns
+            cst = polarity * (bb - a)
+            contrast[i] = cst
+            ok_loc = False
+            e_loc = 0.0
+            if cst > 0.0:
+                inv = 1.0 / (bb - a)
+                if area:
+                    total = 0.0
+                    for j in range(ns, n_s - ns):
+                        total += (prof[i, j] - a) * inv
+                    off = (half_width - ns + 0.5) - total
+                    q0 = (prof[i, half_width] - a) * inv
+                    qm = (prof[i, half_width - 1] - a) * inv
+                    qp = (prof[i, half_width + 1] - a) * inv
+                    if q0 <= 0.5:
+                        rising = qp > 0.5
+                        den = qp - q0
+                    else:
+                        rising = qm < 0.5
+                        den = q0 - qm
+                    if rising and den != 0.0:
+                        cross = (0.5 - q0) / den
+                        ok_loc = (abs(off - cross) <= MAX_ESTIMATE_DISAGREEMENT_PX
+                                  and abs(off) <= half_width - ns - 0.5)
+                        e_loc = off
+                else:
+                    best = np.inf
+                    for j in range(n_s - 1):
+                        d0 = (prof[i, j] - a) * inv - 0.5
+                        d1 = (prof[i, j + 1] - a) * inv - 0.5
+                        if d0 <= 0.0 and d1 > 0.0:
+                            pos = (j - half_width) - d0 / (d1 - d0)
+                            if abs(pos) < best:
+                                best = abs(pos)
+                                e_loc = pos
+                    ok_loc = best < np.inf
+            pz = rz[i] + pose[b, 1]
+            if area and has_surface:
+                # the bed surface line just beyond an edge blurs into it and drags
+                # every estimate; probes whose first pixels outside straddle it go
+                ra = pz - SURFACE_STRADDLE_PX[0] * nz[i]
+                rb = pz + SURFACE_STRADDLE_PX[1] * nz[i]
+                if min(ra, rb) <= surface_row + 0.5 and max(ra, rb) >= surface_row - 0.5:
+                    continue
+            ok_loc = ok_loc and cst >= min_contrast_sigmas * noise
+            w_i = cst * cst / AREA_ESTIMATE_VARIANCE if ok_loc else 0.0
+            e_i = e_loc
+            use = False
+            if area and has_static:
+                px = rx[i] + pose[b, 0]
+                for j in range(n_s):
+                    o = j - half_width
+                    stat[j] = _bilinear(static, px + o * nx[i], pz + o * nz[i])
+                # what lies behind the intruder does not show through the blur: up to
+                # the trial edge the model takes the level of the first sample beyond
+                info = 0.0
+                num = 0.0
+                for j in range(n_s):
+                    bj = stat[j] if j > half_width else stat[half_width + 1]
+                    cj = bj - a
+                    rj = prof[i, j] - a - cj * tmpl[j]
+                    cdj = cj * dtmpl[j]
+                    info += cdj * cdj
+                    num += rj * cdj
+                if info > 0.0:
+                    e_st = -num / info
+                    out_f = 0.0
+                    out_s = 0.0
+                    in_s = 0.0
+                    for j in range(ns):
+                        out_f += prof[i, n_s - 1 - j]
+                        out_s += stat[n_s - 1 - j]
+                        in_s += stat[j]
+                    out_f /= ns
+                    out_s /= ns
+                    in_s /= ns
+                    # the static scene shows what the frame shows outside the edge, and
+                    # something else than the intruder inside it
+                    tol = STATIC_MATCH_FRACTION * abs(out_s - a) + STATIC_MATCH_SIGMAS * noise
+                    hidden = abs(in_s - a) > STATIC_MATCH_SIGMAS * noise
+                    # only the bed and a few rows above it are free of the falling intruder
+                    r_min = np.inf
+                    for j in range(half_width + 1, n_s):
+                        r_min = min(r_min, pz + (j - half_width) * nz[i])
+                    in_bed = r_min >= surface_row - STATIC_ABOVE_SURFACE_PX
+                    # the model fits the profile to within its (photon) noise
+                    fit2 = 0.0
+                    var = 0.0
+                    a_lvl = max(a - black_level, 1.0)
+                    for j in range(n_s):
+                        bj = stat[j] if j > half_width else stat[half_width + 1]
+                        cj = bj - a
+                        post = prof[i, j] - a - cj * tmpl[j] + e_st * cj * dtmpl[j]
+                        fit2 += post * post
+                        var += noise * noise * max(prof[i, j] - black_level, 1.0) / a_lvl
+                    use = (abs(out_f - out_s) <= tol and hidden and in_bed
+                           and fit2 <= STATIC_FIT_SIGMAS ** 2 * var
+                           and polarity * (out_s - a) > 0.0 and abs(e_st) <= 1.0
+                           and info >= (min_contrast_sigmas * noise) ** 2 * EDGE_TEMPLATE_INFO)
+                    if use:
+                        e_i = e_st
+                        w_i = info
+            ok[i] = ok_loc or use
+            if ok[i]:
+                e[i] = e_i
+                wgt0[i] = w_i
+                scratch[m] = w_i
+                m += 1
+        # weights relative to the frame's median probe
+        wmed = _median_of(scratch, m)
+        if not (np.isfinite(wmed) and wmed > 0.0):
+            wmed = 1.0
+        for i in range(n):
+            wgt0[i] = wgt0[i] / wmed if ok[i] else 0.0
+            wts[i] = wgt0[i]
+        # --- IRLS
+        d0 = 0.0
+        d1 = 0.0
+        d2 = 0.0
+        if has_prior:
+            p0 = prior[b, 0] - pose[b, 0]
+            p1 = prior[b, 1] - pose[b, 1]
+            p2 = (prior[b, 2] - pose[b, 2]) * lever
+        scale = np.inf
+        tr = 0.0
+        for rnd in range(IRLS_ROUNDS + 1):
+            a_mat[:, :] = 0.0
+            gvec[:] = 0.0
+            for i in range(n):
+                if wts[i] > 0.0:
+                    j0 = nx[i]
+                    j1 = nz[i]
+                    j2 = (nx[i] * rz[i] - nz[i] * rx[i]) / lever
+                    wi = wts[i]
+                    a_mat[0, 0] += wi * j0 * j0
+                    a_mat[0, 1] += wi * j0 * j1
+                    a_mat[0, 2] += wi * j0 * j2
+                    a_mat[1, 1] += wi * j1 * j1
+                    a_mat[1, 2] += wi * j1 * j2
+                    a_mat[2, 2] += wi * j2 * j2
+                    gvec[0] += wi * j0 * e[i]
+                    gvec[1] += wi * j1 * e[i]
+                    gvec[2] += wi * j2 * e[i]
+            a_mat[1, 0] = a_mat[0, 1]
+            a_mat[2, 0] = a_mat[0, 2]
+            a_mat[2, 1] = a_mat[1, 2]
+            tr = a_mat[0, 0] + a_mat[1, 1] + a_mat[2, 2]
+            # a tiny ridge keeps empty frames solvable; poorly fixed directions show
+            # up as large standard errors
+            ridge = 1e-9 * tr + 1e-12
+            for k in range(3):
+                a_mat[k, k] += ridge
+            if has_prior:
+                for k in range(3):
+                    a_mat[k, k] += PRIOR_WEIGHT
+                gvec[0] += PRIOR_WEIGHT * p0
+                gvec[1] += PRIOR_WEIGHT * p1
+                gvec[2] += PRIOR_WEIGHT * p2
+            _solve3(a_mat, gvec, sol)         # a_mat now holds the inverse
+            d0, d1, d2 = sol[0], sol[1], sol[2]
+            m = 0
+            for i in range(n):
+                j2 = (nx[i] * rz[i] - nz[i] * rx[i]) / lever
+                res[i] = e[i] - (nx[i] * d0 + nz[i] * d1 + j2 * d2)
+                if ok[i]:
+                    scratch[m] = abs(res[i]) * math.sqrt(wgt0[i])
+                    m += 1
+            if rnd == IRLS_ROUNDS:
+                break
+            if rnd == 0:
+                scale = 1.4826 * _median_of(scratch, m)
+                scale = max(scale, MIN_RESIDUAL_SCALE_PX) if np.isfinite(scale) else np.inf
+            for i in range(n):
+                if ok[i]:
+                    z = abs(res[i]) * math.sqrt(wgt0[i]) / scale
+                    if z <= REJECT_SIGMAS:
+                        wts[i] = wgt0[i] * min(1.0, HUBER_K / max(z, 1e-12))
+                    else:
+                        wts[i] = 0.0
+                else:
+                    wts[i] = 0.0
+        n_in = 0
+        rr = 0.0
+        wrr = 0.0
+        for i in range(n):
+            if wts[i] > 0.0:
+                n_in += 1
+                rr += res[i] * res[i]
+                wrr += wts[i] * res[i] * res[i]
+        # covariance of the weighted least squares, s^2 (J'WJ)^-1, s^2 the variance of a
+        # unit-weight probe; a direction the probes do not fix gets a huge variance
+        cov = a_mat
+        s2 = wrr / max(n_in - 3, 1)
+        out_rms[b] = math.sqrt(rr / n_in) if n_in > 0 else np.nan
+        out_sigma[b, 0] = math.sqrt(abs(cov[0, 0]) * s2)
+        out_sigma[b, 1] = math.sqrt(abs(cov[1, 1]) * s2)
+        out_sigma[b, 2] = math.sqrt(abs(cov[2, 2]) * s2) / lever
+        out_nin[b] = n_in
+        out_nvis[b] = n_vis
+        good = (tr > 0.0 and n_in >= min_probes and n_in >= min_inlier_fraction * n_vis
+                and np.isfinite(d0) and np.isfinite(d1) and np.isfinite(d2))
+        out_ok[b] = good
+        out_delta[b, 0] = d0 if good else 0.0
+        out_delta[b, 1] = d1 if good else 0.0
+        out_delta[b, 2] = d2 / lever if good else 0.0
 
-
-# ---------------------------------------------------------------------------
-# the robust Gauss-Newton step, vectorised over a batch of frames
 
 
 @dataclass
@@ -529,189 +776,55 @@ class _Fitter:
         j = np.arange(-k, k + 1, dtype=np.float64)
         # edge template: a step blurred by the pixel and the optics, as a Gaussian
         sig = EDGE_TEMPLATE_SIGMA_PX
-        self._tmpl = (0.5 * (1.0 + _erf(j / (math.sqrt(2.0) * sig)))).astype(np.float32)
-        self._dtmpl = (np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)).astype(
-            np.float32)
-
-    def _static_offsets(self, prof, su, sr, a, noise, e_loc, ok_loc, w_loc):
-        """Edge offsets against the unloaded scene where it matches the frame outside.
-
-        Model of a profile: ``p_j = a + (B_j - a) o(j - e)``, ``B`` the static scene
-        sampled at the same points, ``o`` the edge template; one Gauss-Newton step in
-        ``e`` from ``e = 0`` (the fit iterates). Where the grains behind the edge are
-        dark gaps the step carries little weight (``sum (B_j - a)^2 o'_j^2``) instead
-        of a wrong offset, which is what the local two-level estimate cannot do.
-        """
-        bsz, n_s, n = prof.shape
-        k = n_s // 2
-        stat = cv2.remap(self.static, su.reshape(bsz * n_s, n), sr.reshape(bsz * n_s, n),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(prof.shape)
-        # what lies behind the intruder does not show through the optics' blur: the
-        # samples up to the trial edge take the level of the first one beyond it
-        # (else a bright surface line just inside the edge would enter the model)
-        behind = stat.copy()
-        behind[:, :k + 1] = stat[:, k + 1:k + 2]
-        c = behind - a[:, None, :]                             # (B, S, N)
-        resid = prof - a[:, None, :] - c * self._tmpl[None, :, None]
-        cd = c * self._dtmpl[None, :, None]
-        info = (cd * cd).sum(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e_st = -(resid * cd).sum(axis=1) / info
-        # the static scene must show what the frame shows outside the edge (no moved
-        # grain, no loaded grain, not the intruder itself as above the bed pre-impact)
-        ns = LEVEL_SAMPLES
-        out_f = prof[:, n_s - ns:].mean(axis=1)
-        out_s = stat[:, n_s - ns:].mean(axis=1)
-        tol = STATIC_MATCH_FRACTION * np.abs(out_s - a) + STATIC_MATCH_SIGMAS * noise[:, None]
-        # ... and something else than the intruder inside it
-        in_s = stat[:, :ns].mean(axis=1)
-        hidden = np.abs(in_s - a) > STATIC_MATCH_SIGMAS * noise[:, None]
-        # above the bed the median of the pre-impact frames may still show the falling
-        # intruder; only the bed and a few rows above it are certainly free of it
-        in_bed = sr[:, k + 1:].min(axis=1) >= self.surface_row - STATIC_ABOVE_SURFACE_PX
-        # the model must fit the profile to within its noise (photon noise grows with
-        # the level: scaled from the intruder's own noise); it does not where the
-        # static scene changes sharply just beyond the edge (the bed surface a pixel
-        # away, which the optics blur into the edge) or where grains moved or light up
-        post = resid + e_st[:, None, :] * cd
-        level = np.maximum(prof - self.black_level, 1.0)
-        var = noise[:, None, None] ** 2 * level / np.maximum(a - self.black_level, 1.0)[:, None, :]
-        fits = (post * post).mean(axis=1) <= STATIC_FIT_SIGMAS ** 2 * var.mean(axis=1)
-        use = ((np.abs(out_f - out_s) <= tol) & hidden & in_bed & fits
-               & (self.polarity * (out_s - a) > 0)
-               & (np.abs(e_st) <= 1.0) & np.isfinite(e_st)
-               & (info >= (self.p["min_contrast_sigmas"] * noise[:, None]) ** 2 * EDGE_TEMPLATE_INFO))
-        e = np.where(use, e_st, e_loc)
-        ok = use | ok_loc
-        # inverse variances in the same units: sigma^2 / info for the template fit,
-        # 5.25 sigma^2 / c^2 for the two-level area estimate (module docstring)
-        w = np.where(use, info, w_loc)
-        return e, ok, w, use
+        self._tmpl = 0.5 * (1.0 + erf(j / (math.sqrt(2.0) * sig)))
+        self._dtmpl = np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)
+        self._static_arr = self.static if self.static is not None else np.zeros((2, 2), np.float32)
 
     def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool,
-             prior: np.ndarray | None = None) -> _Step:
+             prior: np.ndarray | None = None, idx: np.ndarray | None = None) -> _Step:
         """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
+
+        Per probe: the profile along its normal (bilinear samples at whole-pixel
+        offsets ``-K..K``); the inside and outside levels from the two samples at each
+        end; the edge offset (``area``: the area estimate checked against the 50 %
+        crossing; else the 50 % crossing nearest to the trial point); with a static
+        scene, in the bed, the template fit against it (``p_j = a + (B_j - a)
+        o(j - e)``), used where it matches the frame outside the edge, shows something
+        else than the intruder inside, and fits the profile within the noise. Probes
+        with too little contrast for the image noise, or whose first pixels outside
+        straddle the bed surface, are dropped. Then the weighted (inverse variance:
+        ``info`` for the template fit, ``contrast^2 / 5.25`` for the area estimate),
+        Huber-reweighted least squares for the rigid motion.
 
         ``prior`` (B, 3), the prediction from the previous frames, enters as a weak
         prior (``PRIOR_WEIGHT``): it holds the directions that the visible probes do
         not fix (e.g. the depth of a flat-bottomed intruder while its bottom crosses
         the bed surface and only its vertical walls are measured) and is negligible
-        in the others.
-
-        Arrays are (frames, probes) throughout, one array per vector component:
-        numpy reductions over short trailing axes are slow.
+        in the others. ``idx`` picks the frames of ``frames`` that the poses belong to
+        (default: all, in order).
         """
-        pr = self.probes
         bsz = len(pose)
-        c, s = np.cos(pose[:, 2:3]), np.sin(pose[:, 2:3])
-        bx, bz = pr.points[:, 0], pr.points[:, 1]
-        mx, mz = pr.normals[:, 0], pr.normals[:, 1]
-        # body -> world (photoimpact.geometry.rotation_matrix): x' = x c + z s, z' = -x s + z c
-        rx, rz = bx * c + bz * s, bz * c - bx * s           # (B, N)
-        nx, nz = mx * c + mz * s, mz * c - mx * s
-        px, pz = rx + pose[:, 0:1], rz + pose[:, 1:2]
-        k = float(half_width)
-        # a profile is a straight segment: it lies in the frame when both its ends do
-        du, dr = np.abs(k * nx), np.abs(k * nz)
-        inframe = ((px - du >= 0) & (px + du <= self.w - 1)
-                   & (pz - dr >= 0) & (pz + dr <= self.h - 1))
-        # probes out of view in every frame of the batch are not sampled at all
-        cols = np.flatnonzero(inframe.any(axis=0))
-        if len(cols) < inframe.shape[1]:
-            rx, rz, nx, nz, px, pz, inframe = (a[:, cols] for a in (rx, rz, nx, nz, px, pz,
-                                                                    inframe))
-        offs = np.arange(-half_width, half_width + 1, dtype=np.float32)[None, :, None]
-        su = px.astype(np.float32)[:, None, :] + offs * nx.astype(np.float32)[:, None, :]
-        sr = pz.astype(np.float32)[:, None, :] + offs * nz.astype(np.float32)[:, None, :]
-        prof = _sample(frames, su, sr)                        # (B, S, N)
-        e, contrast, ok = _edge_offsets(prof, self.polarity, half_width, area)
-        ok &= inframe
-        if area and self.surface_row is not None:
-            # the bed surface line just beyond an edge blurs into it and drags every
-            # estimate; probes whose first pixels outside straddle it are not used
-            ra = pz - SURFACE_STRADDLE_PX[0] * nz
-            rb = pz + SURFACE_STRADDLE_PX[1] * nz
-            sr0 = self.surface_row
-            ok &= ~((np.minimum(ra, rb) <= sr0 + 0.5) & (np.maximum(ra, rb) >= sr0 - 0.5))
-        # image noise from the two innermost samples (both on the uniform intruder)
-        noise = 1.4826 / math.sqrt(2.0) * _row_median(np.abs(prof[:, 0] - prof[:, 1]), inframe)
-        ok &= contrast >= self.p["min_contrast_sigmas"] * np.where(np.isfinite(noise), noise,
-                                                                   np.inf)[:, None]
-        # the edge noise of a probe scales as 1/contrast (image noise over the step's
-        # height); grain texture next to a dark intruder scatters the low-contrast bed
-        # probes about as much again. Weights are therefore inverse variances
-        # (contrast^2), and the Huber weights act on residuals standardised the same way.
-        w_in = np.where(ok, contrast * contrast, 0.0) / AREA_ESTIMATE_VARIANCE
-        if area and self.static is not None:
-            a_lvl = prof[:, :LEVEL_SAMPLES].mean(axis=1)
-            e, ok_st, w_in, _ = self._static_offsets(prof, su, sr, a_lvl, noise, e, ok, w_in)
-            ok = ok_st & inframe
-            w_in = np.where(ok, w_in, 0.0)
-        wmed = _row_median(w_in, ok)
-        e = np.where(ok, e, 0.0).astype(np.float64)
-        w0 = (w_in / np.where(np.isfinite(wmed) & (wmed > 0), wmed, 1.0)[:, None]).astype(np.float64)
-        cn = np.sqrt(w0)
-        # Jacobian of the normal displacement: (n_x, n_z, n . d p / d theta / lever),
-        # d p / d theta = (r_z, -r_x); theta is scaled by the lever so all columns are px
-        j2 = (nx * rz - nz * rx) / self.lever
-        jac = np.stack([nx, nz, j2], axis=1)                  # (B, 3, N)
-        prods = np.stack([nx * nx, nx * nz, nx * j2, nz * nz, nz * j2, j2 * j2], axis=1)
-        w = w0
-        iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
-        eye = np.eye(3)
-
-        def normal_matrix(weights):
-            m6 = np.matmul(prods, weights[..., None])[..., 0]  # (B, 6)
-            m = np.empty((bsz, 3, 3))
-            m[:, iu[0], iu[1]] = m6
-            m[:, iu[1], iu[0]] = m6
-            return m
-
-        if prior is not None:
-            lam = PRIOR_WEIGHT
-            d_prior = (prior - pose).astype(np.float64)
-            d_prior[:, 2] *= self.lever
-        for rnd in range(IRLS_ROUNDS + 1):
-            a_mat = normal_matrix(w)
-            g = np.matmul(jac, (w * e)[..., None])
-            # a tiny ridge keeps empty frames solvable; poorly fixed directions show up
-            # as large standard errors below
-            tr = a_mat[:, 0, 0] + a_mat[:, 1, 1] + a_mat[:, 2, 2]
-            a_safe = a_mat + eye * (1e-9 * tr + 1e-12)[:, None, None]
-            if prior is not None:
-                a_safe = a_safe + lam * eye
-                g = g + lam * d_prior[..., None]
-            delta = np.linalg.solve(a_safe, g)[..., 0]          # (B, 3)
-            res = e - (nx * delta[:, 0:1] + nz * delta[:, 1:2] + j2 * delta[:, 2:3])
-            if rnd == IRLS_ROUNDS:
-                break
-            zr = np.abs(res) * cn                              # standardised residuals
-            if rnd == 0:
-                scale = 1.4826 * _row_median(zr, ok)
-                scale = np.where(np.isfinite(scale), np.maximum(scale, MIN_RESIDUAL_SCALE_PX),
-                                 np.inf)
-            z = zr / scale[:, None]
-            w = np.where(ok & (z <= REJECT_SIGMAS),
-                         w0 * np.minimum(1.0, HUBER_K / np.maximum(z, 1e-12)), 0.0)
-        inl = w > 0
-        n_in = inl.sum(axis=1)
-        n_vis = inframe.sum(axis=1)
-        with np.errstate(all="ignore"):
-            rr = np.where(inl, res * res, 0.0)
-            rms = np.sqrt(rr.sum(axis=1) / n_in)
-            # covariance of the weighted least squares, s^2 (J'WJ)^-1, with s^2 the
-            # variance of a unit-weight probe from the weighted residuals; a direction
-            # the visible probes do not fix gets a huge variance (the ridge's inverse)
-            cov = np.linalg.inv(a_safe)
-            s2 = (w * rr).sum(axis=1) / np.maximum(n_in - 3, 1)
-            sig = np.sqrt(np.abs(np.diagonal(cov, axis1=1, axis2=2)) * s2[:, None])
-        delta[:, 2] /= self.lever
-        sig[:, 2] /= self.lever
-        good = ((tr > 0) & (n_in >= self.p["min_probes"])
-                & (n_in >= self.p["min_inlier_fraction"] * n_vis)
-                & np.all(np.isfinite(delta), axis=1))
-        return _Step(delta=np.where(good[:, None], delta, 0.0), sigma=sig, rms=rms,
-                     n_inliers=n_in, n_inframe=n_vis, ok=good)
+        idx = np.arange(bsz) if idx is None else np.asarray(idx, np.int64)
+        if frames.dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
+            frames = frames.astype(np.float32)
+        delta = np.zeros((bsz, 3))
+        sigma = np.zeros((bsz, 3))
+        rms = np.zeros(bsz)
+        n_in = np.zeros(bsz, np.int64)
+        n_vis = np.zeros(bsz, np.int64)
+        ok = np.zeros(bsz, bool)
+        has_prior = prior is not None
+        _step_kernel(frames, idx, self._static_arr, self.static is not None,
+                     np.ascontiguousarray(pose, dtype=np.float64),
+                     np.ascontiguousarray(prior if has_prior else pose, dtype=np.float64),
+                     has_prior, self.probes.points, self.probes.normals, float(self.lever),
+                     int(half_width), bool(area), float(self.polarity),
+                     float(self.surface_row if self.surface_row is not None else 0.0),
+                     self.surface_row is not None, self.black_level,
+                     self._tmpl, self._dtmpl, float(self.p["min_contrast_sigmas"]),
+                     float(self.p["min_probes"]), float(self.p["min_inlier_fraction"]),
+                     delta, sigma, rms, n_in, n_vis, ok)
+        return _Step(delta=delta, sigma=sigma, rms=rms, n_inliers=n_in, n_inframe=n_vis, ok=ok)
 
     def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
                prior: bool = False) -> tuple[np.ndarray, _Step, np.ndarray]:
@@ -736,8 +849,8 @@ class _Fitter:
             redo = np.flatnonzero(last.ok & (step_px(last) > SETTLED_STEP_PX))
             if len(redo) == 0:
                 break
-            st = self.step(frames[redo], pose[redo], half_width, area,
-                           None if pri is None else pri[redo])
+            st = self.step(frames, pose[redo], half_width, area,
+                           None if pri is None else pri[redo], idx=redo)
             pose[redo] += st.delta
             for f in fields(_Step):
                 if f.name != "step_px":
@@ -746,7 +859,8 @@ class _Fitter:
         last.step_px = step_px(last)
         if prior:  # the prior bounds what the probes leave open
             return pose, last, last.ok & (last.step_px <= TRACK_STEP_PX)
-        good = (last.ok & (step_px(last) <= tol) & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
+        good = (last.ok & (step_px(last) <= tol)
+                & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
                 & (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX))
         return pose, last, good
 
@@ -1080,7 +1194,8 @@ class PoseTracker:
         if fps:
             # error of a linear extrapolation over n frames, h ahead: ~a/2 (h + n/2)^2
             a_px = self.p["max_accel_m_s2"] / fps ** 2 / self.m_per_px
-            h_fine = math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / 3.0 / max(a_px, 1e-12)) - 0.5 * n_hist
+            h_fine = (math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / 3.0 / max(a_px, 1e-12))
+                      - 0.5 * n_hist)
             h_capt = math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / max(a_px, 1e-12)) - 0.5 * n_hist
             if h_fine >= min(size, 8):
                 size = min(size, int(h_fine))
