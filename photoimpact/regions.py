@@ -497,7 +497,8 @@ class RegionTemplate:
         self.tip_px = geom.tip_body / self.m_per_px
         self._tip_xz = (float(self.tip_px[0]), float(self.tip_px[1]))
 
-    def place(self, u_px: float, r_px: float, theta_rad: float, frame_shape, names=None) -> dict:
+    def place(self, u_px: float, r_px: float, theta_rad: float, frame_shape, names=None,
+              surface_row: float | None = None) -> dict:
         """Regions on one frame.
 
         Parameters
@@ -509,6 +510,10 @@ class RegionTemplate:
         frame_shape : tuple (H, W)
         names : iterable of str, optional
             Regions to build (default: left, right, tip (if any), edge, cluster).
+        surface_row : float, optional
+            Bed surface row: only pixels whose centre lies at least half a pixel below
+            it are kept (above the bed, the lit background and the falling intruder of
+            the static scene are no photoelastic signal).
 
         Returns
         -------
@@ -523,7 +528,8 @@ class RegionTemplate:
         cos_t, sin_t = math.cos(theta), math.sin(theta)
         cu, cr = float(u_px), float(r_px)
         h, w = int(frame_shape[0]), int(frame_shape[1])
-        clip = (1, h - 2, 1, w - 2)
+        top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
+        clip = (top, h - 2, 1, w - 2)
         frame = (cos_t, sin_t, cu, cr)
         m = self.margin_px
         if self.has_tip:
@@ -571,7 +577,8 @@ def region_template(geom: IntruderGeometry, m_per_px: float, grain_diameter_m: f
 
 def regions_for_frame(geom: IntruderGeometry, u_px: float, r_px: float, theta: float,
                       m_per_px: float, grain_diameter_m: float, frame_shape, *,
-                      margin_px: float = DEFAULT_MARGIN_PX, names=None) -> dict:
+                      margin_px: float = DEFAULT_MARGIN_PX, names=None,
+                      surface_row: float | None = None) -> dict:
     """Regions on one frame from the pose (see the module docstring).
 
     Parameters
@@ -591,6 +598,9 @@ def regions_for_frame(geom: IntruderGeometry, u_px: float, r_px: float, theta: f
     names : iterable of str, optional
         Subset of ``left, right, tip, edge, cluster`` (default all; ``tip`` is only
         made for triangles with s > 0).
+    surface_row : float, optional
+        Bed surface row; pixels above the bed are left out (see
+        :meth:`RegionTemplate.place`).
 
     Returns
     -------
@@ -599,7 +609,7 @@ def regions_for_frame(geom: IntruderGeometry, u_px: float, r_px: float, theta: f
         pose is NaN.
     """
     tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
-    return tpl.place(u_px, r_px, theta, frame_shape, names)
+    return tpl.place(u_px, r_px, theta, frame_shape, names, surface_row)
 
 
 def union_window(regions, frame_shape, halo: int = 1) -> tuple[slice, slice]:

@@ -212,7 +212,7 @@ def _measure(d, calibration_kind):
                       truth.r_com_px.to_numpy()[sel], truth.theta_rad.to_numpy()[sel],
                       geom=geom, m_per_px=scene.camera.m_per_px,
                       grain_diameter_m=scene.bed.grain_diameter_m, background=bg,
-                      calibration=photo, g2_floor=floor)
+                      calibration=photo, g2_floor=floor, surface_row=scene.bed.surface_row)
     return scene, truth[sel], ff
 
 

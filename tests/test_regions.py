@@ -175,3 +175,15 @@ def test_union_window_holds_every_region_with_halo(paper_triangle):
         assert cols.start <= cc.start - 1 and cc.stop + 1 <= cols.stop
         r_, c_, m_ = reg                        # unpacks as (rows, cols, mask)
         assert m_.shape == (r_.stop - r_.start, c_.stop - c_.start)
+
+
+def test_regions_stay_in_the_bed(paper_triangle):
+    """With the surface row given, no region pixel lies above the bed."""
+    geom = paper_triangle(1.5)
+    regs = regions_for_frame(geom, 127.0, 60.0, 0.0, M_PER_PX, GRAIN_M, FRAME,
+                             surface_row=150.3)
+    for reg in regs.values():
+        assert reg.rows.start >= 151
+    free = regions_for_frame(geom, 127.0, 60.0, 0.0, M_PER_PX, GRAIN_M, FRAME)
+    assert regs["left"].full_px == free["left"].full_px
+    assert regs["left"].n_px < free["left"].n_px

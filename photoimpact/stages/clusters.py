@@ -109,8 +109,8 @@ def mean_cluster_size(sizes) -> float:
 
 def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                         grain_diameter_m: float, background, bright_threshold: float,
-                        margin_px: float | None = None,
-                        min_edge: float | None = None) -> np.ndarray:
+                        margin_px: float | None = None, min_edge: float | None = None,
+                        surface_row: float | None = None) -> np.ndarray:
     """Cluster size of each frame of a run of frames (NaN where a frame does not qualify).
 
     Parameters
@@ -127,6 +127,9 @@ def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         Gap between the outline and the zones.
     min_edge : float, optional
         Default :func:`min_edge_px` at this resolution.
+    surface_row : float, optional
+        Bed surface row: zone pixels above the bed are left out (there the static
+        scene may still hold the falling intruder, which would count as bright).
 
     Returns
     -------
@@ -142,7 +145,7 @@ def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     for k in range(len(u_px)):
         frame = frames[k]
         regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape,
-                         ("edge", "cluster"))
+                         ("edge", "cluster"), surface_row)
         if not regs:
             continue
         rows, cols = union_window(regs, frame.shape, halo=0)

@@ -773,7 +773,8 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                  grain_diameter_m: float, background, calibration, g2_floor=None,
                  margin_px: float | None = None, method: str = "peaks",
                  dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                 clip_negative: bool = CLIP_NEGATIVE) -> FrameForces:
+                 clip_negative: bool = CLIP_NEGATIVE,
+                 surface_row: float | None = None) -> FrameForces:
     """Regions, flattening and forces for a run of frames (e.g. one chunk).
 
     For each frame the regions are placed from its pose, only their window is
@@ -796,6 +797,8 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         :data:`photoimpact.regions.DEFAULT_MARGIN_PX`.
     method, dead_zone_sigmas, clip_negative
         See :func:`region_forces`.
+    surface_row : float, optional
+        Bed surface row: region pixels above the bed are left out.
 
     Returns
     -------
@@ -815,7 +818,8 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     floor_val = 0.0 if g2_floor is None or np.ndim(g2_floor) != 0 else float(g2_floor)
     for k in range(n):
         frame = frames[k]
-        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape, names)
+        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape, names,
+                         surface_row)
         if not regs:
             continue
         rows, cw = union_window(regs, frame.shape)
