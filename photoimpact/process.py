@@ -171,9 +171,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     # -- pass 1: a first background from the opening frames (the pose's coarse search) ----
     t0 = time.perf_counter()
     n_open = min(n, flatten_stage.MAX_BACKGROUND_FRAMES)
-    background = flatten_stage.estimate_background(
-        stack[:n_open], surface_row=bed.surface_row, appearance=scene.intruder.appearance,
-        all_frames=stack)
+    background = _background(stack, scene, n_open, warn)
     t0 = timer.add("background", t0)
 
     # -- pass 2: pose ----------------------------------------------------------------
@@ -189,7 +187,9 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
                          "in any frame")
-    impact_frame, t_s = pose_stage.find_impact(track, geom, m_per_px, bed.surface_row, fps)
+    impact_frame, t_s = pose_stage.find_impact(track, geom, m_per_px, bed.surface_row, fps,
+                                               gravity_m_s2=bed.gravity_m_s2,
+                                               source=str(stack.path))
     stop_frame, t_stop_s = pose_stage.find_stop(track, impact_frame, fps)
     t0 = timer.add("pose", t0)
 
@@ -254,8 +254,24 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     return df, run
 
 
+def _background(stack: FrameStack, scene: Scene, n_frames: int, warn: list):
+    """Background from the first ``n_frames`` frames (InputError on frames it cannot use)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            bg = flatten_stage.estimate_background(
+                stack[:n_frames], surface_row=scene.bed.surface_row,
+                grain_px=scene.bed.grain_diameter_m / scene.camera.m_per_px,
+                appearance=scene.intruder.appearance, all_frames=stack)
+        except ValueError as exc:
+            raise InputError(f"{stack.path}: cannot estimate the background ({exc})") from None
+    for w in caught:
+        warn.append(f"background: {w.message}")
+    return bg
+
+
 def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_frame: float,
-                           timer: _Timer):
+                           timer: _Timer, warn: list):
     """Background and noise model from the frames strictly before impact.
 
     The first background (from the opening frames) may include frames after
@@ -267,9 +283,7 @@ def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_f
     n_pre = max(0, int(math.floor(impact_frame)))
     n_open = min(len(stack), flatten_stage.MAX_BACKGROUND_FRAMES)
     if n_pre < n_open:
-        background = flatten_stage.estimate_background(
-            stack[:max(n_pre, 1)], surface_row=scene.bed.surface_row,
-            appearance=scene.intruder.appearance, all_frames=stack)
+        background = _background(stack, scene, max(n_pre, 1), warn)
     n_used = min(max(n_pre, 1), flatten_stage.MAX_BACKGROUND_FRAMES)
     bed_rows = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
     if n_pre >= 2:
@@ -301,7 +315,9 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     from .stages import clusters as cluster_stage
     from .stages import g2 as g2_stage
 
-    background, floor = _pre_impact_background(stack, scene, background, impact_frame, timer)
+    warn: list[str] = []
+    background, floor = _pre_impact_background(stack, scene, background, impact_frame, timer,
+                                               warn)
     n = len(stack)
     shape = stack.shape
     forces = plan.runs("forces")
@@ -355,7 +371,6 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
             bar.update(len(chunk))
     timer.seconds["forces"] = timer.seconds.get("forces", 0.0) + t_g2
     timer.seconds["clusters"] = timer.seconds.get("clusters", 0.0) + t_cl
-    warn = []
     if out_of_range:
         hi = conv.g2_high if conv is not None else float("nan")
         warn.append(f"{out_of_range} region-frames had a grain patch above the calibrated G2 "

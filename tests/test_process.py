@@ -1,0 +1,267 @@
+"""``photoimpact process`` end to end on small synthetic stacks, against their truth.
+
+The stacks are rendered once per session by the synthetic world (``photoimpact synth``)
+at a small size (1 mm/px, 10 kHz); the realistic-size figures (256 x 584 px, 40 kHz)
+are measured by ``benchmarks/bench_process.py``. The pipeline never sees truth.csv:
+the tests read it to judge the reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import tifffile
+
+from photoimpact.cli import main
+from photoimpact.scene import dumps_scene, load_scene
+from photoimpact.synth.driver import scene_with_overrides, synthesize
+
+#: Test stacks: 1 mm/px (5 px per grain), 10 kHz, 128 x 288 px, bed surface at row 60.
+M_PER_PX = 1.0e-3
+FPS = 10000.0
+HEIGHT_PX, WIDTH_PX = 288, 128
+SURFACE_ROW = 60.0
+
+SPEC_POSE = ["frame", "t_s", "x_m", "z_m", "theta_rad"]
+SPEC_KIN = ["vx_m_s", "vz_m_s", "az_m_s2", "omega_rad_s"]
+RUN_KEYS = {"frames", "impact_frame", "v0_m_s", "t_stop_s", "z_stop_m", "stages", "timings_s",
+            "scene", "version"}
+
+
+def _render(root: Path, scene_file: Path, v0: float, seed: int) -> Path:
+    scene = scene_with_overrides(load_scene(scene_file), fps=FPS, m_per_px=M_PER_PX,
+                                 surface_row=SURFACE_ROW)
+    out = root / f"{scene_file.stem}_v{v0}_s{seed}"
+    synthesize(scene, v0, seed, out, height_px=HEIGHT_PX, width_px=WIDTH_PX, progress=False)
+    assert main(["calibrate", str(out / "calibration.tif"), "--forces",
+                 str(out / "calibration.csv"), "--scene", str(out / "scene.toml"),
+                 "--out", str(out / "calibration.toml")]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def stacks(tmp_path_factory, repo_root):
+    """Rendered stacks: a pointed nose (s = 1.5) and a round one (circle)."""
+    root = tmp_path_factory.mktemp("stacks")
+    return {"triangle": _render(root, repo_root / "pipelines" / "triangle_s1.5.toml", 4.0, 3),
+            "circle": _render(root, repo_root / "pipelines" / "circle.toml", 3.5, 4)}
+
+
+def _process(stack: Path, out: Path, *extra) -> int:
+    return main(["process", str(stack / "frames.tif"), "--scene", str(stack / "scene.toml"),
+                 "--calibration", str(stack / "calibration.toml"), "--out", str(out),
+                 "--quiet", *extra])
+
+
+@pytest.fixture(scope="session")
+def triangle_run(stacks, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "triangle"
+    assert _process(stacks["triangle"], out) == 0
+    return (pd.read_csv(out / "trajectory.csv"), json.loads((out / "run.json").read_text()),
+            pd.read_csv(stacks["triangle"] / "truth.csv"))
+
+
+def test_reports_follow_spec(triangle_run):
+    traj, run, _ = triangle_run
+    assert list(traj.columns) == SPEC_POSE + SPEC_KIN + ["F_left_N", "F_right_N", "F_tip_N",
+                                                          "F_z_N", "cluster_size"]
+    assert RUN_KEYS <= set(run)
+    assert all(v == "ran" for v in run["stages"].values())
+    assert run["frames"] == len(traj)
+    assert (traj.frame.values == np.arange(len(traj))).all()
+
+
+def test_pose_and_kinematics_against_truth(triangle_run):
+    """Sub-pixel pose, v0 and vz on a noisy, unevenly lit stack (tolerances stated)."""
+    traj, run, truth = triangle_run
+    seen = (truth.t_s >= 0) & np.isfinite(traj.z_m)
+    assert seen.sum() == (truth.t_s >= 0).sum()     # found in every frame after impact
+    moving = seen & (truth.at_rest == 0)
+    z_rms_px = np.sqrt(np.mean((traj.z_m - truth.z_m)[moving] ** 2)) / M_PER_PX
+    x_rms_px = np.sqrt(np.mean((traj.x_m - truth.x_m)[moving] ** 2)) / M_PER_PX
+    th_rms_deg = np.degrees(np.sqrt(np.mean((traj.theta_rad - truth.theta_rad)[moving] ** 2)))
+    assert z_rms_px < 0.1 and x_rms_px < 0.1      # issue 4 target: 0.1 px
+    assert th_rms_deg < 0.05                      # issue 4 target: 0.05 deg
+    assert run["v0_m_s"] == pytest.approx(4.0, rel=5e-3)
+    vz_rms = np.sqrt(np.mean((traj.vz_m_s - truth.vz_m_s)[moving] ** 2))
+    assert vz_rms < 0.01 * 4.0
+    t_stop_true = truth.t_s[moving].max()
+    assert run["t_stop_s"] == pytest.approx(t_stop_true, abs=3.0 / FPS)
+    assert run["z_stop_m"] == pytest.approx(truth.z_m[moving].max(), abs=0.5 * M_PER_PX)
+    # t = 0 at impact: the truth's impact time on the same frame clock
+    assert traj.t_s.values == pytest.approx(truth.t_s.values, abs=0.2 / FPS)
+
+
+def test_photoelastic_force_follows_the_truth(triangle_run):
+    """Low-passed F_z against the truth's chain forces while v > 2.5 m/s.
+
+    The issue's 5 % target holds on realistic 0.5 mm/px stacks (benchmark); at the
+    tests' 1 mm/px (5 px per grain) the tolerance is 25 %.
+    """
+    from scipy.signal import butter, sosfiltfilt
+    traj, run, truth = triangle_run
+    fast = (truth.vz_m_s > 2.5) & (truth.t_s > 0)
+    sos = butter(2, 100.0, fs=FPS, output="sos")
+    meas = sosfiltfilt(sos, np.nan_to_num(traj.F_z_N.values))[fast]
+    true = sosfiltfilt(sos, truth.F_z_N.values)[fast]
+    slope = np.sum(meas * true) / np.sum(true * true)
+    assert slope == pytest.approx(1.0, abs=0.25)
+    assert np.nanmin(traj.F_left_N) > -0.5          # noise only, no large negative forces
+
+
+def test_cluster_size_near_the_truth(triangle_run):
+    traj, _, truth = triangle_run
+    assert np.isfinite(traj.cluster_size).sum() > 10
+    assert np.nanmean(traj.cluster_size) == pytest.approx(np.nanmean(truth.cluster_size),
+                                                          rel=0.35)
+
+
+def test_round_nose_has_no_tip_region(stacks, tmp_path):
+    out = tmp_path / "circle"
+    assert _process(stacks["circle"], out) == 0
+    traj = pd.read_csv(out / "trajectory.csv")
+    run = json.loads((out / "run.json").read_text())
+    assert "F_tip_N" not in traj.columns and "F_z_N" in traj.columns
+    assert run["regions"] == ["left", "right"]
+    assert any("no tip region" in n for n in run["notes"])
+
+
+def test_only_kinematics_skips_the_image_stages(stacks, tmp_path):
+    out = tmp_path / "kin"
+    assert _process(stacks["triangle"], out, "--only", "kinematics") == 0
+    traj = pd.read_csv(out / "trajectory.csv")
+    run = json.loads((out / "run.json").read_text())
+    assert list(traj.columns) == SPEC_POSE + SPEC_KIN
+    assert run["stages"]["forces"].startswith("skipped: not requested")
+    assert run["stages"]["clusters"].startswith("skipped: not requested")
+    assert run["stages"]["flatten"].startswith("skipped")
+    assert "forces" not in run["timings_s"]
+
+
+def test_no_calibration_skips_forces_with_the_reason(stacks, tmp_path):
+    out = tmp_path / "nocal"
+    s = stacks["triangle"]
+    assert main(["process", str(s / "frames.tif"), "--scene", str(s / "scene.toml"),
+                 "--out", str(out), "--quiet"]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["stages"]["forces"].startswith("skipped: no calibration")
+    assert run["stages"]["clusters"] == "ran"
+
+
+# --------------------------------------------------------------------------- bad input
+
+def _bad(capsys, argv, out: Path, *, where: str):
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("error: ") and where in err[0]
+    assert "Traceback" not in err[0]
+    assert not (out / "trajectory.csv").exists() and not (out / "run.json").exists()
+
+
+def _args(frames, scene, out):
+    return ["process", str(frames), "--scene", str(scene), "--out", str(out), "--quiet"]
+
+
+def test_truncated_tiff(stacks, tmp_path, capsys):
+    src = stacks["triangle"] / "frames.tif"
+    bad = tmp_path / "truncated.tif"
+    with open(src, "rb") as fh:
+        bad.write_bytes(fh.read(os.path.getsize(src) // 3))
+    _bad(capsys, _args(bad, stacks["triangle"] / "scene.toml", tmp_path / "o"), tmp_path / "o",
+         where="truncated.tif")
+
+
+def test_folder_of_frames_of_different_sizes(stacks, tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    tifffile.imwrite(folder / "f000.tif", np.zeros((64, 64), np.uint16))
+    tifffile.imwrite(folder / "f001.tif", np.zeros((64, 80), np.uint16))
+    _bad(capsys, _args(folder, stacks["triangle"] / "scene.toml", tmp_path / "o"),
+         tmp_path / "o", where="frames")
+
+
+@pytest.mark.parametrize("kind", ["nan", "constant", "saturated", "empty_bed"])
+def test_frames_without_an_intruder(stacks, tmp_path, capsys, kind):
+    """NaN, constant, saturated frames, and a bed the intruder never enters."""
+    n = 40
+    if kind == "nan":
+        frames = np.full((n, HEIGHT_PX, WIDTH_PX), np.nan, np.float32)
+    elif kind == "constant":
+        frames = np.full((n, HEIGHT_PX, WIDTH_PX), 1000, np.uint16)
+    elif kind == "saturated":
+        frames = np.full((n, HEIGHT_PX, WIDTH_PX), 4095, np.uint16)
+    else:
+        first = tifffile.imread(stacks["triangle"] / "frames.tif", key=0)
+        frames = np.repeat(first[None], n, axis=0)
+        frames[:, : int(SURFACE_ROW) - 2] = np.median(first[: int(SURFACE_ROW) - 2])
+    path = tmp_path / f"{kind}.tif"
+    tifffile.imwrite(path, frames)
+    _bad(capsys, _args(path, stacks["triangle"] / "scene.toml", tmp_path / "o"), tmp_path / "o",
+         where=f"{kind}.tif")
+
+
+def test_intruder_never_reaches_the_bed(stacks, tmp_path, capsys):
+    """The first frames only (the intruder still above the surface)."""
+    src = stacks["triangle"] / "frames.tif"
+    frames = tifffile.imread(src, key=range(0, 8))
+    path = tmp_path / "early.tif"
+    tifffile.imwrite(path, frames)
+    _bad(capsys, _args(path, stacks["triangle"] / "scene.toml", tmp_path / "o"), tmp_path / "o",
+         where="early.tif")
+
+
+def test_scene_that_does_not_fit_the_stack(stacks, tmp_path, capsys):
+    scene = load_scene(stacks["triangle"] / "scene.toml")
+    d = scene.to_dict()
+    d["camera"]["m_per_px"] = 2.0e-4          # the intruder would be 480 px wide
+    wide = tmp_path / "wide.toml"
+    from photoimpact.scene import scene_from_dict
+    wide.write_text(dumps_scene(scene_from_dict(d)))
+    _bad(capsys, _args(stacks["triangle"] / "frames.tif", wide, tmp_path / "o"),
+         tmp_path / "o", where="wide.toml")
+    d = scene.to_dict()
+    d["bed"]["surface_row"] = 5000.0
+    low = tmp_path / "low.toml"
+    low.write_text(dumps_scene(scene_from_dict(d)))
+    _bad(capsys, _args(stacks["triangle"] / "frames.tif", low, tmp_path / "o"), tmp_path / "o",
+         where="low.toml")
+
+
+def test_output_folder_that_cannot_be_written(stacks, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    out = blocker / "out"
+    _bad(capsys, _args(stacks["triangle"] / "frames.tif", stacks["triangle"] / "scene.toml",
+                       out), out, where=str(blocker))
+
+
+def test_many_stacks_on_a_pool_match_the_serial_run(stacks, tmp_path):
+    """Two stacks with two workers give byte-identical reports to one-by-one runs; a re-run
+    skips both; a failing stack does not stop the other."""
+    a, b = stacks["triangle"], stacks["triangle"]
+    copy = tmp_path / "copy"
+    shutil.copytree(b, copy)
+    args = ["process", str(a / "frames.tif"), str(copy / "frames.tif"), "--scene",
+            str(a / "scene.toml"), "--calibration", str(a / "calibration.toml"), "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "pool"), "--workers", "2"]) == 0
+    assert main(args + ["--out", str(tmp_path / "serial"), "--workers", "1"]) == 0
+    pool = sorted((tmp_path / "pool").glob("*/trajectory.csv"))
+    serial = sorted((tmp_path / "serial").glob("*/trajectory.csv"))
+    assert len(pool) == 2 and [p.read_bytes() for p in pool] == [s.read_bytes() for s in serial]
+    stamp = [p.stat().st_mtime_ns for p in pool]
+    assert main(args + ["--out", str(tmp_path / "pool")]) == 0
+    assert [p.stat().st_mtime_ns for p in pool] == stamp        # up to date: skipped
+    broken = tmp_path / "broken.tif"
+    broken.write_bytes(b"not a tiff")
+    code = main(["process", str(broken), str(a / "frames.tif"), "--scene", str(a / "scene.toml"),
+                 "--calibration", str(a / "calibration.toml"), "--out", str(tmp_path / "mixed"),
+                 "--quiet", "--workers", "1"])
+    assert code == 2
+    assert (tmp_path / "mixed" / "frames" / "trajectory.csv").exists()
