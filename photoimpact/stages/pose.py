@@ -1102,10 +1102,15 @@ class PoseTracker:
         Scale [m/px].
     appearance : {"dark", "bright"}
         The intruder's contrast against bed and background (scene).
-    background : object, optional
-        A :class:`photoimpact.stages.flatten.Background` (anything with an
-        ``illumination`` array of the frame's shape); only the coarse detection uses
-        it: the edge fit normalises each profile by its own levels.
+    background : Background, optional
+        The recording's :class:`photoimpact.stages.flatten.Background` (from the
+        pre-impact frames). Its static scene models the edge profiles in the bed
+        (module docstring, step 3), its ``surface_row`` marks the bed surface and its
+        illumination flattens the frame for the coarse detection. Without it every
+        profile is normalised by its own two levels: fine above the bed and for
+        pointed noses, but a flat bottom in the bed's texture is then measured far
+        worse (``benchmarks/bench_pose.py``): give it whenever there are pre-impact
+        frames.
     **params
         Overrides of the module's defaults: ``point_spacing_px``, ``corner_margin_px``,
         ``fine_half_width_px``, ``capture_half_width_px``, ``fine_iterations``,
@@ -1364,7 +1369,7 @@ def track_pose(stack_or_chunks, geom: IntruderGeometry, m_per_px: float, appeara
     appearance : {"dark", "bright"}
         The intruder's contrast (scene ``intruder.appearance``).
     background : Background, optional
-        Illumination field for the coarse detection (see :class:`PoseTracker`).
+        The pre-impact background (strongly advised, see :class:`PoseTracker`).
     chunk_size : int
         Frames read at a time from a stack.
     **params
