@@ -180,9 +180,10 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
             for s, arr in stack.chunks(settings.chunk_frames):
                 yield s, arr
                 bar.update(len(arr))
+        pose_params = {"fps": fps, "surface_row": bed.surface_row, **settings.pose}
         track = pose_stage.track_pose(chunks(), geom, m_per_px, scene.intruder.appearance,
                                       background, chunk_size=settings.chunk_frames,
-                                      **settings.pose)
+                                      **pose_params)
     t0 = timer.add("pose", t0)
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
