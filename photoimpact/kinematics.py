@@ -72,6 +72,12 @@ KNOT_POLY_DEGREE = 3
 #: cubic model: impact-speed noise 0.16 % of v0 and bias < 0.1 % for 0.1 px pose
 #: noise at 0.5 mm/px, 40 kHz, 3.5 m/s; measured in tests/test_kinematics.py).
 KNOT_WINDOW_PERIODS = 2.0
+#: Candidate knot windows on each side, as fractions of :data:`KNOT_WINDOW_PERIODS`
+#: (longest first).
+KNOT_WINDOW_FRACTIONS = (1.0, 0.7, 0.5, 0.35, 0.25)
+#: Lepski's rule: a window's impact speed must agree with every shorter window's
+#: within this many of the shorter one's standard errors.
+KNOT_AGREEMENT_SIGMAS = 2.5
 #: Length of the end fit in cutoff periods (1/f_c): the filter's own memory.
 END_WINDOW_PERIODS = 1.0
 #: Length of the polynomial extension in cutoff periods: the filter's start-up
@@ -242,15 +248,58 @@ def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
     return origin, n_fit, c
 
 
+def _knot_design(y, left, right, knot, n_left, n_right, scale, degree):
+    """Design matrix and data of the C1-knot model (``n_left``/``n_right`` samples a side)."""
+    il = np.arange(max(left[0], left[1] - n_left), left[1])
+    ir = np.arange(right[0], min(right[1], right[0] + n_right))
+    x = (np.concatenate([il, ir]) - knot) / scale
+    isl = np.concatenate([np.ones(len(il), bool), np.zeros(len(ir), bool)])
+    cols, slots = [np.ones_like(x), x], [(0, 0), (0, 1)]
+    for side, n_side in ((True, len(il)), (False, len(ir))):
+        for k in range(2, min(degree, n_side - 1) + 1):
+            cols.append(np.where(isl == side, x ** k, 0.0))
+            slots.append((0 if side else 1, k))
+    return np.stack(cols, axis=1), y[np.concatenate([il, ir])], slots
+
+
+def _knot_solve(y, left, right, knot, n_left, n_right, scale, degree, noise):
+    A, b, slots = _knot_design(y, left, right, knot, n_left, n_right, scale, degree)
+    if A.shape[0] <= A.shape[1]:
+        return None
+    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
+    se = 0.0
+    if np.isfinite(noise) and noise > 0:
+        cov = np.linalg.pinv(A.T @ A)
+        se = noise * math.sqrt(max(cov[1, 1], 0.0)) / scale
+    return coef, slots, coef[1] / scale, se
+
+
+def _lepski(fits):
+    """Longest window whose slope agrees with every shorter one's (``fits`` longest first)."""
+    for i, cand in enumerate(fits):
+        if all(abs(cand[3] - short[3]) <= KNOT_AGREEMENT_SIGMAS * short[4]
+               for short in fits[i + 1:]):
+            return i
+    return len(fits) - 1
+
+
 def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot: float,
-              n_fit: int, degree: int):
+              n_fit: int, degree: int, noise: float = float("nan")):
     """Joint fit across a break where only the second derivative may jump (C1 knot).
 
     Model, with ``x = (i - knot) / n_fit``: ``c0 + c1 x + sum_k cL_k x^k`` left of the
     knot and ``c0 + c1 x + sum_k cR_k x^k`` right of it (k = 2..degree; value and
-    slope shared), fitted to up to ``n_fit`` samples on each side. Sharing the value
-    and slope halves the noise of the velocity at the break (the impact speed)
-    compared with one-sided fits.
+    slope shared). Sharing the value and slope halves the noise of the velocity at
+    the break (the impact speed) compared with one-sided fits.
+
+    Each side's window is chosen by Lepski's rule among :data:`KNOT_WINDOW_FRACTIONS`
+    of ``n_fit`` (the right side first, with the left at full length, then the
+    left): the longest window whose slope at the knot agrees with the slope of every
+    shorter window within :data:`KNOT_AGREEMENT_SIGMAS` of the shorter one's
+    standard error (from the white ``noise``). A long window beats the noise down;
+    it is given up on the side where the signal changes faster than the polynomial
+    follows (the drag transient of a flat nose relaxes within ~2 ms of impact),
+    while the other side (free fall, rest) keeps its long window.
 
     Returns
     -------
@@ -258,16 +307,24 @@ def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot
         The extensions of the left piece beyond its end and of the right piece
         before its start.
     """
-    il = np.arange(max(left[0], left[1] - n_fit), left[1])
-    ir = np.arange(right[0], min(right[1], right[0] + n_fit))
-    x = (np.concatenate([il, ir]) - knot) / n_fit
-    isl = np.concatenate([np.ones(len(il), bool), np.zeros(len(ir), bool)])
-    cols, slots = [np.ones_like(x), x], [(0, 0), (0, 1)]
-    for side, n_side in ((True, len(il)), (False, len(ir))):
-        for k in range(2, min(degree, n_side - 1) + 1):
-            cols.append(np.where(isl == side, x ** k, 0.0))
-            slots.append((0 if side else 1, k))
-    coef, *_ = np.linalg.lstsq(np.stack(cols, axis=1), y[np.concatenate([il, ir])], rcond=None)
+    ns = [max(MIN_END_SAMPLES, int(round(f * n_fit))) for f in KNOT_WINDOW_FRACTIONS]
+    n_left, n_right = ns[0], ns[0]
+    if np.isfinite(noise) and noise > 0:
+        for side in ("right", "left"):
+            fits = []
+            for n in ns:
+                nl, nr = (n_left, n) if side == "right" else (n, n_right)
+                res = _knot_solve(y, left, right, knot, nl, nr, n_fit, degree, noise)
+                if res is not None:
+                    fits.append((n,) + res)
+            if len(fits) > 1:
+                pick = fits[_lepski([(f[0], f[1], f[2], f[3], f[4]) for f in fits])][0]
+                if side == "right":
+                    n_right = pick
+                else:
+                    n_left = pick
+    res = _knot_solve(y, left, right, knot, n_left, n_right, n_fit, degree, noise)
+    coef, slots = res[0], res[1]
     out = np.zeros((2, degree + 1))
     for (side, k), c in zip(slots, coef):
         if k < 2:
@@ -319,7 +376,7 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
     return smooth[sl], d1[sl], d2[sl]
 
 
-def _apply(y, dt, fps, cutoff_hz, runs, order):
+def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     """Filter every piece; returns the smoothed series, derivatives and the end window."""
     sos = signal.butter(order, cutoff_hz, fs=fps, output="sos")
     period = fps / cutoff_hz
@@ -335,7 +392,7 @@ def _apply(y, dt, fps, cutoff_hz, runs, order):
         (a0, b0, knot), (a1, b1) = runs[j], runs[j + 1][:2]
         if b0 == a1 and long[j] and long[j + 1]:   # a break, not a gap: C1 knot
             tails[j], heads[j + 1] = _knot_fit(y, (a0, b0), (a1, b1), runs[j + 1][2], n_knot,
-                                                  KNOT_POLY_DEGREE)
+                                               KNOT_POLY_DEGREE, noise)
     for j, run in enumerate(runs):
         a, b = run[:2]
         if not long[j]:
@@ -436,7 +493,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         fc = 0.005 * fps  # pilot: 200 Hz at 40 kHz
         scale = float("nan")
         for _ in range(CUTOFF_ITERATIONS):
-            _, _, a2, n_fit = _apply(y, dt, fps, fc, runs, order)
+            _, _, a2, n_fit = _apply(y, dt, fps, fc, runs, order, noise)
             interior = np.zeros(n, bool)
             for a, b, _ in runs:
                 h = n_fit // 2
@@ -457,7 +514,9 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     cutoff_hz = float(cutoff_hz)
     if not (0 < cutoff_hz < 0.5 * fps):
         raise ValueError(f"cutoff_hz must be in (0, fps/2), got {cutoff_hz:g}")
-    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order)
+    if not np.isfinite(info["noise"]) and breaks is not None:
+        info["noise"] = estimate_noise(y, breaks)
+    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, info["noise"])
     ys += offset
     info["cutoff_hz"] = cutoff_hz
     info["end_window"] = n_fit

@@ -315,7 +315,14 @@ class G2ToForce:
             self._f = np.concatenate([[0.0], f])
             self._pchip = PchipInterpolator(self._g, self._f, extrapolate=False)
             self._top_slope = (self._f[-1] - self._f[-2]) / (self._g[-1] - self._g[-2])
-        elif self.newton_per_g2 is None:
+            #: knots and power-form coefficients (4, n-1) for the compiled kernel
+            self.knots = np.ascontiguousarray(self._pchip.x, float)
+            self.coeffs = np.ascontiguousarray(self._pchip.c, float)
+        else:
+            self.knots = np.zeros(1)
+            self.coeffs = np.zeros((4, 0))
+            self._top_slope = 0.0
+        if not self.has_curve and self.newton_per_g2 is None:
             raise ValueError("the calibration has neither curve_g2 nor newton_per_g2")
         rng = photoelastic.g2_range
         self.g2_high = float(rng[1]) if len(rng) == 2 else (float(g[-1]) if self.has_curve
@@ -474,6 +481,99 @@ def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks",
     return np.unique(bounds[:m])
 
 
+@njit(cache=True, nogil=True)
+def _curve_force(g, knots, coeffs, top_slope, linear):
+    """Odd inverse calibration of one patch (see :class:`G2ToForce`), compiled."""
+    if coeffs.shape[1] == 0:
+        return linear * g
+    a = abs(g)
+    n = knots.shape[0]
+    top = knots[n - 1]
+    if a >= top:
+        f_top = ((coeffs[0, n - 2] * (top - knots[n - 2]) + coeffs[1, n - 2])
+                 * (top - knots[n - 2]) + coeffs[2, n - 2]) * (top - knots[n - 2]) \
+            + coeffs[3, n - 2]
+        v = f_top + (a - top) * top_slope
+    else:
+        lo, hi = 0, n - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if knots[mid] <= a:
+                lo = mid
+            else:
+                hi = mid
+        dx = a - knots[lo]
+        v = ((coeffs[0, lo] * dx + coeffs[1, lo]) * dx + coeffs[2, lo]) * dx + coeffs[3, lo]
+    return v if g >= 0 else -v
+
+
+@njit(cache=True, nogil=True)
+def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
+                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
+                  dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
+    """The whole of :func:`region_forces` for one region, compiled.
+
+    ``method``: 0 peaks, 1 tiles, 2 one patch. ``normals`` (n, 2): outward normal per
+    arc bin, or shape (0, 2) for a vertical force. Writes into ``out``: force, its
+    upward component, raw G^2, number of patches, out-of-range flag, largest patch G^2.
+    """
+    prof = np.zeros(n_bins)
+    flo = np.zeros(n_bins)
+    flo2 = np.zeros(n_bins)
+    total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor,
+                     floor_scalar, prof, flo, flo2)
+    sig = prof - flo
+    bounds = np.empty(n_bins + 2, np.int64)
+    if method == 0:
+        nb = _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
+                      peak_sigmas, bounds)
+    elif method == 1:
+        k = max(1, int(round(n_bins / patch_len)))
+        nb = 0
+        for q in range(k + 1):
+            b = int(round(n_bins * q / k))
+            if nb == 0 or b > bounds[nb - 1]:
+                bounds[nb] = b
+                nb += 1
+    else:
+        bounds[0] = 0
+        bounds[1] = n_bins
+        nb = 2
+    force = 0.0
+    fz = 0.0
+    gmax = -np.inf
+    oor = 0.0
+    n_patch = 0
+    for q in range(nb - 1):
+        lo, hi = bounds[q], bounds[q + 1]
+        if hi <= lo:
+            continue
+        g = 0.0
+        v2 = 0.0
+        for b in range(lo, hi):
+            g += sig[b]
+            v2 += flo2[b]
+        n_patch += 1
+        gmax = max(gmax, g)
+        if g > g2_high:
+            oor = 1.0
+        if abs(g) <= dead_zone * math.sqrt(var_per_floor2 * v2):
+            continue
+        f = _curve_force(g, knots, coeffs, top_slope, linear)
+        force += f
+        if normals.shape[0] == 0:
+            fz += f
+        else:
+            c = min(max((lo + hi) // 2, 0), normals.shape[0] - 1)
+            fz += f * normals[c, 1]
+    out[0] = force
+    out[1] = fz
+    out[2] = total
+    out[3] = n_patch
+    out[4] = oor
+    out[5] = gmax
+
+
 def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0),
                   g2_floor=0.0, patch_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
@@ -518,6 +618,21 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
     if conv.has_curve and (patch_px is None or not patch_px > 0):
         raise ValueError("patch_px is needed for the calibration curve")
     var_per_floor2 = G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2
+    if method not in PATCH_METHODS:
+        raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
+    code = PATCH_METHODS.index(method) if conv.has_curve else 2
+    plen = float(patch_px) if patch_px else 1.0
+    a = flat if flat.dtype in (np.float32, np.float64) else flat.astype(np.float64)
+    if np.ndim(g2_floor) == 0:
+        fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
+        if fl_scalar < 0:
+            raise ValueError(f"g2_floor must be >= 0, got {fl_scalar}")
+    else:
+        fl_arr, fl_scalar = np.asarray(g2_floor), -1.0
+        if fl_arr.shape != flat.shape:
+            raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
+    linear = float(conv.newton_per_g2) if conv.newton_per_g2 is not None else 0.0
+    res = np.zeros(6)
     out = {}
     for name in names:
         region = regions.get(name)
@@ -527,31 +642,29 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
             out[name] = RegionForce(float("nan"), float("nan"), 0.0, 0, region.coverage, 0,
                                     False, float("nan"))
             continue
-        prof, flo, flo2, total = region_g2_profile(flat, region, origin, g2_floor=g2_floor,
-                                                   clip_negative=clip_negative)
-        signal = prof - flo
-        if conv.has_curve and method != "region":
-            bounds = patch_bounds(signal, patch_px, method, noise_var=var_per_floor2 * flo2)
+        _check_covers(region, flat.shape, origin, halo=1)
+        if region.tip_uv is not None:
+            tu, tr, scale = region.tip_uv
+            n_bins = int(math.ceil(2 * math.pi * scale)) + 1
         else:
-            bounds = np.array([0, len(signal)])
-        csum = np.concatenate([[0.0], np.cumsum(signal)])
-        g_patch = csum[bounds[1:]] - csum[bounds[:-1]]
-        c2 = np.concatenate([[0.0], np.cumsum(flo2)])
-        sd = np.sqrt(var_per_floor2 * (c2[bounds[1:]] - c2[bounds[:-1]]))
-        g_eff = np.where(np.abs(g_patch) <= dead_zone_sigmas * sd, 0.0, g_patch)
-        f_patch = conv.force(g_eff)
-        force = float(f_patch.sum())
+            tu = tr = scale = 0.0
+            n_bins = int(math.ceil(float(region.spans[:, 6].max()))) + 1
         normals = region.arc_normals
-        if normals is None:
-            fz = force
-        else:
-            # upward component of the inward normal -n is +n_r (rows grow downwards)
-            centre = np.clip((bounds[:-1] + bounds[1:]) // 2, 0, len(normals) - 1)
-            fz = float((f_patch * normals[centre, 1]).sum())
-        out[name] = RegionForce(force, fz, total, region.n_px, region.coverage,
-                                len(g_patch), bool(np.any(g_patch > conv.g2_high)),
-                                float(g_patch.max()))
+        normals = _NO_NORMALS if normals is None else np.ascontiguousarray(normals, float)
+        _region_force(a, int(origin[0]), int(origin[1]), region.spans, float(tu), float(tr),
+                      float(scale), n_bins, bool(clip_negative), fl_arr, fl_scalar,
+                      float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
+                      float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
+                      float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), conv.knots,
+                      conv.coeffs, float(conv._top_slope), linear, float(conv.g2_high),
+                      normals, res)
+        out[name] = RegionForce(float(res[0]), float(res[1]), float(res[2]), region.n_px,
+                                region.coverage, int(res[3]), bool(res[4]), float(res[5]))
     return out
+
+
+_NO_FLOOR = np.zeros((1, 1), np.float32)
+_NO_NORMALS = np.zeros((0, 2))
 
 
 @dataclass(frozen=True)
