@@ -36,14 +36,18 @@ Method
 
 from __future__ import annotations
 
+import csv
 import math
+import os
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
 from .errors import InputError
-from .scene import Photoelastic
+from .scene import Photoelastic, dumps_tables, load_calibration, load_scene
 from .stages.g2 import CLIP_NEGATIVE, fit_noise_model, g2_floor_map, g2_image
 
 #: Gaussian smoothing of the flattened frames for grain detection [grain diameters].
@@ -383,4 +387,158 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
         newton_per_g2=k_lin, newton_per_g2_stderr=k_err, linear_r2=r2,
         linear_rms_rel=rms_rel, slope_ratio=slope_ratio, power_law_exponent=expo,
         scatter_rel=scatter, notes=notes)
+    return photo, report
+
+
+# ------------------------------------------------------------------------ files
+
+def read_forces_csv(path: str | Path, n_frames: int) -> np.ndarray:
+    """Loads per frame from ``frame,force_N`` rows, checked against the stack.
+
+    Parameters
+    ----------
+    path : str or Path
+    n_frames : int
+        Frames in the calibration stack.
+
+    Returns
+    -------
+    ndarray (n_frames,)
+        ``force_N`` of frame 0, 1, ...
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, missing columns, values that are not numbers,
+        frames missing, repeated or beyond the stack.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+            fields = rows[0].keys() if rows else []
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a CSV file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path}: cannot read ({exc})") from None
+    if not rows:
+        raise InputError(f"{path}: no rows (expected a header frame,force_N and one row "
+                         "per frame)")
+    for col in ("frame", "force_N"):
+        if col not in fields:
+            raise InputError(f"{path}: missing column {col!r} (header must be frame,force_N)")
+    forces = np.full(n_frames, np.nan)
+    for line, row in enumerate(rows, start=2):
+        try:
+            frame_f = float(row["frame"])
+            force = float(row["force_N"])
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: line {line}: frame and force_N must be numbers, got "
+                             f"{row['frame']!r}, {row['force_N']!r}") from None
+        if not frame_f.is_integer():
+            raise InputError(f"{path}: line {line}: frame {row['frame']!r} is not an integer")
+        frame = int(frame_f)
+        if not 0 <= frame < n_frames:
+            raise InputError(f"{path}: line {line}: frame {frame} is not in the stack "
+                             f"(frames 0 to {n_frames - 1})")
+        if not math.isfinite(force) or force < 0:
+            raise InputError(f"{path}: line {line}: force_N must be finite and >= 0, got "
+                             f"{row['force_N']!r}")
+        if not np.isnan(forces[frame]):
+            raise InputError(f"{path}: line {line}: frame {frame} appears twice")
+        forces[frame] = force
+    missing = np.flatnonzero(np.isnan(forces))
+    if len(missing):
+        raise InputError(f"{path}: {len(rows)} rows for {n_frames} frames; no load for frame "
+                         f"{int(missing[0])}" + (f" and {len(missing) - 1} more"
+                                                 if len(missing) > 1 else ""))
+    return forces
+
+
+def read_frames(path) -> np.ndarray:
+    """The whole calibration stack (a few dozen frames) as one array."""
+    from .frames import open_frames
+
+    with open_frames(path) as stack:
+        return np.asarray(stack[0:len(stack)])
+
+
+def write_calibration(out: Path, photo, report, scene) -> None:
+    """Write ``CAL.toml`` atomically and check that it reads back.
+
+    Raises
+    ------
+    InputError
+        When the folder cannot be written.
+    """
+    table = {
+        "newton_per_g2": photo.newton_per_g2,
+        "bright_threshold": photo.bright_threshold,
+        "curve_g2": list(photo.curve_g2),
+        "curve_force_N": list(photo.curve_force_N),
+        "g2_range": list(photo.g2_range),
+        "patch_px": photo.patch_px,
+    }
+    header = ["# G2 -> force calibration written by `photoimpact calibrate`",
+              "# (summed G2 of one grain-sized patch of flattened frames against its load)"]
+    header += ["# " + line.strip() for line in report.summary().splitlines()]
+    text = "\n".join(header) + "\n\n" + dumps_tables({"photoelastic": table})
+    out = Path(out)
+    folder = out.parent if str(out.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        load_calibration(tmp, scene)           # reads back as process will
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def calibrate_files(frames_path, forces_csv, scene_path, out_path, *, log=print):
+    """``photoimpact calibrate``: read the frames and loads, fit, write ``CAL.toml``.
+
+    Parameters
+    ----------
+    frames_path : str or Path
+        Calibration frames (any stack :func:`photoimpact.frames.open_frames` reads).
+    forces_csv : str or Path
+        ``frame,force_N`` rows (:func:`read_forces_csv`).
+    scene_path : str or Path
+        Scene file (scale, grain diameter, bed surface, bright threshold).
+    out_path : str or Path
+        Calibration file to write (``[photoelastic]`` table, temporary file + rename).
+    log : callable or None
+        Receives the summary lines (default ``print``).
+
+    Returns
+    -------
+    Photoelastic, CalibrationReport
+
+    Raises
+    ------
+    InputError
+        For every bad input (one line naming the file).
+    """
+    scene = load_scene(scene_path)
+    frames = read_frames(frames_path)
+    if frames.ndim != 3:
+        raise InputError(f"{frames_path}: expected a stack of grayscale frames")
+    forces = read_forces_csv(forces_csv, frames.shape[0])
+    photo, report = fit_calibration(
+        frames, forces, grain_diameter_m=scene.bed.grain_diameter_m,
+        m_per_px=scene.camera.m_per_px, surface_row=scene.bed.surface_row,
+        bright_threshold=scene.photoelastic.bright_threshold, source=str(frames_path))
+    write_calibration(Path(out_path), photo, report, scene)
+    if log is not None:
+        log(report.summary())
+        log(f"-> {out_path}")
     return photo, report

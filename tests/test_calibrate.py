@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from photoimpact.calibration import fit_calibration
+from photoimpact.calibration import calibrate_files, fit_calibration
 from photoimpact.cli import main
 from photoimpact.errors import InputError
 from photoimpact.scene import load_calibration, load_scene
@@ -114,6 +114,10 @@ def test_calibrate_command_writes_a_readable_calibration(calibration_set, tmp_pa
     assert pe.newton_per_g2 > 0 and len(pe.curve_g2) >= 6 and pe.patch_px == pytest.approx(10.4)
     assert pe.g2_range == (pe.curve_g2[0], pe.curve_g2[-1])
     assert [p.name for p in tmp_path.iterdir()] == ["cal.toml"]       # no temporary left
+    # the same through the library call the study uses, silently
+    photo, rep = calibrate_files(d / "calibration.tif", d / "calibration.csv",
+                                 d / "scene.toml", tmp_path / "again.toml", log=None)
+    assert capsys.readouterr().out == "" and photo.curve_g2 == pe.curve_g2
 
 
 def _run(args, capsys):
