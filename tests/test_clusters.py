@@ -84,21 +84,16 @@ def _measure(d):
 def test_mean_cluster_size_against_the_truths_chain_length(tmp_path, chain_mean_length):
     """A small impact (s = 1, 4.5 m/s, 400 x 256 px at 20 kHz, 12 ms).
 
-    Chains that fit in the cluster zone (mean 6 grains; the zone is 1.5 half-widths,
-    ~14 grain diameters, deep): the estimate is within 15 % of the truth's mean chain
-    length. The synthetic world's default chains (geometric, mean 14 grains) often
-    reach beyond the zone and are cut: the estimate then runs low, 0.6-0.9 of the
-    truth, the limit of the paper's estimator (measured on 584 x 256 stacks in
-    benchmarks/bench_g2.py)."""
+    Short chains (drawn with mean 6 grains) and the synthetic world's default
+    (drawn with mean 14, about ten realised: the zone is 1.5 half-widths, ~14 grain
+    diameters, deep): the estimate is within 15 % of the truth's mean chain length
+    (measured 0.96 for the default here; benchmarks/bench_g2.py on 584 x 256 stacks)."""
     sizes, truth = _measure(_synth(tmp_path / "impact", chain_mean_length))
     qualifying = np.isfinite(sizes)
     assert qualifying.mean() > 0.5
     true_mean = np.nanmean(truth.cluster_size.to_numpy())
     ratio = mean_cluster_size(sizes) / true_mean
-    if chain_mean_length < 10:
-        assert ratio == pytest.approx(1.0, abs=0.15)
-    else:
-        assert 0.55 < ratio < 0.95
+    assert ratio == pytest.approx(1.0, abs=0.15)
     # frames without chains at the nose do not qualify
     quiet = truth.n_chains.to_numpy() == 0
     assert not qualifying[quiet].any()

@@ -113,6 +113,9 @@ def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                         surface_row: float | None = None) -> np.ndarray:
     """Cluster size of each frame of a run of frames (NaN where a frame does not qualify).
 
+    The zones are placed from each pose and their bright pixels counted in one
+    compiled pass (:func:`photoimpact.stages.g2.measure_chunk`).
+
     Parameters
     ----------
     frames : sequence of ndarray (H, W)
@@ -135,22 +138,34 @@ def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     -------
     ndarray
     """
-    from ..regions import DEFAULT_MARGIN_PX, region_template, union_window
-    from .flatten import bright_mask
+    from .g2 import measure_chunk
 
-    tpl = region_template(geom, m_per_px, grain_diameter_m,
-                          DEFAULT_MARGIN_PX if margin_px is None else margin_px)
     mn = min_edge_px(grain_diameter_m, m_per_px) if min_edge is None else float(min_edge)
-    out = np.full(len(u_px), np.nan)
-    for k in range(len(u_px)):
-        frame = frames[k]
-        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape,
-                         ("edge", "cluster"), surface_row)
-        if not regs:
-            continue
-        rows, cols = union_window(regs, frame.shape, halo=0)
-        if rows.stop <= rows.start:
-            continue
-        bright = bright_mask(frame, background, bright_threshold, rows, cols)
-        out[k] = cluster_size(bright, regs, mn, origin=(rows.start, cols.start))
+    m = measure_chunk(np.asarray(frames), u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
+                      grain_diameter_m=grain_diameter_m, background=background,
+                      bright_threshold=bright_threshold, surface_row=surface_row,
+                      margin_px=margin_px)
+    return sizes_from_counts(m["n_bright_cluster"], m["n_bright_edge"], mn)
+
+
+def sizes_from_counts(n_cluster, n_edge, min_edge: float) -> np.ndarray:
+    """Cluster sizes from bright-pixel counts (:func:`photoimpact.stages.g2.measure_chunk`).
+
+    Parameters
+    ----------
+    n_cluster, n_edge : array_like
+        Bright pixels in the cluster and edge zones of each frame (NaN: not measured).
+    min_edge : float
+        Fewest bright edge pixels for a frame to qualify.
+
+    Returns
+    -------
+    ndarray
+        NaN where a frame does not qualify.
+    """
+    nc = np.asarray(n_cluster, float)
+    ne = np.asarray(n_edge, float)
+    ok = np.isfinite(ne) & (ne >= min_edge) & (ne > 0)
+    out = np.full(nc.shape, np.nan)
+    out[ok] = nc[ok] / ne[ok]
     return out

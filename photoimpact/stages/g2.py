@@ -58,10 +58,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 from scipy.interpolate import PchipInterpolator
 
-from ..regions import SPAN_FIELDS, Region, _check_covers  # noqa: F401  (SPAN_FIELDS: docs)
+from ..regions import SPAN_FIELDS, Region, _check_covers, _spans_count, _strip_spans  # noqa: F401
+# the flattening's own compiled kernels, reused by the fused chunk pass (one formula)
+from .flatten import _bright_c, _flatten_c
 
 #: Weights of the horizontal, vertical and two diagonal squared central differences.
 G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
@@ -891,7 +893,8 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     """Regions, flattening and forces for a run of frames (e.g. one chunk).
 
     For each frame the regions are placed from its pose, only their window is
-    flattened, and :func:`region_forces` measures them.
+    flattened, and they are measured as :func:`region_forces` does, in one compiled
+    pass over the chunk (:func:`measure_chunk`).
 
     Parameters
     ----------
@@ -917,38 +920,239 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     -------
     FrameForces
     """
-    from ..regions import DEFAULT_MARGIN_PX, region_template, union_window
-    from .flatten import flatten
+    m = measure_chunk(np.asarray(frames), u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
+                      grain_diameter_m=grain_diameter_m, background=background,
+                      calibration=calibration, g2_floor=g2_floor, surface_row=surface_row,
+                      margin_px=margin_px, method=method, dead_zone_sigmas=dead_zone_sigmas,
+                      clip_negative=clip_negative)
+    return FrameForces(m["F_left_N"], m["F_right_N"], m["F_tip_N"], m["F_z_N"], m["g2_left"],
+                       m["g2_right"], m["g2_tip"], m["out_of_range"], m["coverage"])
 
-    conv = calibration if isinstance(calibration, G2ToForce) else G2ToForce(calibration)
+
+# --------------------------------------------------------------------------- fused chunk
+
+@njit(cache=True, nogil=True)
+def _world_normals(body, cos_t, sin_t):
+    out = np.empty_like(body)
+    for k in range(body.shape[0]):
+        out[k, 0] = body[k, 0] * cos_t + body[k, 1] * sin_t
+        out[k, 1] = -body[k, 0] * sin_t + body[k, 1] * cos_t
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _box_union(box, acc):
+    if box[1] > box[0] and box[3] > box[2]:
+        if acc[1] <= acc[0]:
+            acc[:] = box
+        else:
+            acc[0] = min(acc[0], box[0])
+            acc[1] = max(acc[1], box[1])
+            acc[2] = min(acc[2], box[2])
+            acc[3] = max(acc[3], box[3])
+
+
+@njit(cache=True, nogil=True)
+def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
+                  lp, ln, la, lbn, rp, rn, ra, rbn, npts, nn, na,
+                  tip_body, has_tip, tip_radius, tip_scale, margin, band, edge_depth,
+                  cluster_depth, clip, do_forces, do_clusters, clip_neg, var_per_floor2,
+                  method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone,
+                  knots, coeffs, top_slope, linear, g2_high, thr, out):
+    """Regions, flattening, forces and bright-pixel counts of a chunk of frames.
+
+    One frame per parallel iteration; each frame's regions are scan-converted from
+    its pose, its force window is flattened with :mod:`photoimpact.stages.flatten`'s
+    compiled kernel and measured by :func:`_region_force`; the zones' bright pixels
+    are counted on a bright window made by the same module's kernel. ``out[k]``: F_left, F_right,
+    F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage, bright pixels
+    in the cluster and in the edge zone (NaN where not measured).
+    """
+    n = u.shape[0]
+    for k in range(n):
+        for q in range(out.shape[1]):
+            out[k, q] = np.nan
+        if not (math.isfinite(u[k]) and math.isfinite(r[k]) and math.isfinite(th[k])):
+            continue
+        c, s = math.cos(th[k]), math.sin(th[k])
+        tu = u[k] + tip_body[0] * c + tip_body[1] * s
+        tr = r[k] - tip_body[0] * s + tip_body[1] * c
+        if do_forces:
+            mode = 2 if has_tip else 0
+            sl, fl_, bl, npl = _strip_spans(lp, ln, la, c, s, u[k], r[k], margin, margin + band,
+                                            tu, tr, tip_radius, mode, clip[0], clip[1], clip[2],
+                                            clip[3])
+            sr, fr_, br, npr = _strip_spans(rp, rn, ra, c, s, u[k], r[k], margin, margin + band,
+                                            tu, tr, tip_radius, mode, clip[0], clip[1], clip[2],
+                                            clip[3])
+            st, ft_, bt, npt = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
+                                            margin + 2.0 * tip_radius, tu, tr, tip_radius, 1,
+                                            clip[0], clip[1], clip[2], clip[3])
+            acc = np.zeros(4, np.int64)
+            _box_union(bl, acc)
+            _box_union(br, acc)
+            if has_tip:
+                _box_union(bt, acc)
+            if acc[1] > acc[0]:
+                r0, c0 = acc[0] - 1, acc[2] - 1
+                hh, ww = acc[1] - acc[0] + 2, acc[3] - acc[2] + 2
+                win = np.empty((1, hh, ww), np.float32)
+                _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, win)
+                if floor_scalar >= 0:
+                    fwin = floor[0:1, 0:1]
+                else:
+                    fwin = floor[r0:r0 + hh, c0:c0 + ww]
+                res = np.zeros(6)
+                fz = 0.0
+                cov = 1.0
+                oor = 0.0
+                for reg in range(3):
+                    if reg == 0:
+                        spans, full, npx, arc_max = sl, fl_, npl, la[-1]
+                    elif reg == 1:
+                        spans, full, npx, arc_max = sr, fr_, npr, ra[-1]
+                    else:
+                        if not has_tip:
+                            continue
+                        spans, full, npx, arc_max = st, ft_, npt, 0.0
+                    if full > 0:
+                        cov = min(cov, npx / full)
+                    if npx == 0:
+                        continue
+                    if reg == 2:
+                        n_bins = int(math.ceil(2 * math.pi * tip_scale)) + 1
+                        nrm = np.zeros((0, 2))
+                        ttu, ttr, tsc = tu, tr, tip_scale
+                    else:
+                        n_bins = int(math.ceil(arc_max)) + 1
+                        nrm = _world_normals(lbn if reg == 0 else rbn, c, s)
+                        ttu, ttr, tsc = 0.0, 0.0, 0.0
+                    _region_force(win[0], r0, c0, spans, ttu, ttr, tsc, n_bins, clip_neg, fwin,
+                                  floor_scalar, var_per_floor2, method, patch_len, smooth_len,
+                                  min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
+                                  top_slope, linear, g2_high, nrm, res)
+                    out[k, reg] = res[0]
+                    out[k, 4 + reg] = res[2]
+                    fz += res[1]
+                    oor = max(oor, res[4])
+                out[k, 3] = fz
+                out[k, 7] = oor
+                out[k, 8] = cov
+        if do_clusters:
+            se, fe, be, npe = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
+                                           margin + edge_depth, 0.0, 0.0, 0.0, 0, clip[0],
+                                           clip[1], clip[2], clip[3])
+            sc_, fc, bc, npc = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
+                                            margin + cluster_depth, 0.0, 0.0, 0.0, 0, clip[0],
+                                            clip[1], clip[2], clip[3])
+            acc = np.zeros(4, np.int64)
+            _box_union(be, acc)
+            _box_union(bc, acc)
+            if acc[1] > acc[0]:
+                r0, c0 = acc[0], acc[2]
+                hh, ww = acc[1] - acc[0], acc[3] - acc[2]
+                bw = np.empty((1, hh, ww), np.bool_)
+                _bright_c(frames[k:k + 1], r0, c0, static, illum, r0, c0, thr, bw)
+                out[k, 9] = _spans_count(sc_, bw[0], r0, c0) if npc else 0.0
+                out[k, 10] = _spans_count(se, bw[0], r0, c0) if npe else 0.0
+
+
+def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
+                  grain_diameter_m: float, background, calibration=None, g2_floor=None,
+                  bright_threshold: float | None = None, surface_row: float | None = None,
+                  margin_px: float | None = None, method: str = "peaks",
+                  dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
+                  clip_negative: bool = CLIP_NEGATIVE) -> dict:
+    """Forces and bright-pixel counts of a chunk of frames in one compiled pass.
+
+    The same measurement as :func:`frame_forces` (regions placed from each pose,
+    the force window flattened, :func:`region_forces`) and as the cluster zones'
+    bright-pixel counts of :mod:`photoimpact.stages.clusters`, without per-frame
+    Python: the frames run in parallel on every core.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n, H, W)
+        A chunk of frames (any dtype the flattening accepts).
+    u_px, r_px, theta_rad : array_like (n,)
+        Pose of each frame (NaN: nothing measured).
+    geom, m_per_px, grain_diameter_m
+        Intruder and scale.
+    background : photoimpact.stages.flatten.Background
+    calibration : G2ToForce or Photoelastic, optional
+        Needed for the forces; without it only the bright pixels are counted.
+    g2_floor : ndarray (H, W) or float, optional
+        Noise floor map (:func:`g2_floor_map`).
+    bright_threshold : float, optional
+        Counts the zones' bright pixels when given (``photoelastic.bright_threshold``).
+    surface_row : float, optional
+        Regions keep to the bed.
+    margin_px, method, dead_zone_sigmas, clip_negative
+        As in :func:`frame_forces`.
+
+    Returns
+    -------
+    dict of ndarray
+        ``F_left_N, F_right_N, F_tip_N, F_z_N, g2_left, g2_right, g2_tip``, ``out_of_range``
+        (bool), ``coverage``, ``n_bright_cluster``, ``n_bright_edge`` (NaN where not
+        measured).
+    """
+    from ..regions import DEFAULT_MARGIN_PX, region_template
+
+    frames = np.ascontiguousarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
+    n, h, w = frames.shape
     tpl = region_template(geom, m_per_px, grain_diameter_m,
                           DEFAULT_MARGIN_PX if margin_px is None else margin_px)
-    names = ("left", "right", "tip") if geom.has_tip else ("left", "right")
-    n = len(u_px)
-    cols = {k: np.full(n, np.nan) for k in ("l", "r", "t", "z", "gl", "gr", "gt", "cov")}
-    oor = np.zeros(n, bool)
-    floor_map = None if g2_floor is None or np.ndim(g2_floor) == 0 else g2_floor
-    floor_val = 0.0 if g2_floor is None or np.ndim(g2_floor) != 0 else float(g2_floor)
-    for k in range(n):
-        frame = frames[k]
-        regs = tpl.place(float(u_px[k]), float(r_px[k]), float(theta_rad[k]), frame.shape, names,
-                         surface_row)
-        if not regs:
-            continue
-        rows, cw = union_window(regs, frame.shape)
-        if rows.stop <= rows.start:
-            continue
-        flat = flatten(frame, background, rows, cw)
-        fl = floor_map[rows, cw] if floor_map is not None else floor_val
-        out = region_forces(flat, regs, conv, origin=(rows.start, cw.start), g2_floor=fl,
-                            method=method, dead_zone_sigmas=dead_zone_sigmas,
-                            clip_negative=clip_negative, names=names)
-        for key, g2key, name in (("l", "gl", "left"), ("r", "gr", "right"), ("t", "gt", "tip")):
-            if name in out:
-                cols[key][k] = out[name].force_N
-                cols[g2key][k] = out[name].g2_sum
-        cols["z"][k] = float(np.nansum([o.fz_up_N for o in out.values()]))
-        oor[k] = any(o.out_of_range for o in out.values())
-        cols["cov"][k] = min(o.coverage for o in out.values())
-    return FrameForces(cols["l"], cols["r"], cols["t"], cols["z"], cols["gl"], cols["gr"],
-                       cols["gt"], oor, cols["cov"])
+    do_forces = calibration is not None
+    do_clusters = bright_threshold is not None
+    conv = (calibration if isinstance(calibration, G2ToForce) or calibration is None
+            else G2ToForce(calibration))
+    if method not in PATCH_METHODS:
+        raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
+    code = PATCH_METHODS.index(method) if (conv is not None and conv.has_curve) else 2
+    plen = float(conv.patch_px) if (conv is not None and conv.patch_px) else 1.0
+    if g2_floor is None or np.ndim(g2_floor) == 0:
+        fl_arr = _NO_FLOOR
+        fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
+    else:
+        fl_arr = np.ascontiguousarray(g2_floor, np.float32)
+        fl_scalar = -1.0
+    top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
+    clip = np.array([top, h - 2, 1, w - 2], np.int64)
+    lt, rt, nose = tpl.sides["left"], tpl.sides["right"], tpl.nose
+    out = np.empty((n, 11))
+    empty_c = np.zeros((4, 0))
+    _chunk_kernel(
+        frames, background.static, background.inv_illumination, background.illumination,
+        fl_arr, fl_scalar, np.asarray(u_px, float), np.asarray(r_px, float),
+        np.asarray(theta_rad, float), lt.pts, lt.normals, lt.arc, lt.bin_normals,
+        rt.pts, rt.normals, rt.arc, rt.bin_normals, nose.pts, nose.normals, nose.arc,
+        np.asarray(tpl._tip_xz, float), bool(tpl.has_tip), float(tpl.tip_radius_px),
+        float(_tip_arc_scale(tpl)), float(tpl.margin_px), float(tpl.band_px),
+        float(tpl.edge_px), float(tpl.cluster_px), clip, do_forces, do_clusters,
+        bool(clip_negative),
+        float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
+        code, plen, float(PATCH_SMOOTH_FRACTION * plen),
+        float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
+        float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas),
+        conv.knots if conv is not None else np.zeros(1),
+        conv.coeffs if conv is not None else empty_c,
+        float(conv._top_slope) if conv is not None else 0.0,
+        float(conv.newton_per_g2 or 0.0) if conv is not None else 0.0,
+        float(conv.g2_high) if conv is not None else math.inf,
+        np.float32(bright_threshold if do_clusters else 0.0), out)
+    keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
+            "out_of_range", "coverage", "n_bright_cluster", "n_bright_edge")
+    res = {key: out[:, j].copy() for j, key in enumerate(keys)}
+    res["out_of_range"] = np.nan_to_num(res["out_of_range"]) > 0
+    if not tpl.has_tip:
+        res["F_tip_N"][:] = np.nan
+        res["g2_tip"][:] = np.nan
+    return res
+
+
+def _tip_arc_scale(tpl) -> float:
+    from ..regions import TIP_ARC_RADIUS_FRACTION
+    return TIP_ARC_RADIUS_FRACTION * tpl.tip_radius_px
