@@ -53,8 +53,15 @@ from numba import njit
 from .geometry import SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry
 
 #: Gap between the outline and the start of every region [px]: the intruder's edge,
-#: blurred by the optics and by motion, must not enter the G^2 bands.
+#: blurred by the optics and by motion, must not enter the G^2 bands. For a dark
+#: intruder 1.5 px is enough, because G^2 is taken of the positive part of the
+#: flattened frame (:data:`photoimpact.stages.g2.CLIP_NEGATIVE`), which removes the
+#: dark edge's ramp.
 DEFAULT_MARGIN_PX = 1.5
+#: The same for a bright intruder, whose edge ramp is positive and stays: on the
+#: synthetic stacks a 1.5 px margin triples the side forces, 3 px leaves them within
+#: 5 % (the stencil reaches one pixel further than the margin, the blur ~2 px).
+BRIGHT_INTRUDER_MARGIN_PX = 3.0
 #: Width of the side bands, in grain diameters (the first layer of grains along the
 #: side, Clark et al., Fig. photodrag).
 BAND_WIDTH_GRAINS = 1.0
@@ -78,6 +85,12 @@ MAX_MITER_TURN_RAD = math.radians(5.0)
 STRIP_TOLERANCE_PX = 0.02
 
 FORCE_REGIONS = ("left", "right", "tip")
+
+
+def default_margin_px(appearance: str) -> float:
+    """Region margin for a ``dark`` or ``bright`` intruder (scene ``intruder.appearance``)."""
+    return BRIGHT_INTRUDER_MARGIN_PX if appearance == "bright" else DEFAULT_MARGIN_PX
+
 ZONE_REGIONS = ("edge", "cluster")
 ALL_REGIONS = FORCE_REGIONS + ZONE_REGIONS
 

@@ -187,3 +187,9 @@ def test_regions_stay_in_the_bed(paper_triangle):
     free = regions_for_frame(geom, 127.0, 60.0, 0.0, M_PER_PX, GRAIN_M, FRAME)
     assert regs["left"].full_px == free["left"].full_px
     assert regs["left"].n_px < free["left"].n_px
+
+
+def test_bright_intruders_get_a_wider_margin():
+    from photoimpact.regions import BRIGHT_INTRUDER_MARGIN_PX, default_margin_px
+    assert default_margin_px("dark") == DEFAULT_MARGIN_PX
+    assert default_margin_px("bright") == BRIGHT_INTRUDER_MARGIN_PX > DEFAULT_MARGIN_PX

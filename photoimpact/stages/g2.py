@@ -910,7 +910,7 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         Noise floor map (:func:`g2_floor_map`); default 0.
     margin_px : float, optional
         Gap between outline and regions; default
-        :data:`photoimpact.regions.DEFAULT_MARGIN_PX`.
+        :func:`photoimpact.regions.default_margin_px` of the intruder's appearance.
     method, dead_zone_sigmas, clip_negative
         See :func:`region_forces`.
     surface_row : float, optional
@@ -1097,14 +1097,15 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         (bool), ``coverage``, ``n_bright_cluster``, ``n_bright_edge`` (NaN where not
         measured).
     """
-    from ..regions import DEFAULT_MARGIN_PX, region_template
+    from ..regions import default_margin_px, region_template
 
     frames = np.ascontiguousarray(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
     n, h, w = frames.shape
-    tpl = region_template(geom, m_per_px, grain_diameter_m,
-                          DEFAULT_MARGIN_PX if margin_px is None else margin_px)
+    if margin_px is None:
+        margin_px = default_margin_px(geom.intruder.appearance)
+    tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
     do_forces = calibration is not None
     do_clusters = bright_threshold is not None
     conv = (calibration if isinstance(calibration, G2ToForce) or calibration is None
