@@ -325,6 +325,25 @@ def _tip_model(s, a, b):
     return a * -np.expm1(-b * s)
 
 
+#: Relative error assumed for each group's tip drag when none is known (only used to
+#: judge whether the tip law's rate b is determined by the data).
+TIP_RELATIVE_ERROR_WITHOUT_SIGMA = 0.05
+
+
+def _b_identified(s, a, b, sigma) -> bool:
+    """True when the data determine the tip law's rate ``b`` to better than itself.
+
+    The fit's sensitivity to ``b`` is ``d h_tip / d b = a s exp(-b s)``; when the
+    groups' slopes all lie where the law has saturated (``b s >> 1``) a change of
+    ``b`` by its own size moves no point by more than its error, and curve_fit's
+    covariance (a linearisation at that flat spot) cannot be trusted.
+    """
+    scale = (sigma if sigma is not None else
+             np.full(len(s), max(abs(a), 1e-12) * TIP_RELATIVE_ERROR_WITHOUT_SIGMA))
+    jac = a * s * np.exp(-b * s)
+    return bool(b * np.sqrt(np.sum((jac / scale) ** 2)) >= 1.0)
+
+
 def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
     """Fit ``h_tip = a (1 - exp(-b s))`` to the tip drag of the groups with a tip.
 
@@ -353,10 +372,12 @@ def fit_tip_law(slopes, h_tip_kg_m, h_tip_err_kg_m) -> tuple[TipFit, str]:
                 warnings.simplefilter("error", OptimizeWarning)
                 p, errs = _curve_fit(_tip_model, s, h, (max(float(h.max()), 1e-6), PAPER_TIP_B),
                                      sigma, bounds=([0.0, 0.0], [np.inf, np.inf]))
-            if np.all(np.isfinite(p)) and np.all(np.isfinite(errs)):
+            if (np.all(np.isfinite(p)) and np.all(np.isfinite(errs))
+                    and _b_identified(s, p[0], p[1], sigma)):
                 return TipFit(float(p[0]), float(p[1]), float(errs[0]), float(errs[1]),
                               False, n), note
-            note = "the two-parameter tip fit is undetermined"
+            note = ("the two-parameter tip fit is undetermined (the tips' drag does not "
+                    "reach the rising part of the law)")
         except (RuntimeError, ValueError, OptimizeWarning) as exc:
             note = f"the two-parameter tip fit failed ({str(exc).splitlines()[0]})"
     else:
