@@ -48,7 +48,6 @@ def _stack_complete(stack_dir: Path) -> bool:
 
 def render_job(job: RenderJob) -> str:
     """Render one trajectory's stack and calibrate it (worker function)."""
-    from .calibration import calibrate_files
     from .synth.driver import synthesize
     out = Path(job.out_dir)
     if not _stack_complete(out):
@@ -56,9 +55,22 @@ def render_job(job: RenderJob) -> str:
         synthesize(t.scene, t.v0_m_s, t.seed, out, progress=False, **dict(job.synth_options))
     cal = out / "calibration.toml"
     if not cal.is_file():
-        calibrate_files(out / "calibration.tif", out / "calibration.csv", out / "scene.toml",
-                        cal, log=None)
+        calibrate_stack(out, cal)
     return str(out)
+
+
+def calibrate_stack(stack_dir: Path, out: Path) -> None:
+    """``photoimpact calibrate`` on a rendered stack's calibration frames (summary silenced)."""
+    import argparse
+    import contextlib
+    import io
+
+    from .commands import calibrate
+    args = argparse.Namespace(frames=str(stack_dir / "calibration.tif"),
+                              forces=str(stack_dir / "calibration.csv"),
+                              scene=str(stack_dir / "scene.toml"), out=str(out))
+    with contextlib.redirect_stdout(io.StringIO()):
+        calibrate.run(args)
 
 
 @dataclass(frozen=True)
