@@ -47,7 +47,8 @@ from photoimpact.stages.g2 import (MEDIAN_VARIANCE_FACTOR, G2ToForce, fit_noise_
                                    frame_forces, g2_floor_map)
 
 #: The stacks made when none is given: scene, impact speed, seed.
-DEFAULT_RUNS = (("triangle_s1.5", 3.5, 1), ("triangle_s1", 5.0, 2), ("circle", 4.0, 2))
+DEFAULT_RUNS = (("triangle_s1.5", 3.5, 1), ("triangle_s1", 5.0, 2), ("circle", 4.0, 2),
+                ("triangle_s3", 3.5, 3), ("triangle_s0", 4.0, 4))
 #: Low-pass of F_z before the comparison [Hz] (the paper low-passes the "strongly
 #: fluctuating" photoelastic force, Fig. photodrag).
 FZ_LOWPASS_HZ = 250.0
