@@ -1,0 +1,108 @@
+"""``photoimpact study`` end to end through the video path, and recipe validation."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from photoimpact.cli import main
+from photoimpact.recipe import load_recipe
+
+#: A tiny campaign: two intruders, two speeds each, small coarse frames (fast to render).
+TINY_RECIPE = """
+[study]
+name = "tiny"
+seed = 7
+height_px = 300
+width_px = 128
+fps = 10000.0
+m_per_px = 1.0e-3
+surface_row = 80.0
+workers = 2
+keep_stacks = false
+
+[[intruder]]
+scene = "{pipes}/triangle_s2.toml"
+v0_m_s = [3.5, 4.5, 5.5]
+
+[[intruder]]
+scene = "{pipes}/circle.toml"
+v0_m_s = [3.5, 4.5, 5.5]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory, repo_root):
+    root = tmp_path_factory.mktemp("study")
+    recipe = root / "tiny.toml"
+    recipe.write_text(TINY_RECIPE.format(pipes=(repo_root / "pipelines").as_posix()))
+    out = root / "out"
+    assert main(["study", str(recipe), "--out", str(out), "--quiet"]) == 0
+    return recipe, out
+
+
+def test_study_writes_report_fit_and_runs(tiny_study):
+    recipe, out = tiny_study
+    report = (out / "report.md").read_text()
+    assert "## Drag and rotation per intruder" in report and "h0_vs_I.png" in report
+    runs = sorted(p.parent.name for p in (out / "runs").glob("*/trajectory.csv"))
+    assert len(runs) == 6
+    # stacks were deleted once processed (keep_stacks = false), their calibration kept
+    assert not list((out / "stacks").glob("*/frames.tif"))
+    assert len(list((out / "stacks").glob("*/calibration.toml"))) == 6
+    with open(out / "fit" / "summary.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(r["shape"] for r in rows) == ["ellipse", "triangle"]
+    model_fit = json.loads((out / "fit" / "model_fit.json").read_text())
+    assert model_fit["B0"]["n_groups"] == 2
+
+
+def test_study_measures_the_worlds_drag(tiny_study):
+    """h0 of each intruder against the synthetic world's (B0 = 7.6, tip law 0.2, 2).
+
+    Two trajectories per intruder on 1 mm/px frames: 15 % here; the issue's 3 % is
+    for the full ensembles of the benchmark.
+    """
+    _, out = tiny_study
+    with open(out / "fit" / "summary.csv") as fh:
+        rows = {r["shape"]: r for r in csv.DictReader(fh)}
+    from photoimpact.geometry import IntruderGeometry
+    from photoimpact.model import h0_model
+    from photoimpact.scene import load_scene
+    for shape, scene in (("triangle", "triangle_s2.toml"), ("ellipse", "circle.toml")):
+        geom = IntruderGeometry(load_scene(Path(__file__).parents[1] / "pipelines" /
+                                           scene).intruder)
+        assert float(rows[shape]["h0_kg_m"]) == pytest.approx(h0_model(geom), rel=0.15)
+
+
+def test_rerun_reuses_everything(tiny_study, capsys):
+    recipe, out = tiny_study
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/trajectory.csv")}
+    assert main(["study", str(recipe), "--out", str(out)]) == 0
+    assert "0 stacks to render" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+@pytest.mark.parametrize("text,where", [
+    ("[study]\nname = 'x'\n", "no [[intruder]]"),
+    ("[study]\nbogus = 1\n[[intruder]]\nscene = 'a.toml'\nv0_m_s = [3.0]\n", "study.bogus"),
+    ("[[intruder]]\nscene = 'missing.toml'\nv0_m_s = [3.0]\n", "missing.toml"),
+    ("[[intruder]]\nscene = '{pipes}/circle.toml'\nv0_m_s = [-1.0]\n", "v0_m_s"),
+    ("[[stack]]\nframes = 'none.tif'\nscene = '{pipes}/circle.toml'\n", "none.tif"),
+])
+def test_bad_recipes_exit_2_with_one_line(tmp_path, capsys, repo_root, text, where):
+    recipe = tmp_path / "bad.toml"
+    recipe.write_text(text.format(pipes=(repo_root / "pipelines").as_posix()))
+    assert main(["study", str(recipe), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and where in err[0]
+
+
+def test_shipped_recipes_load(repo_root):
+    default = load_recipe(repo_root / "pipelines" / "study_default.toml")
+    paper = load_recipe(repo_root / "pipelines" / "study_paper.toml")
+    assert len(default.trajectories) >= 20 and len(paper.trajectories) >= 90
+    assert {t.scene.camera.fps for t in paper.trajectories} == {40000.0}
