@@ -67,6 +67,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..stages.g2 import G2_WEIGHTS, g2_image  # the one implementation of the labs' stencil
+
 #: Scale at which :data:`F_SIGMA_N` is stated [m/px]: the paper's camera, 256 x 584 px
 #: with about 10 px per grain diameter (Clark, Petersen & Behringer, Sec. III A).
 REFERENCE_M_PER_PX = 5.0e-4
@@ -91,10 +93,6 @@ REFERENCE_M_PER_PX = 5.0e-4
 #: falls to ~0.6 of its peak, the fully saturated grain. With 4 N: rising over
 #: 0.05-5 N for both sizes, saturated above ~7-8 N.
 F_SIGMA_N = 4.0
-
-#: Weights of the G^2 stencil: horizontal, vertical, and the two diagonal central
-#: differences (the labs' gradient-squared codes).
-G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
 
 #: Radius [px] of the core within which the point-load singularity is softened
 #: (``1/r^2 -> 1/(r^2 + r_c^2)``). Without it a sample point that falls next to a
@@ -618,32 +616,6 @@ def pixel_average_intensity(radius_px: float, force_N: float, load_angle_rad: fl
                       np.array([force_N], float), np.array([load_angle_rad], float),
                       np.array([0], np.int64), float(f_sigma_N), 1.0)
     return img
-
-
-def g2_image(img: np.ndarray) -> np.ndarray:
-    """Gradient-squared of an image with the labs' four-direction stencil.
-
-    ``G2 = 1/4 dh^2 + 1/4 dv^2 + 1/8 dd1^2 + 1/8 dd2^2`` with the central differences
-    ``dh = I[r, u+1] - I[r, u-1]``, ``dv = I[r+1, u] - I[r-1, u]`` and the two
-    diagonals, computed in float64. Written out (not a library filter) because it
-    is this exact stencil, not a generic gradient, that the calibration refers to.
-
-    Parameters
-    ----------
-    img : ndarray, shape (H, W)
-
-    Returns
-    -------
-    ndarray of float64, shape (H - 2, W - 2)
-        G2 of the interior pixels.
-    """
-    a = np.asarray(img, dtype=np.float64)
-    dh = a[1:-1, 2:] - a[1:-1, :-2]
-    dv = a[2:, 1:-1] - a[:-2, 1:-1]
-    d1 = a[2:, 2:] - a[:-2, :-2]
-    d2 = a[2:, :-2] - a[:-2, 2:]
-    wh, wv, w1, w2 = G2_WEIGHTS
-    return wh * dh * dh + wv * dv * dv + w1 * d1 * d1 + w2 * d2 * d2
 
 
 #: Number of (load angle, sub-pixel offset) poses over which ``grain_g2_curve`` averages.
