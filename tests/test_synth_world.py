@@ -15,7 +15,8 @@ import pytest
 import tifffile
 
 from photoimpact import cli
-from photoimpact.geometry import IntruderGeometry, rotation_matrix
+from photoimpact.geometry import (SECTION_LEFT, SECTION_RIGHT, IntruderGeometry,
+                                  rotation_matrix)
 from photoimpact.model import collisional_load, predict, shape_factor_exact
 from photoimpact.scene import load_scene
 from photoimpact.synth.bed import (LARGE_DIAMETER_M, SMALL_DIAMETER_M, Packing,
@@ -201,50 +202,110 @@ def test_long_noses_tilt_exponentially_in_depth_flat_ones_do_not(repo_root):
 # ---------------------------------------------------------------------------
 # collisions and chains
 
-def drive_steadily(geom, params, seed, travel_m=0.4, step_m=1e-3, v_from=6.0, v_to=1.0):
-    """Push the intruder straight down through a tall bed, speed falling linearly."""
-    law = ForceLaw(geom, params, G, GRAIN_D_M)
-    rows = int(10 + (geom.nose_height_m + geom.tail_length_m + travel_m + 0.06) / MPP)
-    pk = make_packing(110, rows, 10.0, MPP, np.random.default_rng(seed))
-    world = ChainWorld(geom, law, pk, params, MPP, 10.0, GRAIN_D_M,
-                       np.random.default_rng(seed + 100))
-    com0 = np.array([54.5, 10.0 - geom.lowest_depth_m(0.0) / MPP])
-    body = geom.outline_body / MPP
-    n = int(travel_m / step_m)
-    z = (np.arange(n) + 1) * step_m
-    v = v_from + (v_to - v_from) * np.arange(n) / n
-    loads = []
-    for k in range(n):
-        com = com0 + np.array([0.0, z[k] / MPP])
-        loads.append(world.step(com, 0.0, z[k], v[k], body + com))
-    return z, v, loads, law
+def chain_run(geom, tr, packing, params, seed):
+    """The chain world's loads along a truth trajectory (no rendering)."""
+    com0 = np.array([63.5, SURFACE_ROW - tr.lowest_at_impact_m / MPP])
+    return run_chain_world(geom, tr, packing, params, MPP, SURFACE_ROW, GRAIN_D_M,
+                           np.random.default_rng(seed), com0)
 
 
-@pytest.mark.parametrize("slope,b0,tip_a", [(1.5, 7.6, 0.2), (0.5, 4.0, 0.35)])
-def test_mean_chain_forces_give_back_b0_I_and_the_tip_law(repo_root, slope, b0, tip_a):
-    geom = geom_of(repo_root, slope)
-    # many simultaneous collisions (beta = 2, 4 at the tip) only shrink the scatter:
-    # the mean force per length does not depend on them
-    params = WorldParameters(b0_kg_m2=b0, tip_a_kg_m=tip_a, collisions_per_diameter=2.0,
-                             tip_active_collisions=4.0, transient_amplitude=0.0)
-    z, v, loads, law = drive_steadily(geom, params, seed=11)
-    inside = z > geom.nose_height_m + 0.01
-    v2 = v[inside] ** 2
-    side = np.array([ld.F_z_N - ld.F_tip_N for ld in loads])[inside]
-    tip = np.array([ld.F_tip_N for ld in loads])[inside]
-    fit = lambda y: float((y * v2).sum() / (v2 * v2).sum())     # noqa: E731 (through 0)
-    # ~5700 side and ~550 tip collisions: Poisson and strength scatter ~1.5 % and ~5 %
-    assert fit(side) == pytest.approx(b0 * shape_factor_exact(geom), rel=0.06)
-    assert fit(tip) == pytest.approx(tip_a * (1 - math.exp(-2.0 * slope)), rel=0.15)
-    # left and right share the sides' normal force; per length it is B0 v^2 cos^2(phi)
-    normal = np.array([ld.F_left_N + ld.F_right_N for ld in loads])[inside]
-    cos_phi = 1 / math.sqrt(1 + slope ** 2)
-    assert fit(normal) == pytest.approx(fit(side) / cos_phi, rel=1e-9)
-    left = np.array([ld.F_left_N for ld in loads])[inside]
-    assert fit(left) / fit(normal) == pytest.approx(0.5, abs=0.05)
-    # chains: about ten grains nominally, shorter where the packing ends them
-    size = np.array([ld.cluster_size for ld in loads])[inside]
+def column(loads, name):
+    return np.array([getattr(ld, name) for ld in loads])
+
+
+TRUTH_FORCES = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "F_tail_N")
+
+
+def test_truth_forces_are_what_the_intruder_feels_not_what_can_be_seen(repo_root):
+    """Every collision counts in the truth; chains are drawn only where grains are seen."""
+    geom = geom_of(repo_root, 1.5)
+    params = WorldParameters(collisions_per_diameter=1.0, tip_active_collisions=4.0)
+    tr = simulate(geom, 5.0, params, np.random.default_rng(3), fps=4000.0,
+                  grain_diameter_m=GRAIN_D_M)          # default tilt: tail walls lead too
+    rows = int(SURFACE_ROW + 20 + (tr.z_stop_m + geom.lowest_depth_m(0.0)) / MPP)
+    full = make_packing(128, rows, SURFACE_ROW, MPP, np.random.default_rng(3))
+    bottom_row = SURFACE_ROW + 80.0                     # a frame 8 cm deep: the nose leaves it
+    cut = full.centers_px[:, 1] < bottom_row
+    short = Packing(full.centers_px[cut], full.radii_px[cut])
+    empty = Packing(np.zeros((0, 2)), np.zeros(0))
+    runs = {name: chain_run(geom, tr, pk, params, seed=8)
+            for name, pk in (("full", full), ("short", short), ("empty", empty))}
+    # the collisions (arrival, place, strength, lifetime) do not depend on the packing
+    for name in TRUTH_FORCES:
+        assert np.array_equal(column(runs["full"], name), column(runs["short"], name)), name
+        assert np.array_equal(column(runs["full"], name), column(runs["empty"], name)), name
+    f_z = column(runs["full"], "F_z_N")
+    assert f_z.sum() > 0 and column(runs["full"], "F_tail_N").sum() > 0
+    # what the camera cannot see: nothing in a bed that fills the frame, the nose's
+    # collisions once it is below the frame's bottom, everything without grains
+    assert column(runs["full"], "F_z_unseen_N").sum() < 1e-3 * f_z.sum()
+    unseen = column(runs["short"], "F_z_unseen_N")
+    lowest_row = SURFACE_ROW + (tr.frames()["z_m"] + geom.lowest_depth_m(0.0)
+                                - tr.lowest_at_impact_m) / MPP
+    inside = lowest_row < bottom_row - 10
+    assert unseen[inside].sum() < 1e-3 * f_z[inside].sum()
+    assert unseen[~inside].sum() > 0.3 * f_z[~inside].sum()
+    assert np.array_equal(column(runs["empty"], "F_z_unseen_N"), f_z)
+    assert all(len(ld.grain_idx) == 0 for ld in runs["empty"])
+    assert all(np.all(ld.grain_idx < len(short)) for ld in runs["short"])
+    assert np.all(np.isnan(column(runs["empty"], "cluster_size")))
+    # left and right share the sides' normal force; chains of about ten grains
+    loads = runs["full"]
+    moving = tr.frames()["vz_m_s"] > 0.5
+    left, right = column(loads, "F_left_N")[moving], column(loads, "F_right_N")[moving]
+    assert left.sum() / (left + right).sum() == pytest.approx(0.5, abs=0.05)
+    size = column(loads, "cluster_size")[moving]
     assert 4.0 < np.nanmean(size) <= params.chain_mean_length
+    assert np.mean(column(loads, "n_chains")[moving]) > 5
+
+
+@pytest.mark.parametrize("slope,v0", [(1.5, 5.0), (0.5, 4.0)])
+def test_chain_forces_are_unbiased_at_every_depth_and_speed(repo_root, slope, v0):
+    """The mean collision forces are the force law's, from the nose's entry to rest.
+
+    Upright intruders (no tilt, so the expected F_z is exactly h(z) v^2), every frame
+    from impact to rest (the entry of the nose and the transient of the blunt one
+    included), frame rates from 1 to 5 kHz (pulses from a fraction of a frame to a few
+    frames), no packing (the previous test shows that the truth does not depend on it).
+    The tolerances are the issue's (2 % for F_z and B0, 5 % for the tip; 4 % for F_z
+    while the nose enters, a shorter sample); the statistical error of each mean, from
+    the scatter of the six runs, is checked to be below a third of it. With beta = 60
+    and 200 tip collisions (~5 10^5 side and 9 10^4 tip collisions in all) it is
+    0.2-0.35 % for F_z, 0.1-0.25 % for B0, 0.65-0.8 % for the tip and 0.5 % for the
+    entry.
+    """
+    geom = geom_of(repo_root, slope)
+    params = WorldParameters(collisions_per_diameter=60.0, tip_active_collisions=200.0,
+                             initial_tilt_rad=0.0, torque_noise_kg=0.0)
+    empty = Packing(np.zeros((0, 2)), np.zeros(0))
+    i_m = shape_factor_exact(geom)
+    ratios = {"F_z": [], "tip": [], "B0": [], "entry": []}
+    for k, fps in enumerate((1000.0, 2000.0, 5000.0)):
+        tr = simulate(geom, v0, params, np.random.default_rng(k), fps=fps,
+                      grain_diameter_m=GRAIN_D_M)
+        fr = tr.frames()
+        assert np.abs(fr["theta_rad"]).max() < 1e-12
+        moving = (fr["z_m"] > 0) & (fr["vz_m_s"] > 0)
+        z, v2 = fr["z_m"][moving], fr["vz_m_s"][moving] ** 2
+        h = np.array([tr.law.h(q) for q in z])
+        scale = np.array([tr.law.scale(q) for q in z])        # S = h / h_sub (transient)
+        entry = z < geom.nose_height_m
+        x = (scale * v2)[~entry]
+        for seed in range(2):
+            loads = chain_run(geom, tr, empty, params, seed=10 * k + seed)
+            f_z, f_tip = column(loads, "F_z_N")[moving], column(loads, "F_tip_N")[moving]
+            ratios["F_z"].append(f_z.sum() / (h * v2).sum())
+            ratios["tip"].append(f_tip.sum() / (tr.law.h_tip * scale * v2).sum())
+            ratios["entry"].append(f_z[entry].sum() / (h * v2)[entry].sum())
+            # B0 as the fit measures it: the sides' F_z through the origin against
+            # S(z) v^2 (v^2 once the transient has decayed), once the nose is in
+            ratios["B0"].append(((f_z - f_tip)[~entry] * x).sum() / (x * x).sum() / i_m
+                                / params.b0_kg_m2)
+    for name, tol in (("F_z", 0.02), ("B0", 0.02), ("tip", 0.05), ("entry", 0.04)):
+        r = np.array(ratios[name])
+        mean, sem = r.mean(), r.std(ddof=1) / math.sqrt(len(r))
+        assert 3 * sem < tol, (name, sem)                      # the test can see a bias
+        assert mean == pytest.approx(1.0, abs=tol), (name, mean, sem)
 
 
 def test_chains_carry_the_dynamics_drag_and_start_at_the_intruder(repo_root):
@@ -342,11 +403,21 @@ def test_synth_until_rest_writes_the_truth_of_the_world(tmp_path, repo_root):
     assert np.all(truth["vz_m_s"][rest] == 0) and np.all(truth["F_z_N"][rest] == 0)
     assert world["derived"]["h0_kg_m"] == pytest.approx(
         7.6 * 0.0965 / (1 + 2.5 ** 2) + 0.2 * (1 - math.exp(-5.0)), rel=1e-9)
-    # F_z is the sides' upward part plus the tip: n_z = cos(phi) untilted, and within
-    # sin(theta) / sin(alpha) ~ 12 % of it at the few degrees of tilt of this run
+    # F_z is the sides' upward part plus the tip: each side pushes along its inward
+    # normal at the frame's tilt, n_z = cos(phi -+ theta) (cos(phi) untilted)
+    surf = IntruderGeometry(load_scene(scene_path(repo_root, 2.5)).intruder).surface(
+        0.0, leading_only=False)
+    th = truth["theta_rad"]
     cos_phi = 1 / math.sqrt(1 + 2.5 ** 2)
+    up = {}
+    for code in (SECTION_LEFT, SECTION_RIGHT):
+        n = surf.normals[surf.section == code][0]
+        assert n[1] == pytest.approx(cos_phi, rel=1e-9)
+        up[code] = -np.sin(th) * n[0] + np.cos(th) * n[1]      # (R(theta) n)_z
+    assert np.allclose(truth["F_z_N"], truth["F_left_N"] * up[SECTION_LEFT]
+                       + truth["F_right_N"] * up[SECTION_RIGHT] + truth["F_tip_N"],
+                       rtol=1e-9, atol=1e-12)
     sides = truth["F_left_N"] + truth["F_right_N"]
-    assert np.allclose(truth["F_z_N"], sides * cos_phi + truth["F_tip_N"], rtol=0.12, atol=1e-9)
     assert truth["F_z_N"].sum() == pytest.approx((sides * cos_phi + truth["F_tip_N"]).sum(),
                                                  rel=0.03)
     # the cluster size is a chain length where chains are active, empty elsewhere

@@ -65,9 +65,11 @@ TRUTH_COLUMNS = ("frame", "t_s", "x_m", "z_m", "theta_rad", "vx_m_s", "vz_m_s", 
                  "omega_rad_s", "F_left_N", "F_right_N", "F_tip_N", "F_z_N", "cluster_size")
 #: ... then these (true values the pipeline does not report): horizontal and angular
 #: acceleration, the force law's h(z) and f(z), active chains, tail-wall force,
-#: the centre of mass in pixels, and whether the intruder is at rest.
+#: the centre of mass in pixels, whether the intruder is at rest, and the part of
+#: F_z_N whose chains cannot be seen (no visible grain at the contact, e.g. below the
+#: frame's bottom).
 EXTRA_COLUMNS = ("ax_m_s2", "alpha_rad_s2", "h_kg_m", "f_N", "n_chains", "F_tail_N",
-                 "u_com_px", "r_com_px", "at_rest")
+                 "u_com_px", "r_com_px", "at_rest", "F_z_unseen_N")
 
 
 @dataclass(frozen=True)
@@ -158,6 +160,7 @@ def _truth_rows(traj: Trajectory, fr: dict, loads: list, com_px: np.ndarray) -> 
         "F_tail_N": np.array([ld.F_tail_N for ld in loads]),
         "u_com_px": com_px[:, 0], "r_com_px": com_px[:, 1],
         "at_rest": (~moving).astype(int),
+        "F_z_unseen_N": np.array([ld.F_z_unseen_N for ld in loads]),
     }
     return cols
 
