@@ -958,7 +958,7 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
                   tip_body, has_tip, tip_radius, tip_scale, margin, band, edge_depth,
                   cluster_depth, clip, do_forces, do_clusters, clip_neg, var_per_floor2,
                   method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone,
-                  knots, coeffs, top_slope, linear, g2_high, thr, out):
+                  knots, coeffs, top_slope, linear, g2_high, thr, min_edge, out):
     """Regions, flattening, forces and bright-pixel counts of a chunk of frames.
 
     One frame per parallel iteration; each frame's regions are scan-converted from
@@ -966,9 +966,12 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
     compiled kernel and measured by :func:`_region_force`; the zones' bright pixels
     are counted on a bright window made by the same module's kernel. ``out[k]``: F_left, F_right,
     F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage, bright pixels
-    in the cluster and in the edge zone (NaN where not measured).
+    in the cluster and in the edge zone (NaN where not measured). With ``min_edge >=
+    0`` the cluster zone is only built and counted on frames whose edge zone has at
+    least ``min_edge`` (and at least one) bright pixels.
     """
     n = u.shape[0]
+    row = np.empty((1, 1, frames.shape[2]), np.bool_)
     for k in range(n):
         for q in range(out.shape[1]):
             out[k, q] = np.nan
@@ -1042,19 +1045,32 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
             se, fe, be, npe = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
                                            margin + edge_depth, 0.0, 0.0, 0.0, 0, clip[0],
                                            clip[1], clip[2], clip[3])
+            n_edge = _bright_on_spans(frames, k, se, static, illum, thr, row) if npe else 0
+            if min_edge >= 0 and (n_edge < min_edge or n_edge == 0):
+                out[k, 10] = n_edge       # does not qualify: the cluster zone is not needed
+                continue
             sc_, fc, bc, npc = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
                                             margin + cluster_depth, 0.0, 0.0, 0.0, 0, clip[0],
                                             clip[1], clip[2], clip[3])
-            acc = np.zeros(4, np.int64)
-            _box_union(be, acc)
-            _box_union(bc, acc)
-            if acc[1] > acc[0]:
-                r0, c0 = acc[0], acc[2]
-                hh, ww = acc[1] - acc[0], acc[3] - acc[2]
-                bw = np.empty((1, hh, ww), np.bool_)
-                _bright_c(frames[k:k + 1], r0, c0, static, illum, r0, c0, thr, bw)
-                out[k, 9] = _spans_count(sc_, bw[0], r0, c0) if npc else 0.0
-                out[k, 10] = _spans_count(se, bw[0], r0, c0) if npe else 0.0
+            if npe or npc:
+                out[k, 9] = _bright_on_spans(frames, k, sc_, static, illum, thr, row) \
+                    if npc else 0.0
+                out[k, 10] = n_edge
+
+
+@njit(cache=True, nogil=True)
+def _bright_on_spans(frames, k, spans, static, illum, thr, row):
+    """Bright pixels of frame ``k`` on the spans (flatten's test, run span by span)."""
+    n = 0
+    for q in range(spans.shape[0]):
+        i, j0 = int(spans[q, 0]), int(spans[q, 1])
+        m = int(spans[q, 2]) - j0 + 1
+        o = row[:, :, :m]
+        _bright_c(frames[k:k + 1], i, j0, static, illum, i, j0, thr, o)
+        for j in range(m):
+            if o[0, 0, j]:
+                n += 1
+    return n
 
 
 def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
@@ -1062,7 +1078,8 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                   bright_threshold: float | None = None, surface_row: float | None = None,
                   margin_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                  clip_negative: bool = CLIP_NEGATIVE) -> dict:
+                  clip_negative: bool = CLIP_NEGATIVE,
+                  min_edge_px: float | None = None) -> dict:
     """Forces and bright-pixel counts of a chunk of frames in one compiled pass.
 
     The same measurement as :func:`frame_forces` (regions placed from each pose,
@@ -1089,6 +1106,11 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         Regions keep to the bed.
     margin_px, method, dead_zone_sigmas, clip_negative
         As in :func:`frame_forces`.
+    min_edge_px : float, optional
+        Only frames with at least this many bright edge pixels (those that qualify
+        for a cluster size, :func:`photoimpact.stages.clusters.sizes_from_counts`)
+        get the cluster zone, by far the largest region; the others get
+        ``n_bright_cluster`` NaN. Default: every frame.
 
     Returns
     -------
@@ -1143,7 +1165,8 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         float(conv._top_slope) if conv is not None else 0.0,
         float(conv.newton_per_g2 or 0.0) if conv is not None else 0.0,
         float(conv.g2_high) if conv is not None else math.inf,
-        np.float32(bright_threshold if do_clusters else 0.0), out)
+        np.float32(bright_threshold if do_clusters else 0.0),
+        -1.0 if min_edge_px is None else float(min_edge_px), out)
     keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
             "out_of_range", "coverage", "n_bright_cluster", "n_bright_edge")
     res = {key: out[:, j].copy() for j, key in enumerate(keys)}
