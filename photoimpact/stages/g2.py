@@ -971,7 +971,6 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
     least ``min_edge`` (and at least one) bright pixels.
     """
     n = u.shape[0]
-    row = np.empty((1, 1, frames.shape[2]), np.bool_)
     for k in range(n):
         for q in range(out.shape[1]):
             out[k, q] = np.nan
@@ -1045,7 +1044,7 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
             se, fe, be, npe = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
                                            margin + edge_depth, 0.0, 0.0, 0.0, 0, clip[0],
                                            clip[1], clip[2], clip[3])
-            n_edge = _bright_on_spans(frames, k, se, static, illum, thr, row) if npe else 0
+            n_edge = _bright_on_spans(frames, k, se, static, illum, thr) if npe else 0
             if min_edge >= 0 and (n_edge < min_edge or n_edge == 0):
                 out[k, 10] = n_edge       # does not qualify: the cluster zone is not needed
                 continue
@@ -1053,22 +1052,28 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
                                             margin + cluster_depth, 0.0, 0.0, 0.0, 0, clip[0],
                                             clip[1], clip[2], clip[3])
             if npe or npc:
-                out[k, 9] = _bright_on_spans(frames, k, sc_, static, illum, thr, row) \
+                out[k, 9] = _bright_on_spans(frames, k, sc_, static, illum, thr) \
                     if npc else 0.0
                 out[k, 10] = n_edge
 
 
 @njit(cache=True, nogil=True)
-def _bright_on_spans(frames, k, spans, static, illum, thr, row):
-    """Bright pixels of frame ``k`` on the spans (flatten's test, run span by span)."""
+def _bright_on_spans(frames, k, spans, static, illum, thr):
+    """Bright pixels of frame ``k`` on the spans.
+
+    The test is :func:`photoimpact.stages.flatten.bright_mask`'s (``_bright_c``),
+    written out here so that only the spans' pixels are read, with no window to
+    fill and count (``test_fused_chunk_pass_equals_the_per_frame_stages`` checks
+    the counts against ``bright_mask``).
+    """
     n = 0
     for q in range(spans.shape[0]):
-        i, j0 = int(spans[q, 0]), int(spans[q, 1])
-        m = int(spans[q, 2]) - j0 + 1
-        o = row[:, :, :m]
-        _bright_c(frames[k:k + 1], i, j0, static, illum, i, j0, thr, o)
-        for j in range(m):
-            if o[0, 0, j]:
+        i = int(spans[q, 0])
+        f = frames[k, i]
+        st = static[i]
+        il = illum[i]
+        for j in range(int(spans[q, 1]), int(spans[q, 2]) + 1):
+            if np.float32(f[j]) > st[j] + thr * il[j]:
                 n += 1
     return n
 
