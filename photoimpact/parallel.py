@@ -9,14 +9,28 @@ Examples
 >>> results = run_jobs(abs, [-1, 2], workers=1)
 >>> [r.value for r in results]
 [1, 2]
+
+One stack on the cores of this machine
+--------------------------------------
+:func:`map_local` runs the pieces of one job (frame ranges of one stack) on the
+local cores, either in threads (nothing to start or copy; the compiled ``nogil``
+kernels, where the pipeline spends its time, run concurrently, the Python around
+them takes turns) or in processes started by ``fork`` (they share the parent's
+memory at the moment of the call -- the open memory-mapped stack, the
+background, the pose track -- copy-on-write, so nothing large is pickled, and
+each runs its own interpreter; starting them and copying the pages the
+interpreter touches costs ~0.05 s per process). ``photoimpact bench`` measures
+both.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import itertools
 import multiprocessing as mp
 import os
 import sys
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -156,3 +170,103 @@ def report_failures(results: Sequence[JobResult], what: str = "job") -> int:
     for r in bad:
         print(f"warning: {what} {r.job!s}: {r.error}", file=sys.stderr)
     return len(bad)
+
+
+# --------------------------------------------------------------------------- one job, many cores
+
+#: How :func:`map_local` runs the pieces: threads or ``fork``-started processes.
+LOCAL_BACKENDS = ("thread", "fork")
+#: Seconds between two looks at the workers' progress counter.
+PROGRESS_POLL_S = 0.1
+
+#: Functions handed to forked workers, by token (a fork copies this table, so the
+#: function itself, often a closure over large arrays, is never pickled).
+_FORK_TABLE: dict[int, tuple[Callable, Any]] = {}
+_FORK_TOKENS = itertools.count()
+
+
+def can_fork() -> bool:
+    """True when this process may start ``fork`` children (POSIX, not a daemon)."""
+    return "fork" in mp.get_all_start_methods() and not mp.current_process().daemon
+
+
+def _forked_call(token: int, item):
+    fn, counter = _FORK_TABLE[token]
+
+    def tick(n: int) -> None:
+        with counter.get_lock():
+            counter.value += int(n)
+    return fn(item, tick)
+
+
+def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str = "thread",
+              progress: Callable[[int], None] | None = None) -> list:
+    """``[fn(item, tick) for item in items]`` on ``workers`` cores of this machine.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(item, tick)``; ``tick(n)`` reports ``n`` units of work done (frames).
+        With the ``fork`` backend ``fn`` may be any callable (a closure): the
+        children inherit it; its arguments and results are pickled.
+    items : sequence
+        One entry per piece of work (small, picklable).
+    workers : int
+        Cores to use; 1 (or a single item) runs everything in this process.
+    backend : {"thread", "fork"}
+        Threads or processes started by ``fork`` (see the module docstring). Where
+        fork is not available (not POSIX, or this process is a daemon such as a
+        pool worker) the pieces run in this process.
+    progress : callable, optional
+        Called in this process with the number of units done so far.
+
+    Returns
+    -------
+    list
+        The results in the order of ``items`` (the same whatever ``workers`` and
+        ``backend``: the caller's pieces must not depend on who runs them).
+
+    Raises
+    ------
+    Exception
+        The first exception a piece raised (the others are not waited for).
+    """
+    if backend not in LOCAL_BACKENDS:
+        raise ValueError(f"backend must be one of {LOCAL_BACKENDS}, got {backend!r}")
+    items = list(items)
+    workers = max(1, min(int(workers), len(items)))
+    done = [0]
+    lock = threading.Lock()
+
+    def tick_here(n: int) -> None:
+        with lock:
+            done[0] += int(n)
+            if progress:
+                progress(done[0])
+
+    if workers == 1 or (backend == "fork" and not can_fork()):
+        return [fn(item, tick_here) for item in items]
+    if backend == "thread":
+        with cf.ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(lambda it: fn(it, tick_here), items))
+    ctx = mp.get_context("fork")
+    counter = ctx.Value("q", 0)
+    token = next(_FORK_TOKENS)
+    _FORK_TABLE[token] = (fn, counter)
+    try:
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_forked_call, token, item) for item in items]
+            pending = set(futures)
+            while pending:
+                _, pending = cf.wait(pending, timeout=PROGRESS_POLL_S,
+                                     return_when=cf.FIRST_EXCEPTION)
+                if progress:
+                    progress(counter.value)
+                failed = [f for f in futures if f.done() and f.exception() is not None]
+                if failed:
+                    for f in pending:
+                        f.cancel()
+                    raise failed[0].exception()
+            return [f.result() for f in futures]
+    finally:
+        del _FORK_TABLE[token]
