@@ -2,16 +2,37 @@
 
 The stages are plain functions (``photoimpact.stages``, ``kinematics``, ``regions``);
 this module only decides what runs (:mod:`photoimpact.plan`), streams the frames
-in chunks, times each stage and writes the reports atomically.
+in chunks, spreads the work over the cores, times each stage and writes the
+reports atomically.
 
 Passes over the stack
 ---------------------
-1. *Background*: the static scene and the illumination field from frames before
-   impact (:func:`photoimpact.stages.flatten.estimate_background`).
+1. *Background*: the static scene and the illumination field from
+   ``background_frames`` frames evenly spaced over the opening frames
+   (:func:`photoimpact.stages.flatten.estimate_background`); the pose's coarse
+   search and edge model use it.
 2. *Pose*: centre of mass and tilt in every frame, then the impact instant, the
    stop and the low-pass derivatives.
-3. *Forces and clusters* (when planned): only frames from impact to rest, and on
-   each of them only the pixels of the regions placed from that frame's pose.
+3. *Forces and clusters* (when planned): the background again from frames
+   strictly before impact, the camera's noise model from the last of them, then
+   only the frames from impact to rest, and on each of them only the pixels of
+   the regions placed from that frame's pose. Frames before impact and after
+   rest get the pose only.
+
+Both cores on one stack
+-----------------------
+The pose pass cuts the stack into ``segments`` consecutive pieces (fewer when a
+piece would be shorter than :data:`MIN_SEGMENT_FRAMES`). Each piece is tracked
+by its own tracker, which finds the intruder afresh
+:data:`POSE_WARMUP_FRAMES` before the piece starts, so that the tracker's
+history is settled when the piece's first frame comes, and tracks it
+:data:`POSE_OVERLAP_FRAMES` past its end, where the next piece's poses must agree
+with it (else the two pieces are tracked again as one). The force and cluster
+pass measures every frame on its own, so its chunks can go anywhere. Both passes
+run on ``workers`` cores (:func:`photoimpact.parallel.map_local`, threads by
+default: the stages' compiled kernels release the GIL): the pieces depend on
+``segments`` only, never on ``workers`` or the backend, so a run on one core
+writes byte for byte what a run on two writes.
 """
 
 from __future__ import annotations
@@ -23,19 +44,18 @@ import sys
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from . import __version__
 from .errors import InputError
 from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
+from .parallel import LOCAL_BACKENDS, default_workers, map_local
 from .plan import Plan, make_plan
-from .regions import DEFAULT_MARGIN_PX
 from .scene import Scene
 from .stages import flatten as flatten_stage
 from .stages import pose as pose_stage
@@ -44,8 +64,33 @@ from .stages import pose as pose_stage
 DEFAULT_CHUNK_FRAMES = 256
 #: Frames after the stop that still get the force and cluster stages (rest, for reference).
 AFTER_STOP_FRAMES = 0
-#: Pre-impact frames whose differences give the camera's noise model (G2 noise floor).
-NOISE_MODEL_FRAMES = 64
+#: Frames, evenly spaced over the opening frames (at most
+#: ``flatten.MAX_BACKGROUND_FRAMES`` of them), whose per-pixel median is the static
+#: scene. The median of n frames has pi / (2 n) of one frame's noise variance (5 % for
+#: 32, which the G2 noise floor allows for); on the benchmark's realistic stacks 32
+#: frames give the errors of 201 at a sixth of the cost (``photoimpact bench``).
+DEFAULT_BACKGROUND_FRAMES = 32
+#: Pre-impact frames whose differences give the camera's noise model (G2 noise floor):
+#: 15 differences of ~10^5 bed pixels fix its two parameters to a fraction of a percent.
+NOISE_MODEL_FRAMES = 16
+#: Pieces the pose pass cuts a stack into (results depend on this, not on the cores).
+DEFAULT_SEGMENTS = 2
+#: A pose piece shorter than this is not worth its own detection and warm-up.
+MIN_SEGMENT_FRAMES = 1024
+#: Frames a pose piece is tracked before its first frame (discarded): the tracker's
+#: prediction history (``pose.PREDICTION_HISTORY_FRAMES``) and batch length settle.
+POSE_WARMUP_FRAMES = 32
+#: Frames a pose piece is tracked past its end, to check the seam with the next piece.
+POSE_OVERLAP_FRAMES = 16
+#: Two trackers agree at a seam when their poses differ by at most the pose targets of
+#: the process issue (0.1 px, 0.05 deg) on every frame of the overlap.
+SEAM_MAX_DIFF_PX = 0.1
+SEAM_MAX_DIFF_RAD = math.radians(0.05)
+#: Frames the driver tracks once before it starts the workers, so that they inherit the
+#: compiled kernels instead of each loading them (~0.2 s per kernel and process).
+WARM_UP_FRAMES = 8
+#: Precisions of the G2 sums: the flattened window as it is (float32) or in float64.
+G2_PRECISIONS = ("float32", "float64")
 
 
 @dataclass(frozen=True)
@@ -61,8 +106,35 @@ class ProcessSettings:
         frame rate and the measured noise (:func:`photoimpact.kinematics.default_cutoff_hz`).
     pose : dict
         Extra parameters of the pose tracker (:class:`photoimpact.stages.pose.PoseTracker`).
-    region_margin_px : float
-        Gap between the outline and the G2 regions [px] (:mod:`photoimpact.regions`).
+    region_margin_px : float or None
+        Gap between the outline and the regions [px]; None for the default of the
+        intruder's appearance (:func:`photoimpact.regions.default_margin_px`).
+    region_scale : float
+        Width of the side bands and radius of the tip disk, as a multiple of the
+        regions' default (one grain diameter); the cluster zones keep their
+        definition.
+    background_frames : int
+        Frames in the per-pixel median of the static scene (evenly spaced).
+    noise_frames : int
+        Last pre-impact frames that give the camera's noise model.
+    region_stride : int
+        Forces and cluster sizes on every ``region_stride``-th frame from impact
+        only; forces are interpolated linearly in between, cluster sizes left
+        empty (1: every frame).
+    g2_precision : {"float32", "float64"}
+        Precision of the flattened windows the G2 sums are taken on: float32 in
+        one compiled pass per chunk, or float64 frame by frame (slower; shows what
+        float32 costs).
+    segments : int
+        Pieces the pose pass cuts the stack into (module docstring).
+    workers : int or None
+        Cores for one stack; None for all usable cores (at most ``segments`` for
+        the pose pass). Results do not depend on it.
+    backend : {"thread", "fork"}
+        How the workers run (:func:`photoimpact.parallel.map_local`): threads (the
+        default: the compiled kernels release the GIL, and a thread costs nothing to
+        start) or fork-started processes (the same speed on the benchmark's stacks,
+        ~0.1 s more per stack to start and copy-on-write the interpreter).
     progress : bool or None
         Progress bar; None shows it only on a terminal.
     """
@@ -70,15 +142,64 @@ class ProcessSettings:
     chunk_frames: int = DEFAULT_CHUNK_FRAMES
     cutoff_hz: float | None = None
     pose: dict = field(default_factory=dict)
-    region_margin_px: float = DEFAULT_MARGIN_PX
+    region_margin_px: float | None = None
+    region_scale: float = 1.0
+    background_frames: int = DEFAULT_BACKGROUND_FRAMES
+    noise_frames: int = NOISE_MODEL_FRAMES
+    region_stride: int = 1
+    g2_precision: str = "float32"
+    segments: int = DEFAULT_SEGMENTS
+    workers: int | None = None
+    backend: str = "thread"
     progress: bool | None = None
 
+    def __post_init__(self):
+        for name in ("chunk_frames", "background_frames", "noise_frames", "region_stride",
+                     "segments"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.noise_frames < 2:
+            raise ValueError(f"noise_frames must be >= 2, got {self.noise_frames}")
+        if self.g2_precision not in G2_PRECISIONS:
+            raise ValueError(f"g2_precision must be one of {G2_PRECISIONS}")
+        if self.backend not in LOCAL_BACKENDS:
+            raise ValueError(f"backend must be one of {LOCAL_BACKENDS}")
+        if not self.region_scale > 0 or not (self.region_margin_px is None
+                                             or self.region_margin_px >= 0):
+            raise ValueError("region_scale must be > 0 and region_margin_px >= 0")
 
-def _progress(total: int, desc: str, enabled: bool | None):
-    from tqdm import tqdm
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, leave=False)
+    def n_workers(self) -> int:
+        """Cores for one stack."""
+        return max(1, default_workers() if self.workers is None else int(self.workers))
+
+    def describe(self) -> dict:
+        """The settings as plain values (run.json)."""
+        return {k: getattr(self, k) for k in ("chunk_frames", "cutoff_hz", "pose",
+                                              "region_margin_px", "region_scale",
+                                              "background_frames", "noise_frames",
+                                              "region_stride", "g2_precision", "segments")}
+
+
+class _Bar:
+    """Progress bar fed with running totals (from :func:`map_local`)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool | None):
+        from tqdm import tqdm
+        if enabled is None:
+            enabled = sys.stderr.isatty()
+        self.bar = tqdm(total=total, desc=desc, unit="frame", disable=not enabled, leave=False)
+        self.shown = 0
+
+    def __call__(self, done: int) -> None:
+        if done > self.shown:
+            self.bar.update(done - self.shown)
+            self.shown = done
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.close()
 
 
 def check_scene_fits(scene: Scene, stack: FrameStack) -> None:
@@ -105,12 +226,55 @@ class _Timer:
         self.seconds[name] = self.seconds.get(name, 0.0) + (now - t0)
         return now
 
+    def share(self, wall_s: float, busy: dict[str, float]) -> None:
+        """Split the wall time of a parallel pass among its stages by their busy time."""
+        total = sum(busy.values())
+        for name, b in busy.items():
+            part = wall_s * b / total if total > 0 else wall_s / len(busy)
+            self.seconds[name] = self.seconds.get(name, 0.0) + part
+
 
 def _interp_at(frames_f: float, values: np.ndarray) -> float:
     """Linear interpolation of a per-frame series at a fractional frame index."""
     idx = np.arange(len(values), dtype=float)
     ok = np.isfinite(values)
     return float(np.interp(frames_f, idx[ok], values[ok]))
+
+
+def _evenly_spaced(start: int, stop: int, k: int) -> np.ndarray:
+    """At most ``k`` frame indices evenly spaced over ``[start, stop)``."""
+    n = stop - start
+    return start + np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(np.int64))
+
+
+def pose_segments(n_frames: int, segments: int = DEFAULT_SEGMENTS) -> list[tuple[int, int]]:
+    """The consecutive pieces ``[a, b)`` the pose pass cuts a stack of ``n_frames`` into.
+
+    ``segments`` pieces of equal length, fewer when a piece would be shorter than
+    :data:`MIN_SEGMENT_FRAMES`; a function of the stack length only.
+    """
+    k = max(1, min(int(segments), n_frames // MIN_SEGMENT_FRAMES))
+    bounds = np.linspace(0, n_frames, k + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+class _Reader:
+    """The stack for one piece of work: the shared memory map, or a reader of its own.
+
+    Memory-mapped stacks are shared (read-only views); other readers keep a file
+    position, so a worker opens its own.
+    """
+
+    def __init__(self, stack: FrameStack, parallel: bool):
+        self.own = parallel and stack.backend != "memmap"
+        self.stack = open_frames(stack.path) if self.own else stack
+
+    def __enter__(self) -> FrameStack:
+        return self.stack
+
+    def __exit__(self, *exc):
+        if self.own:
+            self.stack.close()
 
 
 def process_stack(frames_path: str | os.PathLike, scene: Scene, out_dir: str | os.PathLike, *,
@@ -146,44 +310,39 @@ def process_stack(frames_path: str | os.PathLike, scene: Scene, out_dir: str | o
     say = log or (lambda *_: None)
     out_dir = Path(out_dir)
     timer = _Timer()
-    t0 = time.perf_counter()
+    t_start = t0 = time.perf_counter()
     stack = open_frames(frames_path)
     try:
         check_scene_fits(scene, stack)
         plan = make_plan(scene, only)
         geom = IntruderGeometry(scene.intruder)
         t0 = timer.add("read", t0)
-        result = _run(stack, scene, geom, plan, settings, timer, say)
+        table, run = _run(stack, scene, geom, plan, settings, timer, say)
     finally:
         stack.close()
-    table, run = result
+    run["timings_s"] = {k: round(v, 6) for k, v in timer.seconds.items()}
+    run["wall_s"] = round(time.perf_counter() - t_start, 6)   # before the reports are written
     _write_outputs(out_dir, table, run)
     return run
 
 
 def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
-         settings: ProcessSettings, timer: _Timer, say) -> tuple[pd.DataFrame, dict]:
+         settings: ProcessSettings, timer: _Timer, say) -> tuple[dict, dict]:
     cam, bed = scene.camera, scene.bed
     m_per_px, fps = cam.m_per_px, cam.fps
     n = len(stack)
     warn: list[str] = []
+    workers = settings.n_workers()
 
     # -- pass 1: a first background from the opening frames (the pose's coarse search) ----
     t0 = time.perf_counter()
     n_open = min(n, flatten_stage.MAX_BACKGROUND_FRAMES)
-    background = _background(stack, scene, n_open, warn)
+    background = _background(stack, scene, _evenly_spaced(0, n_open, settings.background_frames),
+                             warn)
     t0 = timer.add("background", t0)
 
     # -- pass 2: pose ----------------------------------------------------------------
-    with _progress(n, "pose", settings.progress) as bar:
-        def chunks():
-            for s, arr in stack.chunks(settings.chunk_frames):
-                yield s, arr
-                bar.update(len(arr))
-        pose_params = {"fps": fps, "surface_row": bed.surface_row, **settings.pose}
-        track = pose_stage.track_pose(chunks(), geom, m_per_px, scene.intruder.appearance,
-                                      background, chunk_size=settings.chunk_frames,
-                                      **pose_params)
+    track = _pose_pass(stack, scene, geom, background, settings, workers)
     t0 = timer.add("pose", t0)
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
@@ -220,14 +379,14 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         last = n if stop_frame is None or not np.isfinite(stop_frame) else \
             min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
         cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
-                                        impact_frame, first, last, settings, timer)
+                                        impact_frame, first, last, settings, timer, workers)
         table.update(cols)
         warn += extra_warn
 
     # -- report ---------------------------------------------------------------------
     plan.mark_ran()
     columns = plan.columns()
-    df = pd.DataFrame({c: table[c] for c in columns})
+    df = {c: np.asarray(table[c]) for c in columns}
     partly_out = int(np.count_nonzero(track.partly_out))
     if partly_out:
         warn.append(f"{partly_out} frames show the intruder partly out of the frame "
@@ -239,7 +398,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "t_stop_s": None if not np.isfinite(t_stop_s) else float(t_stop_s),
         "z_stop_m": None if not np.isfinite(z_stop) else float(z_stop),
         "stages": dict(plan.stages),
-        "timings_s": {k: round(v, 6) for k, v in timer.seconds.items()},
+        "timings_s": {},
         "scene": scene.to_dict(),
         "version": __version__,
         "frames_path": str(stack.path),
@@ -249,19 +408,21 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "cutoff_hz": kin_info.get("cutoff_hz"),
         "pose_noise_m": kin_info.get("noise"),
         "partly_out_frames": partly_out,
+        "settings": settings.describe(),
+        "workers": workers,
         "notes": plan.notes,
         "warnings": warn,
     }
     return df, run
 
 
-def _background(stack: FrameStack, scene: Scene, n_frames: int, warn: list):
-    """Background from the first ``n_frames`` frames (InputError on frames it cannot use)."""
+def _background(stack: FrameStack, scene: Scene, frames_idx: np.ndarray, warn: list):
+    """Background from the frames ``frames_idx`` (InputError on frames it cannot use)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             bg = flatten_stage.estimate_background(
-                stack[:n_frames], surface_row=scene.bed.surface_row,
+                stack[frames_idx], surface_row=scene.bed.surface_row,
                 grain_px=scene.bed.grain_diameter_m / scene.camera.m_per_px,
                 appearance=scene.intruder.appearance, all_frames=stack)
         except ValueError as exc:
@@ -271,27 +432,97 @@ def _background(stack: FrameStack, scene: Scene, n_frames: int, warn: list):
     return bg
 
 
+def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, background,
+               settings: ProcessSettings, workers: int) -> "pose_stage.PoseTrack":
+    """Pose of every frame, the stack cut into :func:`pose_segments` run on the cores.
+
+    Each piece is tracked from :data:`POSE_WARMUP_FRAMES` before its start to
+    :data:`POSE_OVERLAP_FRAMES` past its end. Where two neighbours disagree on the
+    overlap (:func:`_seam_agrees`: one of them lost the intruder or locked onto a
+    wrong pose) they are joined into one piece and tracked again, so a bad fresh
+    start costs time, never accuracy; the outcome is a function of the frames and
+    ``segments`` only.
+    """
+    n = len(stack)
+    params = {"fps": scene.camera.fps, "surface_row": scene.bed.surface_row, **settings.pose}
+
+    def span(seg):
+        a, b = seg
+        return max(0, a - POSE_WARMUP_FRAMES), min(n, b + POSE_OVERLAP_FRAMES)
+
+    def piece(seg, tick):
+        a, b = seg
+        w, e = span(seg)
+        tracker = pose_stage.PoseTracker(geom, scene.camera.m_per_px,
+                                         scene.intruder.appearance, background, **params)
+        parts = []
+        with _Reader(stack, workers > 1) as st:
+            for s, arr in st.chunks(settings.chunk_frames, start=w, stop=e):
+                parts.append(tracker.update(arr, s))
+                tick(max(0, min(b, s + len(arr)) - max(a, s)))
+        return pose_stage.PoseTrack.concatenate(parts)
+
+    segs = pose_segments(n, settings.segments)
+    if workers > 1 and len(segs) > 1:
+        # load the tracker's compiled kernels here, once, rather than in every worker
+        w0 = span(segs[-1])[0]
+        pose_stage.PoseTracker(geom, scene.camera.m_per_px, scene.intruder.appearance,
+                               background, **params).update(stack[w0:w0 + WARM_UP_FRAMES], w0)
+    tracks: dict = {}
+    with _Bar(n, "pose", settings.progress) as bar:
+        while True:
+            todo = [sg for sg in segs if sg not in tracks]
+            base = bar.shown
+            got = map_local(piece, todo, workers=min(workers, len(todo)),
+                            backend=settings.backend, progress=lambda d: bar(base + d))
+            tracks.update(zip(todo, got))
+            joined = [segs[0]]
+            for sg in segs[1:]:
+                prev = joined[-1]
+                lo, hi = sg[0], span(prev)[1]
+                if _seam_agrees(tracks[prev][lo - span(prev)[0]:hi - span(prev)[0]],
+                                tracks[sg][lo - span(sg)[0]:hi - span(sg)[0]]):
+                    joined.append(sg)
+                else:
+                    joined[-1] = (prev[0], sg[1])
+            if joined == segs:
+                break
+            segs = joined
+    return pose_stage.PoseTrack.concatenate(
+        [tracks[sg][sg[0] - span(sg)[0]:sg[1] - span(sg)[0]] for sg in segs])
+
+
+def _seam_agrees(a, b) -> bool:
+    """True when two trackers' poses of the same frames agree (visibility and pose)."""
+    if len(a) != len(b) or not np.array_equal(a.visible, b.visible):
+        return False
+    v = a.visible
+    return bool(np.all(np.abs(a.u_px[v] - b.u_px[v]) <= SEAM_MAX_DIFF_PX)
+                and np.all(np.abs(a.r_px[v] - b.r_px[v]) <= SEAM_MAX_DIFF_PX)
+                and np.all(np.abs(a.theta_rad[v] - b.theta_rad[v]) <= SEAM_MAX_DIFF_RAD))
+
+
 def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_frame: float,
-                           timer: _Timer, warn: list):
-    """Background and noise model from the frames strictly before impact.
+                           settings: ProcessSettings, warn: list):
+    """Background and noise floor from the frames strictly before impact.
 
     The first background (from the opening frames) may include frames after
     impact when the recording starts late; the force and cluster stages need the
     unloaded bed, so it is re-estimated from the frames before impact only.
     """
     from .stages import g2 as g2_stage
-    t0 = time.perf_counter()
     n_pre = max(0, int(math.floor(impact_frame)))
     n_open = min(len(stack), flatten_stage.MAX_BACKGROUND_FRAMES)
     if n_pre < n_open:
-        background = _background(stack, scene, max(n_pre, 1), warn)
-    n_used = min(max(n_pre, 1), flatten_stage.MAX_BACKGROUND_FRAMES)
-    bed_rows = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
+        idx = _evenly_spaced(0, max(n_pre, 1), settings.background_frames)
+        background = _background(stack, scene, idx, warn)
+    else:
+        idx = _evenly_spaced(0, n_open, settings.background_frames)
+    n_used = len(idx)
     if n_pre >= 2:
-        frames = stack[max(0, n_pre - NOISE_MODEL_FRAMES):n_pre]
-        mask = np.zeros(stack.shape, bool)
-        mask[bed_rows] = True
-        noise = g2_stage.fit_noise_model(frames, mask)
+        bed = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
+        frames = stack[max(0, n_pre - settings.noise_frames):n_pre][:, bed]
+        noise = g2_stage.fit_noise_model(frames)
     else:
         noise = None
     floor = None
@@ -299,87 +530,212 @@ def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_f
         floor = g2_stage.g2_floor_map(
             background.static, background.illumination, noise,
             static_variance_factor=g2_stage.MEDIAN_VARIANCE_FACTOR / n_used)
-    timer.add("background", t0)
     return background, floor
+
+
+class _RegionMeasure:
+    """Forces and cluster sizes of the frames of one chunk (everything fixed for the run).
+
+    The default is one compiled pass per chunk and stage
+    (:func:`photoimpact.stages.g2.measure_chunk`: regions, flattening, forces,
+    bright-pixel counts); with ``g2_precision="float64"`` every frame goes through
+    the per-frame stages instead (:meth:`photoimpact.regions.RegionTemplate.place`,
+    :func:`~photoimpact.stages.flatten.flatten`, :func:`~photoimpact.stages.g2.region_forces`
+    on float64 windows, :func:`~photoimpact.stages.clusters.cluster_size`).
+    """
+
+    def __init__(self, scene: Scene, geom: IntruderGeometry, plan: Plan, background, floor,
+                 settings: ProcessSettings):
+        from .regions import default_margin_px, region_template
+        from .stages import clusters as cluster_stage
+        from .stages import g2 as g2_stage
+        self.g2 = g2_stage
+        self.cl = cluster_stage
+        self.geom = geom
+        self.m_per_px = scene.camera.m_per_px
+        self.background = background
+        self.floor = floor
+        self.forces = plan.runs("forces")
+        self.clusters = plan.runs("clusters")
+        self.force_names = list(plan.regions)
+        self.grain_m = scene.bed.grain_diameter_m
+        self.scale = settings.region_scale
+        self.margin = (default_margin_px(scene.intruder.appearance)
+                       if settings.region_margin_px is None else settings.region_margin_px)
+        self.tpl_force = region_template(geom, self.m_per_px, self.grain_m * self.scale,
+                                         self.margin)
+        self.tpl_zone = region_template(geom, self.m_per_px, self.grain_m, self.margin)
+        self.conv = g2_stage.G2ToForce(scene.photoelastic) if self.forces else None
+        self.min_edge = cluster_stage.min_edge_px(self.grain_m, self.m_per_px)
+        self.thr = scene.photoelastic.bright_threshold
+        self.fused = settings.g2_precision == "float32"
+
+    def chunk(self, frames: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, int, dict]:
+        """Measure a chunk; pose (n, 3) NaN where a frame is not measured.
+
+        Returns the (5, n) columns F_left, F_right, F_tip, F_z, cluster size, the
+        number of frames with a patch above the calibrated range, and the busy
+        seconds of each stage.
+        """
+        out = np.full((5, len(frames)), np.nan)
+        busy = {"forces": 0.0, "clusters": 0.0}
+        oor = 0
+        t0 = time.perf_counter()
+        if self.fused:
+            u, r, th = pose.T
+            kw = dict(geom=self.geom, m_per_px=self.m_per_px, background=self.background,
+                      margin_px=self.margin)
+            if self.forces:
+                m = self.g2.measure_chunk(frames, u, r, th, grain_diameter_m=self.grain_m
+                                          * self.scale, calibration=self.conv,
+                                          g2_floor=self.floor, **kw)
+                for j, k in enumerate(("F_left_N", "F_right_N", "F_tip_N", "F_z_N")):
+                    out[j] = m[k]
+                oor = int(np.count_nonzero(m["out_of_range"]))
+                t1 = time.perf_counter()
+                busy["forces"] += t1 - t0
+                t0 = t1
+            if self.clusters:
+                m = self.g2.measure_chunk(frames, u, r, th, grain_diameter_m=self.grain_m,
+                                          bright_threshold=self.thr, min_edge_px=self.min_edge,
+                                          **kw)
+                out[4] = self.cl.sizes_from_counts(m["n_bright_cluster"], m["n_bright_edge"],
+                                                   self.min_edge)
+                busy["clusters"] += time.perf_counter() - t0
+            return out, oor, busy
+        for k in np.flatnonzero(np.isfinite(pose).all(axis=1)):
+            p = tuple(float(v) for v in pose[k])
+            ta = time.perf_counter()
+            if self.forces:
+                res = self._forces_of(frames[k], p)
+                for j, name in enumerate(("left", "right", "tip")):
+                    if name in res:
+                        out[j, k] = res[name].force_N
+                if res:
+                    out[3, k] = sum(v.fz_up_N for v in res.values())
+                    oor += any(v.out_of_range for v in res.values())
+            tb = time.perf_counter()
+            if self.clusters:
+                out[4, k] = self._cluster_of(frames[k], p)
+            busy["forces"] += tb - ta
+            busy["clusters"] += time.perf_counter() - tb
+        return out, oor, busy
+
+    def _forces_of(self, frame: np.ndarray, pose) -> dict:
+        from .regions import union_window
+        regions = self.tpl_force.place(*pose, frame.shape, self.force_names)
+        rows, cols = union_window(regions, frame.shape, halo=1)
+        if rows.stop <= rows.start or cols.stop <= cols.start:
+            return {}
+        flat = flatten_stage.flatten(frame, self.background, rows, cols).astype(np.float64)
+        return self.g2.region_forces(flat, regions, self.conv, origin=(rows.start, cols.start),
+                                     g2_floor=0.0 if self.floor is None
+                                     else self.floor[rows, cols],
+                                     names=self.force_names)
+
+    def _cluster_of(self, frame: np.ndarray, pose) -> float:
+        from .regions import union_window
+        zones = self.tpl_zone.place(*pose, frame.shape, ["edge", "cluster"])
+        rows, cols = union_window(zones, frame.shape, halo=0)
+        if rows.stop <= rows.start or cols.stop <= cols.start:
+            return float("nan")
+        bright = flatten_stage.bright_mask(frame, self.background, self.thr, rows, cols)
+        return self.cl.cluster_size(bright, zones, self.min_edge, (rows.start, cols.start))
 
 
 def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry, plan: Plan,
                  background, impact_frame: float, first: int, last: int,
-                 settings: ProcessSettings, timer: _Timer) -> tuple[dict, list[str]]:
+                 settings: ProcessSettings, timer: _Timer, workers: int
+                 ) -> tuple[dict, list[str]]:
     """G2 forces and cluster sizes on frames ``first`` to ``last`` (exclusive).
 
     Only the pixels of the regions placed from each frame's pose are flattened
     and differentiated. Columns are NaN on the frames outside the range or
     without a pose.
     """
-    from .regions import region_template, union_window
-    from .stages import clusters as cluster_stage
-    from .stages import g2 as g2_stage
-
     warn: list[str] = []
-    background, floor = _pre_impact_background(stack, scene, background, impact_frame, timer,
-                                               warn)
+    t0 = time.perf_counter()
+    background, floor = _pre_impact_background(stack, scene, background, impact_frame,
+                                                settings, warn)
+    t0 = timer.add("background", t0)
+    meas = _RegionMeasure(scene, geom, plan, background, floor, settings)
     n = len(stack)
-    shape = stack.shape
-    forces = plan.runs("forces")
-    clusters = plan.runs("clusters")
-    names = list(plan.regions) + (["edge", "cluster"] if clusters else [])
-    tpl = region_template(geom, scene.camera.m_per_px, scene.bed.grain_diameter_m,
-                          settings.region_margin_px)
-    conv = g2_stage.G2ToForce(scene.photoelastic) if forces else None
-    min_edge = cluster_stage.min_edge_px(scene.bed.grain_diameter_m, scene.camera.m_per_px)
-    thr = scene.photoelastic.bright_threshold
-    out = {k: np.full(n, np.nan) for k in ("F_left_N", "F_right_N", "F_tip_N", "F_z_N",
-                                           "cluster_size")}
+    keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "cluster_size")
+    todo = np.zeros(n, bool)
+    todo[first:last:settings.region_stride] = True
+    todo &= track.visible
+    pose = np.stack([track.u_px, track.r_px, track.theta_rad], axis=1)
+    pose[~todo] = np.nan
+    ranges = [(a, min(a + settings.chunk_frames, last))
+              for a in range(first, last, settings.chunk_frames)]
+
+    def piece(rng, tick):
+        a, b = rng
+        with _Reader(stack, workers > 1) as st:
+            for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, then released
+                res = meas.chunk(frames, pose[a:b])
+        tick(b - a)
+        return res
+
+    if workers > 1 and len(ranges) > 1:
+        # load the compiled pass here, once, rather than in every worker
+        meas.chunk(stack[first:first + 1], np.full((1, 3), np.nan))
+    with _Bar(max(0, last - first), "forces", settings.progress) as bar:
+        results = map_local(piece, ranges, workers=workers, backend=settings.backend,
+                            progress=bar)
+    out = {k: np.full(n, np.nan) for k in keys}
     out_of_range = 0
-    t_g2 = t_cl = 0.0
-    with _progress(max(0, last - first), "forces", settings.progress) as bar:
-        for start, chunk in stack.chunks(settings.chunk_frames, start=first, stop=last):
-            for k in range(len(chunk)):
-                i = start + k
-                if not track.visible[i]:
-                    continue
-                regions = tpl.place(track.u_px[i], track.r_px[i], track.theta_rad[i], shape,
-                                    names)
-                rows, cols = union_window(regions, shape, halo=1)
-                if rows.stop <= rows.start or cols.stop <= cols.start:
-                    continue
-                frame = chunk[k]
-                origin = (rows.start, cols.start)
-                ta = time.perf_counter()
-                if forces:
-                    flat = flatten_stage.flatten(frame, background, rows, cols)
-                    res = g2_stage.region_forces(
-                        flat, regions, conv, origin=origin,
-                        g2_floor=0.0 if floor is None else floor[rows, cols],
-                        names=plan.regions)
-                    fz = 0.0
-                    for name, col in (("left", "F_left_N"), ("right", "F_right_N"),
-                                      ("tip", "F_tip_N")):
-                        if name in res:
-                            out[col][i] = res[name].force_N
-                            fz += res[name].fz_up_N
-                            out_of_range += res[name].out_of_range
-                    out["F_z_N"][i] = fz
-                tb = time.perf_counter()
-                if clusters:
-                    bright = flatten_stage.bright_mask(frame, background, thr, rows, cols)
-                    out["cluster_size"][i] = cluster_stage.cluster_size(bright, regions,
-                                                                        min_edge, origin)
-                tc = time.perf_counter()
-                t_g2 += tb - ta
-                t_cl += tc - tb
-            bar.update(len(chunk))
-    timer.seconds["forces"] = timer.seconds.get("forces", 0.0) + t_g2
-    timer.seconds["clusters"] = timer.seconds.get("clusters", 0.0) + t_cl
+    busy = {"forces": 0.0, "clusters": 0.0}
+    for (a, b), (vals, oor, bz) in zip(ranges, results):
+        for j, k in enumerate(keys):
+            out[k][a:b] = vals[j]
+        out_of_range += oor
+        for k in busy:
+            busy[k] += bz[k]
+    if settings.region_stride > 1 and plan.runs("forces"):
+        frames_all = np.arange(n, dtype=float)
+        span = np.zeros(n, bool)
+        span[first:last] = True
+        for k in keys[:4]:
+            ok = np.isfinite(out[k])
+            if ok.sum() >= 2:
+                fill = span & ~ok & track.visible
+                out[k][fill] = np.interp(frames_all[fill], frames_all[ok], out[k][ok])
+    timer.share(time.perf_counter() - t0,
+                {k: v for k, v in busy.items() if plan.runs(k)} or {"forces": 1.0})
     if out_of_range:
-        hi = conv.g2_high if conv is not None else float("nan")
-        warn.append(f"{out_of_range} region-frames had a grain patch above the calibrated G2 "
+        hi = meas.conv.g2_high if meas.conv is not None else float("nan")
+        warn.append(f"{out_of_range} frames had a grain patch above the calibrated G2 "
                     f"range (> {hi:.4g}); their forces are extrapolated")
     return out, warn
 
 
-def _write_outputs(out_dir: Path, table: pd.DataFrame, run: dict) -> None:
+#: Number format of the float columns of trajectory.csv (9 significant digits: the
+#: float64 values to ~1e-9 relative, far below any measurement's noise).
+CSV_FLOAT_FORMAT = "%.9g"
+
+
+def csv_text(table: dict) -> str:
+    """``trajectory.csv`` as text: a header, then one row per frame.
+
+    Integer columns as integers, float columns in :data:`CSV_FLOAT_FORMAT`, NaN
+    as an empty field -- what ``pandas.DataFrame.to_csv(index=False,
+    float_format=CSV_FLOAT_FORMAT)`` writes, done here because pandas spends
+    ~40 us per row on it (a tenth of a fast run).
+    """
+    cols = []
+    for values in table.values():
+        a = np.asarray(values)
+        if a.dtype.kind in "iub":
+            cols.append([str(int(v)) for v in a.tolist()])
+        else:
+            fmt = CSV_FLOAT_FORMAT
+            cols.append([fmt % v if v == v else "" for v in a.astype(float).tolist()])
+    lines = [",".join(table)] + [",".join(row) for row in zip(*cols)]
+    return "\n".join(lines) + "\n"
+
+
+def _write_outputs(out_dir: Path, table: dict, run: dict) -> None:
     """Write both reports into ``out_dir`` atomically (temporary files, then rename)."""
     created = not out_dir.exists()
     try:
@@ -392,7 +748,8 @@ def _write_outputs(out_dir: Path, table: pd.DataFrame, run: dict) -> None:
             fd, path = tempfile.mkstemp(prefix=f".{name}.", dir=out_dir)
             os.close(fd)
             tmp.append((path, out_dir / name))
-        table.to_csv(tmp[0][0], index=False, float_format="%.9g")
+        with open(tmp[0][0], "w") as fh:
+            fh.write(csv_text(table))
         with open(tmp[1][0], "w") as fh:
             json.dump(_finite_or_null(run), fh, indent=2, allow_nan=False)
             fh.write("\n")

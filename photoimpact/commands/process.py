@@ -9,9 +9,13 @@ Examples
     photoimpact process a.tif b.tif c.tif --scene S.toml --out out/ --workers 2
     photoimpact process stacks/*.tif --scene S.toml --out out/ --scheduler tcp://10.0.0.5:8786
 
-With several stacks, each gets its own folder ``OUT/<stack name>/``; stacks whose
-reports are complete and newer than the stack, scene and calibration are skipped
-(``--force`` redoes them); a failing stack is reported and the others go on.
+With one stack, ``--workers`` cores share its frames (``photoimpact.process``,
+"Both cores on one stack"). With several stacks, each gets its own folder
+``OUT/<stack name>/`` and the stacks run on a pool of ``--workers`` processes (one
+core each) or on a Dask cluster; stacks whose reports are complete and newer than
+the stack, scene and calibration are skipped (``--force`` redoes them); a failing
+stack is reported and the others go on. Either way the reports are byte for byte
+those of a run on one core.
 """
 
 from __future__ import annotations
@@ -44,7 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk-frames", type=int, default=None, metavar="N",
                         help="frames read at a time")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="local worker processes for several stacks (default: all cores)")
+                        help="cores: for one stack, processes sharing its frames; for several, "
+                             "stacks processed at once (default: all cores)")
+    parser.add_argument("--segments", type=int, default=None, metavar="N",
+                        help="pieces the pose pass cuts a stack into (results depend on it, "
+                             "not on --workers; default 2)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run the stacks on a Dask distributed scheduler (tcp://host:port)")
     parser.add_argument("--force", action="store_true",
@@ -65,6 +73,9 @@ class StackJob:
     only : frozenset or None
     cutoff_hz : float or None
     chunk_frames : int or None
+    segments : int or None
+    stack_workers : int or None
+        Cores for this one stack (None: all; 1 when stacks run side by side).
     """
 
     frames: str
@@ -74,6 +85,8 @@ class StackJob:
     only: frozenset | None = None
     cutoff_hz: float | None = None
     chunk_frames: int | None = None
+    segments: int | None = None
+    stack_workers: int | None = 1
 
     def __str__(self) -> str:
         return self.frames
@@ -91,11 +104,10 @@ def run_stack_job(job: StackJob, progress: bool | None = False, log=None) -> dic
     """Process one stack (used by the pool, by ``study`` and by the single-stack command)."""
     from ..process import ProcessSettings, process_stack
     scene = load_scene_with_calibration(job.scene_path, job.calibration)
-    kwargs = {"progress": progress}
-    if job.cutoff_hz is not None:
-        kwargs["cutoff_hz"] = job.cutoff_hz
-    if job.chunk_frames is not None:
-        kwargs["chunk_frames"] = job.chunk_frames
+    kwargs = {"progress": progress, "workers": job.stack_workers}
+    for name in ("cutoff_hz", "chunk_frames", "segments"):
+        if getattr(job, name) is not None:
+            kwargs[name] = getattr(job, name)
     return process_stack(job.frames, scene, job.out_dir,
                          only=set(job.only) if job.only else None,
                          settings=ProcessSettings(**kwargs), log=log)
@@ -148,13 +160,18 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--chunk-frames: must be >= 1, got {args.chunk_frames}")
     if args.cutoff_hz is not None and not args.cutoff_hz > 0:
         raise InputError(f"--cutoff-hz: must be > 0, got {args.cutoff_hz}")
+    for name in ("workers", "segments"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise InputError(f"--{name}: must be >= 1, got {value}")
     # validate scene and calibration once, before any work
     load_scene_with_calibration(args.scene, args.calibration)
     common = dict(scene_path=args.scene, calibration=args.calibration,
                   only=frozenset(only) if only else None, cutoff_hz=args.cutoff_hz,
-                  chunk_frames=args.chunk_frames)
+                  chunk_frames=args.chunk_frames, segments=args.segments)
     if len(args.frames) == 1 and not args.scheduler:
-        job = StackJob(frames=args.frames[0], out_dir=args.out, **common)
+        job = StackJob(frames=args.frames[0], out_dir=args.out, stack_workers=args.workers,
+                       **common)
         run_info = run_stack_job(job, progress=None if not args.quiet else False)
         if not args.quiet:
             print(_summary(run_info, args.out))
