@@ -90,6 +90,16 @@ MIN_END_SAMPLES = 8
 CUTOFF_ITERATIONS = 3
 #: Normal-consistent MAD factor (1 / Phi^-1(3/4)).
 MAD_TO_SIGMA = 1.482602218505602
+#: Band noise (:func:`band_noise`): smoothing cutoff of the reference, as a fraction
+#: of the cutoff being tried (the motion has no power left above it).
+BAND_SMOOTH_FRACTION = 0.25
+#: Band noise: lower edge of the band whose spectral density is measured, as a
+#: fraction of the cutoff (the upper edge is the cutoff itself).
+BAND_LOW_FRACTION = 0.5
+#: Band noise: Welch segments span this many periods of the cutoff (or half the piece).
+BAND_SEGMENT_PERIODS = 16.0
+#: Band noise: fewest spectral bins across the band for a piece to count.
+BAND_MIN_BINS = 2
 #: Sum of squares of the third-difference stencil (1, -3, 3, -1): var(D^3 e) = 20 var(e).
 THIRD_DIFF_VAR = 20.0
 
@@ -404,6 +414,47 @@ def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     return ys, d1, d2, n_fit
 
 
+def band_noise(y, dt, fps, cutoff_hz, runs, order, noise_white) -> float:
+    """White-noise equivalent of the noise just below ``cutoff_hz``.
+
+    Pose errors are not white: the grain texture that an edge probe sees changes
+    slowly as the intruder moves, so the errors are correlated over many frames and
+    their spectral density below ~1 kHz exceeds what the third differences (which
+    weigh the highest frequencies) report; it is that band, the filter's pass-band
+    edge, whose noise reaches the acceleration. The series is smoothed at
+    ``BAND_SMOOTH_FRACTION * cutoff_hz`` (far below the cutoff the smooth motion has
+    no power left), the residual's one-sided spectral density ``P`` is averaged over
+    ``[BAND_LOW_FRACTION, 1] * cutoff_hz`` (Welch, scipy.signal), and the white
+    noise of the same density, ``sqrt(P fps / 2)``, is returned.
+
+    Returns
+    -------
+    float
+        Noise standard deviation (units of y); ``noise_white`` when no piece is long
+        enough for the spectrum.
+    """
+    from scipy.signal import welch
+
+    smooth, _, _, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * cutoff_hz, runs, order,
+                             noise_white)
+    want = int(2 ** math.ceil(math.log2(BAND_SEGMENT_PERIODS * fps / cutoff_hz)))
+    num = den = 0.0
+    for a, b, _ in runs:
+        res = (y[a:b] - smooth[a:b])
+        res = res[np.isfinite(res)]
+        nper = min(want, int(2 ** math.floor(math.log2(max(len(res), 2) / 2))))
+        if fps / nper > (1.0 - BAND_LOW_FRACTION) * cutoff_hz / BAND_MIN_BINS:
+            continue  # too short to resolve the band
+        f, p = welch(res, fs=fps, nperseg=nper)
+        band = (f >= BAND_LOW_FRACTION * cutoff_hz) & (f <= cutoff_hz)
+        if band.any():
+            num += float(np.mean(p[band])) * len(res)
+            den += len(res)
+    if den == 0:
+        return noise_white
+    return math.sqrt(num / den * fps / 2.0)
+
+
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                   accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
                   order=BUTTER_ORDER, return_info=False):
@@ -422,8 +473,9 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         Sampling rate [Hz]; default ``1 / median(diff(t_s))``.
     cutoff_hz : float, optional
         Low-pass cutoff [Hz]; default :func:`default_cutoff_hz` from the noise
-        measured with :func:`estimate_noise` and the acceleration scale of the
-        series (iterated to a fixed point).
+        (the larger of the white estimate of :func:`estimate_noise` and the
+        pass-band-edge estimate of :func:`band_noise`) and the acceleration scale of
+        the series, iterated to a fixed point.
     breaks : array_like of float, optional
         Sample positions (fractional indices) where the derivative or second
         derivative may jump, e.g. the impact frame and the stop frame: the series is
@@ -488,8 +540,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         out = (np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan))
         return (*out, info) if return_info else out
     if cutoff_hz is None:
-        noise = estimate_noise(y, breaks)
-        info["noise"] = noise
+        noise_white = noise = estimate_noise(y, breaks)
         fc = 0.005 * fps  # pilot: 200 Hz at 40 kHz
         scale = float("nan")
         for _ in range(CUTOFF_ITERATIONS):
@@ -503,6 +554,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                     interior[a:b] = True
             vals = np.abs(a2[interior & np.isfinite(a2)])
             scale = float(vals.max()) if len(vals) else float("nan")
+            noise = max(noise_white, band_noise(y, dt, fps, fc, runs, order, noise_white))
             fc_new = default_cutoff_hz(fps, noise, scale,
                                        accel_noise_fraction=accel_noise_fraction, order=order)
             if abs(fc_new - fc) <= 0.01 * fc:
@@ -511,6 +563,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
             fc = fc_new
         cutoff_hz = fc
         info["accel_scale"] = scale
+        info["noise"] = noise
     cutoff_hz = float(cutoff_hz)
     if not (0 < cutoff_hz < 0.5 * fps):
         raise ValueError(f"cutoff_hz must be in (0, fps/2), got {cutoff_hz:g}")

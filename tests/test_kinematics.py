@@ -188,3 +188,24 @@ class TestStress:
         _, v32, _ = differentiate(t.astype(np.float32), y.astype(np.float32), FPS,
                                   cutoff_hz=200.0)
         assert np.abs(v32 - v64).max() < 1e-3 * np.abs(v64).max()
+
+
+def test_red_noise_lowers_the_default_cutoff():
+    """Correlated (red) position noise, as the pose's, is measured where the filter's
+    edge is: the acceleration error stays at the target fraction of its scale."""
+    from scipy.signal import butter, sosfiltfilt
+    from photoimpact.kinematics import differentiate, DEFAULT_ACCEL_NOISE_FRACTION
+    fps, n = 40000.0, 4000
+    t = np.arange(n) / fps
+    a0 = -60.0                                   # m/s^2, constant deceleration
+    z = 3.5 * t + 0.5 * a0 * t ** 2
+    rng = np.random.default_rng(5)
+    white = rng.normal(0, 1, n)
+    sos = butter(2, 1000.0, fs=fps, output="sos")  # noise correlated below 1 kHz
+    red = sosfiltfilt(sos, white)
+    noise = 5e-6 * red / red.std() + 1e-6 * rng.normal(0, 1, n)
+    _, _, a, info = differentiate(t, z + noise, fps, return_info=True)
+    inner = slice(200, n - 200)
+    err = np.sqrt(np.mean((a[inner] - a0) ** 2))
+    # the white (third-difference) estimate alone would give ~3x this error
+    assert err < 2.5 * DEFAULT_ACCEL_NOISE_FRACTION * abs(a0)
