@@ -26,6 +26,8 @@ both.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import ctypes
 import itertools
 import multiprocessing as mp
 import os
@@ -132,9 +134,14 @@ def run_jobs(fn: Callable, jobs: Sequence, *, workers: int | None = None,
         try:
             futures = client.map(guarded, jobs, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
-            for fut in as_completed(futures):
-                res = fut.result()
-                results[index[fut.key]] = res
+            # this client is not the default one, so as_completed is given its loop
+            for fut in as_completed(futures, loop=client.loop):
+                i = index[fut.key]
+                try:
+                    res = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a worker that died
+                    res = JobResult(jobs[i], False, None, f"worker failed: {exc}")
+                results[i] = res
                 if progress:
                     progress(res)
         finally:
@@ -270,3 +277,60 @@ def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str =
             return [f.result() for f in futures]
     finally:
         del _FORK_TABLE[token]
+
+
+# --------------------------------------------------------------------------- BLAS threads
+
+#: Entry points that set and get OpenBLAS's thread count (numpy and scipy wheels bundle
+#: OpenBLAS with a symbol prefix and, for 64-bit integers, a suffix).
+_OPENBLAS_SYMBOLS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                     ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+                     ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
+                     ("openblas_set_num_threads", "openblas_get_num_threads"))
+
+
+def _openblas_controls() -> list:
+    """(set, get) functions of every OpenBLAS loaded in this process (Linux)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
+                            and ln.split()[-1].startswith("/")})
+    except OSError:                     # pragma: no cover - not Linux
+        return []
+    out = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:                 # pragma: no cover
+            continue
+        for set_name, get_name in _OPENBLAS_SYMBOLS:
+            if hasattr(lib, set_name) and hasattr(lib, get_name):
+                out.append((getattr(lib, set_name), getattr(lib, get_name)))
+                break
+    return out
+
+
+@contextlib.contextmanager
+def blas_threads(n: int):
+    """Run the block with OpenBLAS limited to ``n`` threads (restored afterwards).
+
+    The pipeline's linear algebra is on tiny matrices (least squares of a few
+    hundred rows by a few columns, thousands of times): OpenBLAS's own threads
+    cost more than they compute there and keep spinning on the cores the
+    workers need (the kinematics stage runs 3.5 times faster on one BLAS thread).
+    ``threadpoolctl`` does this for every BLAS; it is not a dependency, so the
+    OpenBLAS that numpy and scipy bundle is addressed directly.
+    """
+    controls = _openblas_controls()
+    saved = []
+    for set_fn, get_fn in controls:
+        try:
+            saved.append((set_fn, int(get_fn())))
+            set_fn(int(n))
+        except (OSError, ValueError):   # pragma: no cover - advisory only
+            pass
+    try:
+        yield
+    finally:
+        for set_fn, old in saved:
+            set_fn(old)

@@ -7,17 +7,16 @@ reports atomically.
 
 Passes over the stack
 ---------------------
-1. *Background*: the static scene and the illumination field from
-   ``background_frames`` frames evenly spaced over the opening frames
-   (:func:`photoimpact.stages.flatten.estimate_background`); the pose's coarse
-   search and edge model use it.
+1. *Background*: the static scene and the illumination field from the opening
+   ``background_frames`` frames (:func:`photoimpact.stages.flatten.estimate_background`);
+   the pose's coarse search and edge model use it.
 2. *Pose*: centre of mass and tilt in every frame, then the impact instant, the
    stop and the low-pass derivatives.
-3. *Forces and clusters* (when planned): the background again from frames
-   strictly before impact, the camera's noise model from the last of them, then
-   only the frames from impact to rest, and on each of them only the pixels of
-   the regions placed from that frame's pose. Frames before impact and after
-   rest get the pose only.
+3. *Forces and clusters* (when planned): the same background when those frames
+   all precede the impact (else again from the frames before it), the camera's
+   noise model from the first of them, then only the frames from impact to rest,
+   and on each of them only the pixels of the regions placed from that frame's
+   pose. Frames before impact and after rest get the pose only.
 
 Both cores on one stack
 -----------------------
@@ -54,7 +53,7 @@ from .errors import InputError
 from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
-from .parallel import LOCAL_BACKENDS, default_workers, map_local
+from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local
 from .plan import Plan, make_plan
 from .scene import Scene
 from .stages import flatten as flatten_stage
@@ -64,14 +63,14 @@ from .stages import pose as pose_stage
 DEFAULT_CHUNK_FRAMES = 256
 #: Frames after the stop that still get the force and cluster stages (rest, for reference).
 AFTER_STOP_FRAMES = 0
-#: Frames, evenly spaced over the opening frames (at most
-#: ``flatten.MAX_BACKGROUND_FRAMES`` of them), whose per-pixel median is the static
-#: scene. The median of n frames has pi / (2 n) of one frame's noise variance (5 % for
-#: 32, which the G2 noise floor allows for); on the benchmark's realistic stacks 32
-#: frames give the errors of 201 at a sixth of the cost (``photoimpact bench``).
+#: Opening frames whose per-pixel median is the static scene (at most
+#: ``flatten.MAX_BACKGROUND_FRAMES``). The median of n frames has pi / (2 n) of one
+#: frame's noise variance (5 % for 32, which the G2 noise floor allows for); on the
+#: benchmark's realistic stacks 32 frames give the errors of 201 at a sixth of the
+#: cost (``photoimpact bench``).
 DEFAULT_BACKGROUND_FRAMES = 32
-#: Pre-impact frames whose differences give the camera's noise model (G2 noise floor):
-#: 15 differences of ~10^5 bed pixels fix its two parameters to a fraction of a percent.
+#: Opening (pre-impact) frames whose differences give the camera's noise model (G2
+#: noise floor): 15 differences of ~10^5 bed pixels fix its two parameters to ~1 %.
 NOISE_MODEL_FRAMES = 16
 #: Pieces the pose pass cuts a stack into (results depend on this, not on the cores).
 DEFAULT_SEGMENTS = 2
@@ -89,6 +88,9 @@ SEAM_MAX_DIFF_RAD = math.radians(0.05)
 #: Frames the driver tracks once before it starts the workers, so that they inherit the
 #: compiled kernels instead of each loading them (~0.2 s per kernel and process).
 WARM_UP_FRAMES = 8
+#: OpenBLAS threads during a run: the stages' matrices are tiny, and BLAS threads would
+#: spin on the cores the workers use (:func:`photoimpact.parallel.blas_threads`).
+BLAS_THREADS = 1
 #: Precisions of the G2 sums: the flattened window as it is (float32) or in float64.
 G2_PRECISIONS = ("float32", "float64")
 
@@ -114,9 +116,9 @@ class ProcessSettings:
         regions' default (one grain diameter); the cluster zones keep their
         definition.
     background_frames : int
-        Frames in the per-pixel median of the static scene (evenly spaced).
+        Opening frames in the per-pixel median of the static scene.
     noise_frames : int
-        Last pre-impact frames that give the camera's noise model.
+        Opening (pre-impact) frames that give the camera's noise model.
     region_stride : int
         Forces and cluster sizes on every ``region_stride``-th frame from impact
         only; forces are interpolated linearly in between, cluster sizes left
@@ -317,7 +319,8 @@ def process_stack(frames_path: str | os.PathLike, scene: Scene, out_dir: str | o
         plan = make_plan(scene, only)
         geom = IntruderGeometry(scene.intruder)
         t0 = timer.add("read", t0)
-        table, run = _run(stack, scene, geom, plan, settings, timer, say)
+        with blas_threads(BLAS_THREADS):
+            table, run = _run(stack, scene, geom, plan, settings, timer, say)
     finally:
         stack.close()
     run["timings_s"] = {k: round(v, 6) for k, v in timer.seconds.items()}
@@ -336,9 +339,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
 
     # -- pass 1: a first background from the opening frames (the pose's coarse search) ----
     t0 = time.perf_counter()
-    n_open = min(n, flatten_stage.MAX_BACKGROUND_FRAMES)
-    background = _background(stack, scene, _evenly_spaced(0, n_open, settings.background_frames),
-                             warn)
+    background = _background(stack, scene, np.arange(min(n, settings.background_frames)), warn)
     t0 = timer.add("background", t0)
 
     # -- pass 2: pose ----------------------------------------------------------------
@@ -408,6 +409,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "cutoff_hz": kin_info.get("cutoff_hz"),
         "pose_noise_m": kin_info.get("noise"),
         "partly_out_frames": partly_out,
+        "background": background.method,
         "settings": settings.describe(),
         "workers": workers,
         "notes": plan.notes,
@@ -463,7 +465,7 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
         return pose_stage.PoseTrack.concatenate(parts)
 
     segs = pose_segments(n, settings.segments)
-    if workers > 1 and len(segs) > 1:
+    if workers > 1 and len(segs) > 1 and settings.backend == "fork":
         # load the tracker's compiled kernels here, once, rather than in every worker
         w0 = span(segs[-1])[0]
         pose_stage.PoseTracker(geom, scene.camera.m_per_px, scene.intruder.appearance,
@@ -504,24 +506,24 @@ def _seam_agrees(a, b) -> bool:
 
 def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_frame: float,
                            settings: ProcessSettings, warn: list):
-    """Background and noise floor from the frames strictly before impact.
+    """Background and noise floor from frames strictly before impact.
 
-    The first background (from the opening frames) may include frames after
-    impact when the recording starts late; the force and cluster stages need the
-    unloaded bed, so it is re-estimated from the frames before impact only.
+    The first background comes from the opening ``background_frames`` frames,
+    before the impact is known. When they all precede it, it is the pre-impact
+    background already; otherwise (a recording that starts late) it is estimated
+    again from the frames before impact only, since the force and cluster stages
+    need the unloaded bed. The camera's noise model comes from the first
+    ``noise_frames`` of the same frames (bed rows).
     """
     from .stages import g2 as g2_stage
     n_pre = max(0, int(math.floor(impact_frame)))
-    n_open = min(len(stack), flatten_stage.MAX_BACKGROUND_FRAMES)
-    if n_pre < n_open:
-        idx = _evenly_spaced(0, max(n_pre, 1), settings.background_frames)
-        background = _background(stack, scene, idx, warn)
-    else:
-        idx = _evenly_spaced(0, n_open, settings.background_frames)
-    n_used = len(idx)
+    n_used = min(len(stack), settings.background_frames)
+    if n_pre < n_used:
+        n_used = max(n_pre, 1)
+        background = _background(stack, scene, np.arange(n_used), warn)
     if n_pre >= 2:
         bed = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
-        frames = stack[max(0, n_pre - settings.noise_frames):n_pre][:, bed]
+        frames = stack[:min(n_pre, settings.noise_frames)][:, bed]
         noise = g2_stage.fit_noise_model(frames)
     else:
         noise = None
@@ -677,7 +679,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         tick(b - a)
         return res
 
-    if workers > 1 and len(ranges) > 1:
+    if workers > 1 and len(ranges) > 1 and settings.backend == "fork":
         # load the compiled pass here, once, rather than in every worker
         meas.chunk(stack[first:first + 1], np.full((1, 3), np.nan))
     with _Bar(max(0, last - first), "forces", settings.progress) as bar:
