@@ -1,0 +1,720 @@
+"""Run time against error on synthetic stacks with truth (``photoimpact bench``, issue 6).
+
+What one run does
+-----------------
+1. **Stacks.** Renders synthetic impacts with their truth (:mod:`photoimpact.synth`)
+   into a cache folder, once, and calibrates each (:func:`photoimpact.calibration.calibrate_files`):
+   by default the paper's camera (584 x 256 px, 0.5 mm/px, 40 kHz) and its s = 1.5
+   triangle at 3.55 and 3.0 m/s; ``quick`` renders small stacks (1 mm/px, 10 kHz,
+   288 x 128 px) instead.
+2. **Floor.** In a fresh process, page cache warm: one pass that only reads every
+   frame (memory-mapped chunks of :func:`photoimpact.frames.open_frames`, every
+   byte loaded as uint64 words and summed: the physical floor of a job that must
+   see every frame), and the peer a lab would use today, pepe-granular's G2
+   (``gSquared``) on the same whole frames, as read.
+3. **Sweep.** For every setting of :data:`SWEEP` a fresh process runs
+   :func:`photoimpact.process.process_stack` on each stack twice and reports the
+   second run (compiled kernels loaded, page cache warm): wall seconds per 1,000
+   frames and frames/s of each stage (``run.json`` ``timings_s``) and of the whole,
+   and the peak resident memory (the process's own and its workers' largest).
+4. **Errors** of the SPEC quantities against ``truth.csv`` (the pipeline never
+   reads it): x, z and theta RMS over the moving frames, v0, vz and az (away from
+   the first and last 2 ms), the slope of the low-passed F_z against the truth's
+   while v > 2.5 m/s, the mean cluster size; with ``with_fit`` also h0 and lambda+
+   from :func:`photoimpact.fit.run_fit` on a small ensemble against the synthetic
+   world's values (``world.json``). The *combined error* is the RMS of each error
+   over its target (:data:`TARGETS`, the process and fit issues): 1 means "on
+   target on average".
+5. **Pareto front** of (seconds per 1,000 frames, combined error), marked ``*``;
+   the table goes to ``bench.csv``, the plot to ``bench.png``.
+
+Example
+-------
+::
+
+    photoimpact bench --out bench_out            # realistic stacks, ~5 minutes
+    photoimpact bench --quick --out bench_out    # small stacks, ~1 minute
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+#: Scene of the benchmark stacks: the paper's s = 1.5 triangle on its camera.
+DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "pipelines" / "triangle_s1.5.toml"
+#: (v0 [m/s], seed) of the sweep's stacks.
+SWEEP_STACKS = ((3.55, 1), (3.0, 2))
+#: (v0 [m/s], seed) of the ensemble that ``with_fit`` fits.
+FIT_STACKS = ((2.5, 11), (3.25, 12), (4.0, 13))
+#: Small stacks of ``quick``: the tests' camera (1 mm/px, 5 px per grain, 10 kHz).
+QUICK_CAMERA = dict(fps=10000.0, m_per_px=1.0e-3, surface_row=60.0)
+QUICK_SIZE_PX = (288, 128)
+#: Targets of the process issue (x, z: 0.1 px; theta: 0.05 deg; v0: 0.5 %; vz: 1 % of
+#: v0; az: 5 % of the peak; F_z slope: 5 %; cluster size: 15 %) and of the fit issue
+#: (h0 and lambda+ from the fit: 10 %); the combined error divides by these.
+TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct": 0.5,
+           "vz_rms_pct": 1.0, "az_rms_pct": 5.0, "fz_slope_err_pct": 5.0,
+           "cluster_err_pct": 15.0, "h0_err_pct": 10.0, "lambda_err_pct": 10.0}
+#: Frames dropped at both ends of the motion for the az error [s] (process issue).
+AZ_END_S = 2.0e-3
+#: Low-pass of the F_z comparison (the tests' 2nd-order Butterworth at 100 Hz).
+FZ_LOWPASS_HZ = 100.0
+FZ_MIN_SPEED_M_S = 2.5
+#: Stages reported per row (run.json ``timings_s``).
+STAGES = ("read", "background", "pose", "kinematics", "forces", "clusters")
+
+#: The settings swept: (name, ProcessSettings overrides); ``n_probes`` sets the pose
+#: tracker's probe count through its point spacing.
+SWEEP = (
+    ("default", {}),
+    ("1 core", {"workers": 1}),
+    ("fork processes", {"backend": "fork"}),
+    ("probes 60", {"n_probes": 60}),
+    ("probes 240", {"n_probes": 240}),
+    ("pose 2 fine steps", {"pose": {"fine_iterations": 2}}),
+    ("margin 1.0 px", {"region_margin_px": 1.0}),
+    ("margin 2.5 px", {"region_margin_px": 2.5}),
+    ("bands 0.75 d", {"region_scale": 0.75}),
+    ("bands 1.5 d", {"region_scale": 1.5}),
+    ("chunk 64", {"chunk_frames": 64}),
+    ("chunk 1024", {"chunk_frames": 1024}),
+    ("cutoff 100 Hz", {"cutoff_hz": 100.0}),
+    ("cutoff 400 Hz", {"cutoff_hz": 400.0}),
+    ("G2 float64", {"g2_precision": "float64"}),
+    ("background 16", {"background_frames": 16}),
+    ("background 201", {"background_frames": 201}),
+    ("noise model 64", {"noise_frames": 64}),
+    ("forces every 2nd", {"region_stride": 2}),
+    ("forces every 4th", {"region_stride": 4}),
+)
+#: The sweep of ``quick``.
+QUICK_SWEEP = ("default", "1 core", "probes 60", "margin 2.5 px", "cutoff 400 Hz",
+               "G2 float64", "background 16", "forces every 4th")
+
+
+# --------------------------------------------------------------------------- stacks
+
+@dataclass(frozen=True)
+class Stack:
+    """A rendered, calibrated stack with its truth."""
+
+    path: Path
+
+    @property
+    def frames(self) -> Path:
+        return self.path / "frames.tif"
+
+    @property
+    def scene(self) -> Path:
+        return self.path / "scene.toml"
+
+    @property
+    def calibration(self) -> Path:
+        return self.path / "calibration.toml"
+
+    @property
+    def truth(self) -> Path:
+        return self.path / "truth.csv"
+
+    def n_frames(self) -> int:
+        with open(self.path / "world.json") as fh:
+            return int(json.load(fh)["frame"]["n_frames"])
+
+
+def _complete(d: Path) -> bool:
+    return all((d / f).is_file() for f in ("frames.tif", "scene.toml", "truth.csv",
+                                             "calibration.toml", "world.json"))
+
+
+def render_stacks(cache: Path, scene_path: Path, specs, *, quick: bool,
+                  duration_s: float | None = None, say=print) -> list[Stack]:
+    """Render (if not cached) and calibrate one stack per ``(v0, seed)``."""
+    from .calibration import calibrate_files
+    from .scene import load_scene
+    from .synth.driver import scene_with_overrides, synthesize
+
+    scene = load_scene(scene_path)
+    kw = {}
+    tag = "real"
+    if quick:
+        scene = scene_with_overrides(scene, **QUICK_CAMERA)
+        kw = dict(height_px=QUICK_SIZE_PX[0], width_px=QUICK_SIZE_PX[1])
+        tag = "quick"
+    out = []
+    for v0, seed in specs:
+        name = f"{scene_path.stem}_{tag}_v{v0:g}_s{seed}" + (f"_d{duration_s:g}" if duration_s
+                                                            else "")
+        d = cache / name
+        if not _complete(d):
+            say(f"rendering {d} ...")
+            synthesize(scene, v0, seed, d, progress=False, duration_s=duration_s, **kw)
+            calibrate_files(d / "calibration.tif", d / "calibration.csv", d / "scene.toml",
+                            d / "calibration.toml", log=None)
+        out.append(Stack(d))
+    return out
+
+
+def warm_page_cache(path: Path) -> None:
+    """Read a file once so that the timed passes find it in the page cache."""
+    with open(path, "rb") as fh:
+        while fh.read(1 << 24):
+            pass
+
+
+# --------------------------------------------------------------------------- errors
+
+def errors_against_truth(out_dir: Path, stack: Stack) -> dict:
+    """Errors of one run's reports against the stack's truth (module docstring, step 4)."""
+    import pandas as pd
+    from scipy.signal import butter, sosfiltfilt
+
+    traj = pd.read_csv(out_dir / "trajectory.csv")
+    run = json.loads((out_dir / "run.json").read_text())
+    truth = pd.read_csv(stack.truth)
+    m_per_px, fps = float(run["m_per_px"]), float(run["fps"])
+    after = truth.t_s.to_numpy() >= 0
+    moving = after & (truth.at_rest.to_numpy() == 0) & np.isfinite(traj.z_m.to_numpy())
+
+    def rms(a, b, sel):
+        d = (np.asarray(a, float) - np.asarray(b, float))[sel]
+        return float(np.sqrt(np.mean(d ** 2))) if d.size else float("nan")
+
+    e = {"x_rms_px": rms(traj.x_m, truth.x_m, moving) / m_per_px,
+         "z_rms_px": rms(traj.z_m, truth.z_m, moving) / m_per_px,
+         "theta_rms_deg": math.degrees(rms(traj.theta_rad, truth.theta_rad, moving))}
+    v0_true = float(np.interp(0.0, truth.t_s, truth.vz_m_s))
+    e["v0_err_pct"] = 100.0 * abs(run["v0_m_s"] / v0_true - 1.0)
+    e["vz_rms_pct"] = 100.0 * rms(traj.vz_m_s, truth.vz_m_s, moving) / v0_true
+    t = truth.t_s.to_numpy()
+    t_end = t[moving].max() if moving.any() else 0.0
+    mid = moving & (t > AZ_END_S) & (t < t_end - AZ_END_S)
+    peak = float(np.max(np.abs(truth.az_m_s2.to_numpy()[moving]))) if moving.any() else 1.0
+    e["az_rms_pct"] = 100.0 * rms(traj.az_m_s2, truth.az_m_s2, mid) / peak
+    if "F_z_N" in traj:
+        fast = (truth.vz_m_s.to_numpy() > FZ_MIN_SPEED_M_S) & (t > 0)
+        sos = butter(2, FZ_LOWPASS_HZ, fs=fps, output="sos")
+        meas = sosfiltfilt(sos, np.nan_to_num(traj.F_z_N.to_numpy()))[fast]
+        true = sosfiltfilt(sos, truth.F_z_N.to_numpy())[fast]
+        slope = float(np.sum(meas * true) / np.sum(true * true))
+        e["fz_slope"] = slope
+        e["fz_slope_err_pct"] = 100.0 * abs(slope - 1.0)
+    if "cluster_size" in traj:
+        rel = np.nanmean(traj.cluster_size) / np.nanmean(truth.cluster_size) - 1.0
+        e["cluster_err_pct"] = 100.0 * abs(float(rel))
+    return e
+
+
+def fit_errors(fit_dir: Path, stacks: list[Stack]) -> dict:
+    """h0 and lambda+ of ``fit`` against the synthetic world (one group)."""
+    import pandas as pd
+    rows = pd.read_csv(fit_dir / "summary.csv")
+    world = json.loads((stacks[0].path / "world.json").read_text())["derived"]
+    out = {}
+    if len(rows):
+        h0 = float(rows.h0_kg_m.iloc[0])
+        lam = float(rows.lambda_plus_per_m.iloc[0])
+        out["h0_kg_m"] = h0
+        out["h0_err_pct"] = 100.0 * abs(h0 / world["h0_kg_m"] - 1.0)
+        out["lambda_plus_per_m"] = lam
+        out["lambda_err_pct"] = 100.0 * abs(lam / world["lambda_plus_model_per_m"] - 1.0)
+    return out
+
+
+def combined_error(errors: dict) -> float:
+    """RMS of each error over its target (:data:`TARGETS`), over the errors present."""
+    terms = [errors[k] / v for k, v in TARGETS.items()
+             if k in errors and np.isfinite(errors[k])]
+    return float(np.sqrt(np.mean(np.square(terms)))) if terms else float("nan")
+
+
+def pareto_front(times, errors) -> np.ndarray:
+    """True for the points no other point beats in both time and error."""
+    t = np.asarray(times, float)
+    e = np.asarray(errors, float)
+    front = np.zeros(len(t), bool)
+    for i in range(len(t)):
+        if not (np.isfinite(t[i]) and np.isfinite(e[i])):
+            continue
+        dominated = (t <= t[i]) & (e <= e[i]) & ((t < t[i]) | (e < e[i]))
+        front[i] = not dominated.any()
+    return front
+
+
+# --------------------------------------------------------------------------- child processes
+
+def _child(job: dict) -> dict:
+    """Run one job in a fresh process: ``python -m photoimpact.bench JOB.json``."""
+    cmd = [sys.executable, "-m", "photoimpact.bench", "--child"]
+    with tempfile.TemporaryDirectory(prefix="photoimpact_bench_") as tmp:
+        jpath = Path(tmp) / "job.json"
+        rpath = Path(tmp) / "result.json"
+        jpath.write_text(json.dumps(job))
+        env = dict(os.environ)
+        proc = subprocess.run(cmd + [str(jpath), str(rpath)], env=env, capture_output=True,
+                              text=True)
+        if proc.returncode != 0 or not rpath.is_file():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+            raise RuntimeError(f"benchmark child failed ({job['kind']}): {tail[0]}")
+        return json.loads(rpath.read_text())
+
+
+def _peak_rss_mb() -> tuple[float, float]:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    return own, kids
+
+
+def probe_spacing_px(scene, n_probes: int) -> float:
+    """Pose probe spacing [px] that gives about ``n_probes`` probes on the outline."""
+    from .geometry import IntruderGeometry
+    poly = np.asarray(IntruderGeometry(scene.intruder).outline_body) / scene.camera.m_per_px
+    perimeter = float(np.sum(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)))
+    return perimeter / float(n_probes)
+
+
+def _child_process(job: dict) -> dict:
+    t0 = time.perf_counter()
+    from .commands.process import load_scene_with_calibration
+    from .process import ProcessSettings, process_stack
+    t_import = time.perf_counter() - t0
+    overrides = dict(job["settings"])
+    runs = []
+    for item in job["stacks"]:
+        scene = load_scene_with_calibration(item["scene"], item["calibration"])
+        kw = dict(overrides)
+        n_probes = kw.pop("n_probes", None)
+        if n_probes:
+            kw["pose"] = {**kw.get("pose", {}),
+                          "point_spacing_px": probe_spacing_px(scene, n_probes)}
+        settings = ProcessSettings(progress=False, **kw)
+        timed = []
+        for _ in range(max(1, job.get("repeats", 2))):
+            ta = time.perf_counter()
+            run = process_stack(item["frames"], scene, item["out"], settings=settings)
+            timed.append((time.perf_counter() - ta, run))
+        cold = timed[0][0]
+        wall, run = min(timed, key=lambda x: x[0])
+        runs.append({"frames": run["frames"], "wall_s": wall, "cold_wall_s": cold,
+                     "timings_s": run["timings_s"], "workers": run["workers"]})
+    own, kids = _peak_rss_mb()
+    return {"import_s": t_import, "runs": runs, "rss_mb": own, "workers_rss_mb": kids}
+
+
+def _child_floor(job: dict) -> dict:
+    """Read-only floor and pepe-granular's G2 on the same whole frames."""
+    from .frames import open_frames
+    stack = open_frames(job["frames"])
+    n = len(stack)
+    chunk = int(job.get("chunk", 256))
+
+    def read_all():
+        total = 0
+        for _, c in stack.chunks(chunk):
+            total += int(c.reshape(len(c), -1).view(np.uint64).sum(dtype=np.uint64))
+        return total
+
+    best = []
+    for _ in range(int(job.get("repeats", 3))):
+        t = time.perf_counter()
+        read_all()
+        best.append(time.perf_counter() - t)
+    out = {"frames": n, "read_s": min(best)}
+    g2, how = load_pepe_gsquared()
+    out["pepe"] = how
+    if g2 is not None:
+        m = min(n, int(job.get("pepe_frames", n)))
+        g2(np.asarray(stack[0]))                 # compile (numba) outside the timing
+        t = time.perf_counter()
+        for _, c in stack.chunks(chunk, stop=m):
+            for f in c:
+                g2(f)
+        out["pepe_s"] = time.perf_counter() - t
+        out["pepe_frames"] = m
+    stack.close()
+    return out
+
+
+def load_pepe_gsquared():
+    """pepe-granular's ``gSquared`` and how it was imported (None when not installed).
+
+    ``from pepe.analysis import gSquared`` imports the whole package, which needs
+    libraries pepe-granular does not declare (alphashape, lmfit, scikit-learn,
+    opencv-contrib); when that fails, the module that defines ``gSquared``
+    (``pepe/analysis/BrightnessGSquared.py``) is loaded on its own, with its one
+    import from the package (``checkImageType``, unused by ``gSquared``) stubbed.
+    The function timed is the same either way.
+    """
+    try:
+        from pepe.analysis import gSquared
+        return gSquared, "pepe.analysis.gSquared"
+    except ImportError:
+        pass
+    import importlib.util
+    import types
+    spec = importlib.util.find_spec("pepe")
+    if spec is None or not spec.submodule_search_locations:
+        return None, "pepe-granular not installed (pip install pepe-granular)"
+    path = Path(list(spec.submodule_search_locations)[0]) / "analysis" / "BrightnessGSquared.py"
+    if not path.is_file():
+        return None, f"pepe-granular without {path.name}"
+    stub = types.ModuleType("pepe.preprocess.Image")
+    stub.checkImageType = lambda frame: np.asarray(frame)
+    saved = sys.modules.get("pepe.preprocess.Image")
+    sys.modules["pepe.preprocess.Image"] = stub
+    try:
+        mspec = importlib.util.spec_from_file_location("_pepe_brightness_g2", path)
+        mod = importlib.util.module_from_spec(mspec)
+        mspec.loader.exec_module(mod)
+    finally:
+        if saved is None:
+            sys.modules.pop("pepe.preprocess.Image", None)
+        else:
+            sys.modules["pepe.preprocess.Image"] = saved
+    return mod.gSquared, f"pepe-granular {path.parent.name}/{path.name} (package import fails)"
+
+
+def _child_main(argv: list[str]) -> int:
+    jpath, rpath = Path(argv[0]), Path(argv[1])
+    job = json.loads(jpath.read_text())
+    result = _child_floor(job) if job["kind"] == "floor" else _child_process(job)
+    rpath.write_text(json.dumps(result))
+    return 0
+
+
+# --------------------------------------------------------------------------- the sweep
+
+@dataclass
+class Row:
+    """One line of the table."""
+
+    name: str
+    settings: dict
+    frames: int = 0
+    seconds: dict = field(default_factory=dict)     # stage -> wall s (summed over stacks)
+    wall_s: float = float("nan")
+    cold_wall_s: float = float("nan")
+    import_s: float = float("nan")
+    rss_mb: float = float("nan")
+    workers_rss_mb: float = float("nan")
+    errors: dict = field(default_factory=dict)
+    combined: float = float("nan")
+    pareto: bool = False
+
+    def s_per_kframe(self, stage: str | None = None) -> float:
+        s = self.wall_s if stage is None else self.seconds.get(stage, float("nan"))
+        return 1000.0 * s / self.frames if self.frames else float("nan")
+
+
+def _mean_errors(per_stack: list[dict]) -> dict:
+    keys = sorted({k for e in per_stack for k in e})
+    return {k: float(np.nanmean([e.get(k, np.nan) for e in per_stack])) for k in keys}
+
+
+def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
+                fit_stacks: list[Stack] | None = None, repeats: int = 2) -> Row:
+    """Measure one setting in a fresh process (module docstring, steps 3-4)."""
+    row = Row(name, overrides)
+    slug = "".join(c if c.isalnum() else "_" for c in name)
+    items = [{"frames": str(s.frames), "scene": str(s.scene), "calibration": str(s.calibration),
+              "out": str(work / slug / s.path.name)} for s in stacks]
+    res = _child({"kind": "process", "settings": overrides, "stacks": items,
+                  "repeats": repeats})
+    row.frames = sum(r["frames"] for r in res["runs"])
+    row.wall_s = sum(r["wall_s"] for r in res["runs"])
+    row.cold_wall_s = sum(r["cold_wall_s"] for r in res["runs"])
+    for r in res["runs"]:
+        for k, v in r["timings_s"].items():
+            row.seconds[k] = row.seconds.get(k, 0.0) + v
+    row.import_s = res["import_s"]
+    row.rss_mb, row.workers_rss_mb = res["rss_mb"], res["workers_rss_mb"]
+    row.errors = _mean_errors([errors_against_truth(Path(it["out"]), s)
+                               for it, s in zip(items, stacks)])
+    if fit_stacks:
+        from .fit import run_fit
+        fitems = [{"frames": str(s.frames), "scene": str(s.scene),
+                   "calibration": str(s.calibration),
+                   "out": str(work / slug / "ensemble" / s.path.name)} for s in fit_stacks]
+        _child({"kind": "process", "settings": overrides, "stacks": fitems, "repeats": 1})
+        fit_dir = work / slug / "fit"
+        run_fit([it["out"] for it in fitems], fit_dir, figures=False)
+        row.errors.update(fit_errors(fit_dir, fit_stacks))
+    row.combined = combined_error(row.errors)
+    return row
+
+
+@dataclass
+class Floor:
+    """The read-only pass and the peer's G2 on the same frames."""
+
+    frames: int
+    read_s: float
+    pepe: str
+    pepe_s: float = float("nan")
+    pepe_frames: int = 0
+
+    @property
+    def read_s_per_kframe(self) -> float:
+        return 1000.0 * self.read_s / self.frames
+
+    @property
+    def pepe_s_per_kframe(self) -> float:
+        return 1000.0 * self.pepe_s / self.pepe_frames if self.pepe_frames else float("nan")
+
+
+def measure_floor(stack: Stack, pepe_frames: int | None = None) -> Floor:
+    """Step 2 of the module docstring, in a fresh process."""
+    warm_page_cache(stack.frames)
+    res = _child({"kind": "floor", "frames": str(stack.frames), "repeats": 3,
+                  "pepe_frames": pepe_frames or stack.n_frames()})
+    return Floor(res["frames"], res["read_s"], res["pepe"], res.get("pepe_s", float("nan")),
+                 res.get("pepe_frames", 0))
+
+
+COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
+    f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cold_s_per_kframe",
+    "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
+    "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
+    "lambda_err_pct", "combined_error", "pareto", "overrides")
+
+
+def row_record(row: Row) -> dict:
+    """The CSV record of a row."""
+    rec = {"setting": row.name, "frames": row.frames,
+           "whole_s_per_kframe": row.s_per_kframe(),
+           "whole_fps": row.frames / row.wall_s if row.wall_s > 0 else float("nan")}
+    for s in STAGES:
+        sec = row.seconds.get(s, float("nan"))
+        rec[f"{s}_s_per_kframe"] = row.s_per_kframe(s)
+        rec[f"{s}_fps"] = row.frames / sec if sec and sec > 0 else float("nan")
+    rec["cold_s_per_kframe"] = 1000.0 * row.cold_wall_s / row.frames if row.frames else np.nan
+    rec.update(import_s=row.import_s, rss_mb=row.rss_mb, workers_rss_mb=row.workers_rss_mb)
+    for k in ("x_rms_px", "z_rms_px", "theta_rms_deg", "v0_err_pct", "vz_rms_pct",
+              "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct", "lambda_err_pct"):
+        rec[k] = row.errors.get(k, float("nan"))
+    rec["combined_error"] = row.combined
+    rec["pareto"] = bool(row.pareto)
+    rec["overrides"] = json.dumps(row.settings, sort_keys=True)
+    return rec
+
+
+def write_csv(path: Path, rows: list[Row]) -> None:
+    """The table as CSV (temporary file, then rename)."""
+    fd, tmp = tempfile.mkstemp(prefix=".bench.csv.", dir=path.parent)
+    with os.fdopen(fd, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+        w.writeheader()
+        for r in rows:
+            rec = row_record(r)
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rec.items()})
+    os.replace(tmp, path)
+
+
+def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
+    """Combined error against seconds per 1,000 frames, the front joined (PNG)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([r.s_per_kframe() for r in rows])
+    e = np.array([r.combined for r in rows])
+    fig, ax = plt.subplots(figsize=(8.0, 5.5))
+    front = np.array([r.pareto for r in rows])
+    ax.scatter(t[~front], e[~front], color="0.55", label="setting")
+    ax.scatter(t[front], e[front], color="C3", label="Pareto front")
+    order = np.argsort(t[front])
+    ax.plot(t[front][order], e[front][order], color="C3", lw=1)
+    for r, ti, ei in zip(rows, t, e):
+        ax.annotate(r.name, (ti, ei), fontsize=7, xytext=(3, 3), textcoords="offset points",
+                    color="k" if r.name != "default" else "C0",
+                    fontweight="bold" if r.name == "default" else "normal")
+    if floor is not None:
+        ax.axvline(floor.read_s_per_kframe, color="C2", ls="--", lw=1,
+                   label=f"read-only floor ({floor.read_s_per_kframe:.3g} s)")
+        ax.axvline(3 * floor.read_s_per_kframe, color="C2", ls=":", lw=1,
+                   label="3x the floor")
+        if np.isfinite(floor.pepe_s_per_kframe):
+            ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
+                       label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
+    ax.set_xlabel("seconds per 1,000 frames (whole process, warm)")
+    ax.set_ylabel("combined error (RMS of error / target)")
+    ax.set_title("photoimpact process: run time against error")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(prefix=".bench.png.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def format_table(rows: list[Row], floor: Floor | None) -> str:
+    """The table printed on the terminal."""
+    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'bg':>5} {'pose':>5} {'kin':>5} "
+            f"{'force':>5} {'clust':>5} {'RSS':>5} {'x px':>6} {'z px':>6} {'th deg':>6} "
+            f"{'v0 %':>5} {'vz %':>5} {'az %':>5} {'Fz sl':>6} {'cl %':>5}")
+    extra = any("h0_err_pct" in r.errors for r in rows)
+    if extra:
+        head += f" {'h0 %':>5} {'lam %':>5}"
+    head += f" {'comb':>5}  P"
+    lines = [head, "-" * len(head)]
+
+    def f(v, fmt):
+        return format(v, fmt) if v is not None and np.isfinite(v) else "-"
+    for r in rows:
+        e = r.errors
+        line = (f"{r.name:<18} {f(r.s_per_kframe(), '6.3f')} "
+                f"{f(r.frames / r.wall_s, '6.0f')} "
+                + " ".join(f(r.s_per_kframe(s), "5.3f") for s in
+                           ("background", "pose", "kinematics", "forces", "clusters"))
+                + f" {f(r.rss_mb, '5.0f')} {f(e.get('x_rms_px'), '6.4f')} "
+                f"{f(e.get('z_rms_px'), '6.4f')} {f(e.get('theta_rms_deg'), '6.4f')} "
+                f"{f(e.get('v0_err_pct'), '5.3f')} {f(e.get('vz_rms_pct'), '5.2f')} "
+                f"{f(e.get('az_rms_pct'), '5.1f')} {f(e.get('fz_slope'), '6.3f')} "
+                f"{f(e.get('cluster_err_pct'), '5.1f')}")
+        if extra:
+            line += f" {f(e.get('h0_err_pct'), '5.1f')} {f(e.get('lambda_err_pct'), '5.1f')}"
+        line += f" {f(r.combined, '5.2f')}  {'*' if r.pareto else ''}"
+        lines.append(line)
+    lines.append("s/kfr: wall seconds per 1,000 frames (warm, stages from run.json); "
+                 "RSS: peak MB of the process (its workers' peak is in the CSV); "
+                 "comb: RMS of error / target; P: Pareto front")
+    return "\n".join(lines)
+
+
+def format_floor(floor: Floor, default: Row | None) -> str:
+    """The floor lines and our ratios to it."""
+    lines = [f"read-only floor: {floor.read_s_per_kframe:.4f} s per 1,000 frames "
+             f"({floor.frames / floor.read_s:.0f} frames/s; memory-mapped, every byte read)"]
+    if np.isfinite(floor.pepe_s_per_kframe):
+        lines.append(f"pepe-granular G2 alone, whole frames: {floor.pepe_s_per_kframe:.4f} s per "
+                     f"1,000 frames ({1000.0 / floor.pepe_s_per_kframe:.0f} frames/s; "
+                     f"{floor.pepe})")
+    else:
+        lines.append(f"pepe-granular G2: not measured ({floor.pepe})")
+    if default is not None:
+        ours = default.s_per_kframe()
+        lines.append(f"default process: {ours:.4f} s per 1,000 frames = "
+                     f"{ours / floor.read_s_per_kframe:.2f} x the read-only floor"
+                     + (f", {ours / floor.pepe_s_per_kframe:.2f} x pepe-granular's G2 alone"
+                        if np.isfinite(floor.pepe_s_per_kframe) else ""))
+    return "\n".join(lines)
+
+
+def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = None,
+              quick: bool = False, with_fit: bool = False, only: list[str] | None = None,
+              scene_path: str | os.PathLike | None = None, repeats: int = 2,
+              long_frames: int | None = None, say=print) -> list[Row]:
+    """The whole benchmark (module docstring); writes ``bench.csv`` and ``bench.png``.
+
+    Parameters
+    ----------
+    out_dir : path
+        Where the table, the plot and the runs' reports go.
+    cache : path, optional
+        Folder of the rendered stacks (default ``~/.cache/photoimpact/bench``).
+    quick : bool
+        Small stacks and a short sweep (:data:`QUICK_SWEEP`).
+    with_fit : bool
+        Also fit a small ensemble per setting (h0 and lambda+ errors).
+    only : list of str, optional
+        Settings to run (names of :data:`SWEEP`); default all (or the quick ones).
+    scene_path : path, optional
+        Scene of the stacks (default :data:`DEFAULT_SCENE`).
+    repeats : int
+        Runs per stack and setting; the fastest is reported.
+    long_frames : int, optional
+        Also time the default on a stack this long (rest after the stop) for the
+        memory's flatness.
+    say : callable
+        Receives the progress and the tables.
+
+    Returns
+    -------
+    list of Row
+    """
+    out = Path(out_dir)
+    cache = Path(cache) if cache else Path.home() / ".cache" / "photoimpact" / "bench"
+    scene_path = Path(scene_path) if scene_path else DEFAULT_SCENE
+    if not scene_path.is_file():
+        raise InputError(f"{scene_path}: no such scene file (give --scene)")
+    for d, what in ((out, "output"), (cache, "cache")):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"{d}: cannot create the {what} folder ({exc.strerror})") from None
+    names = [n for n, _ in SWEEP]
+    chosen = list(only) if only else (list(QUICK_SWEEP) if quick else names)
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise InputError(f"--only: unknown setting {unknown[0]!r}; choose from "
+                         f"{', '.join(names)}")
+    if "default" not in chosen:
+        chosen.insert(0, "default")
+    stacks = render_stacks(cache, scene_path, SWEEP_STACKS, quick=quick, say=say)
+    fit_stacks = (render_stacks(cache, scene_path, FIT_STACKS, quick=quick, say=say)
+                  if with_fit else None)
+    for s in stacks + (fit_stacks or []):
+        warm_page_cache(s.frames)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    from .parallel import default_workers
+    say(f"stacks: {', '.join(s.path.name for s in stacks)} ({sum(s.n_frames() for s in stacks)} "
+        f"frames); {default_workers()} cores; load average {load:.2f} at the start")
+    floor = measure_floor(stacks[0])
+    work = out / "runs"
+    rows = []
+    settings = dict(SWEEP)
+    for name in chosen:
+        say(f"  {name} ...")
+        rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
+                                repeats=repeats))
+    front = pareto_front([r.s_per_kframe() for r in rows], [r.combined for r in rows])
+    for r, p in zip(rows, front):
+        r.pareto = bool(p)
+    default = next(r for r in rows if r.name == "default")
+    say("")
+    say(format_table(rows, floor))
+    say("")
+    say(format_floor(floor, default))
+    say(f"default on the Pareto front: {'yes' if default.pareto else 'NO'}; one-off start-up "
+        f"of a fresh process: imports {default.import_s:.2f} s, first run "
+        f"{default.cold_wall_s - default.wall_s:+.2f} s (kernels loaded from the cache)")
+    if long_frames:
+        from .scene import load_scene
+        fps = QUICK_CAMERA["fps"] if quick else load_scene(scene_path).camera.fps
+        pre = json.loads((stacks[0].path / "world.json").read_text())["frame"]["impact_frame"]
+        duration = (long_frames - pre) / fps
+        long = render_stacks(cache, scene_path, (SWEEP_STACKS[0],), quick=quick,
+                             duration_s=duration, say=say)
+        warm_page_cache(long[0].frames)
+        lr = run_setting("default, long stack", {}, long, work, repeats=1)
+        say(f"long stack: {lr.frames} frames in {lr.wall_s:.2f} s ({lr.frames / lr.wall_s:.0f} "
+            f"frames/s), peak RSS {lr.rss_mb:.0f} MB (workers' peak {lr.workers_rss_mb:.0f} MB); "
+            f"the {stacks[0].n_frames()}-frame stacks: {default.rss_mb:.0f} MB")
+        rows.append(lr)
+    write_csv(out / "bench.csv", rows)
+    plot(out / "bench.png", [r for r in rows if r.name != "default, long stack"], floor)
+    say(f"wrote {out / 'bench.csv'} and {out / 'bench.png'}")
+    return rows
+
+
+if __name__ == "__main__":   # the fresh processes of the sweep
+    if len(sys.argv) >= 4 and sys.argv[1] == "--child":
+        sys.exit(_child_main(sys.argv[2:]))
+    print("usage: photoimpact bench (this module's own entry point is internal)",
+          file=sys.stderr)
+    sys.exit(2)
