@@ -43,6 +43,7 @@ import sys
 import tempfile
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -88,6 +89,10 @@ SEAM_MAX_DIFF_RAD = math.radians(0.05)
 #: Frames the driver tracks once before it starts the workers, so that they inherit the
 #: compiled kernels instead of each loading them (~0.2 s per kernel and process).
 WARM_UP_FRAMES = 8
+#: The force and cluster pass gives each worker about this many pieces (at most a chunk
+#: each, at least ``MIN_TASK_FRAMES`` frames), so that none waits long for the last.
+TASKS_PER_WORKER = 8
+MIN_TASK_FRAMES = 32
 #: OpenBLAS threads during a run: the stages' matrices are tiny, and BLAS threads would
 #: spin on the cores the workers use (:func:`photoimpact.parallel.blas_threads`).
 BLAS_THREADS = 1
@@ -354,35 +359,50 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     stop_frame, t_stop_s = pose_stage.find_stop(track, impact_frame, fps)
     t0 = timer.add("pose", t0)
 
-    # -- kinematics --------------------------------------------------------------------
-    u_imp = _interp_at(impact_frame, track.u_px)
-    r_imp = _interp_at(impact_frame, track.r_px)
-    x_m = (track.u_px - u_imp) * m_per_px
-    z_m = (track.r_px - r_imp) * m_per_px
-    breaks = [impact_frame] + ([stop_frame] if stop_frame is not None and
-                               np.isfinite(stop_frame) else [])
-    _, vx, _ = differentiate(t_s, x_m, fps, settings.cutoff_hz, breaks=breaks)
-    zs, vz, az, kin_info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
-                                         return_info=True)
-    _, omega, _ = differentiate(t_s, track.theta_rad, fps, settings.cutoff_hz, breaks=breaks)
-    v0 = _interp_at(impact_frame, vz)
-    z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None and np.isfinite(stop_frame)
-              else float("nan"))
-    t0 = timer.add("kinematics", t0)
+    # -- kinematics, and pass 3: forces and clusters ---------------------------------
+    # The kinematics (Python and small linear algebra) runs in a thread beside the force
+    # and cluster pass, whose compiled kernels release the GIL; with forked workers it
+    # runs first (a fork beside a running thread could inherit a held lock).
+    def kinematics():
+        ta = time.perf_counter()
+        u_imp = _interp_at(impact_frame, track.u_px)
+        r_imp = _interp_at(impact_frame, track.r_px)
+        x_m = (track.u_px - u_imp) * m_per_px
+        z_m = (track.r_px - r_imp) * m_per_px
+        breaks = [impact_frame] + ([stop_frame] if stop_frame is not None and
+                                   np.isfinite(stop_frame) else [])
+        _, vx, _ = differentiate(t_s, x_m, fps, settings.cutoff_hz, breaks=breaks)
+        _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
+                                        return_info=True)
+        _, omega, _ = differentiate(t_s, track.theta_rad, fps, settings.cutoff_hz,
+                                    breaks=breaks)
+        z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None
+                  and np.isfinite(stop_frame) else float("nan"))
+        cols = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,
+                "theta_rad": track.theta_rad, "vx_m_s": vx, "vz_m_s": vz, "az_m_s2": az,
+                "omega_rad_s": omega}
+        return cols, info, _interp_at(impact_frame, vz), z_stop, time.perf_counter() - ta
 
-    table = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,
-             "theta_rad": track.theta_rad, "vx_m_s": vx, "vz_m_s": vz, "az_m_s2": az,
-             "omega_rad_s": omega}
-
-    # -- pass 3: forces and clusters ------------------------------------------------
-    if plan.runs("forces") or plan.runs("clusters"):
-        first = max(0, int(math.ceil(impact_frame)))
-        last = n if stop_frame is None or not np.isfinite(stop_frame) else \
-            min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
-        cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
-                                        impact_frame, first, last, settings, timer, workers)
+    regions = plan.runs("forces") or plan.runs("clusters")
+    beside = regions and workers > 1 and settings.backend == "thread"
+    with ThreadPoolExecutor(max_workers=1) as side:
+        kin = side.submit(kinematics) if beside else None
+        if kin is None:
+            kin_result = kinematics()
+        if regions:
+            first = max(0, int(math.ceil(impact_frame)))
+            last = n if stop_frame is None or not np.isfinite(stop_frame) else \
+                min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
+            cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
+                                            impact_frame, first, last, settings, timer,
+                                            workers)
+            warn += extra_warn
+        if kin is not None:
+            kin_result = kin.result()
+    table, kin_info, v0, z_stop, kin_s = kin_result
+    timer.seconds["kinematics"] = timer.seconds.get("kinematics", 0.0) + kin_s
+    if regions:
         table.update(cols)
-        warn += extra_warn
 
     # -- report ---------------------------------------------------------------------
     plan.mark_ran()
@@ -668,8 +688,10 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     todo &= track.visible
     pose = np.stack([track.u_px, track.r_px, track.theta_rad], axis=1)
     pose[~todo] = np.nan
-    ranges = [(a, min(a + settings.chunk_frames, last))
-              for a in range(first, last, settings.chunk_frames)]
+    # pieces of at most a chunk, and enough of them that the workers finish together
+    size = max(MIN_TASK_FRAMES, min(settings.chunk_frames,
+                                    -(-(last - first) // (TASKS_PER_WORKER * workers))))
+    ranges = [(a, min(a + size, last)) for a in range(first, last, size)]
 
     def piece(rng, tick):
         a, b = rng
