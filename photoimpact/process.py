@@ -73,6 +73,10 @@ DEFAULT_BACKGROUND_FRAMES = 32
 #: Opening (pre-impact) frames whose differences give the camera's noise model (G2
 #: noise floor): 15 differences of ~10^5 bed pixels fix its two parameters to ~1 %.
 NOISE_MODEL_FRAMES = 16
+#: The noise model uses every this-many-th column of the bed: camera noise is independent
+#: from pixel to pixel, and half the pixels fix the model as well (0.05 % in its gain on
+#: the benchmark's stacks) at half the cost.
+NOISE_MODEL_COLUMN_STEP = 2
 #: Pieces the pose pass cuts a stack into (results depend on this, not on the cores).
 DEFAULT_SEGMENTS = 2
 #: A pose piece shorter than this is not worth its own detection and warm-up.
@@ -92,7 +96,7 @@ WARM_UP_FRAMES = 8
 #: The force and cluster pass gives each worker about this many pieces (at most a chunk
 #: each, at least ``MIN_TASK_FRAMES`` frames), so that none waits long for the last.
 TASKS_PER_WORKER = 8
-MIN_TASK_FRAMES = 32
+MIN_TASK_FRAMES = 128
 #: OpenBLAS threads during a run: the stages' matrices are tiny, and BLAS threads would
 #: spin on the cores the workers use (:func:`photoimpact.parallel.blas_threads`).
 BLAS_THREADS = 1
@@ -348,7 +352,23 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     t0 = timer.add("background", t0)
 
     # -- pass 2: pose ----------------------------------------------------------------
-    track = _pose_pass(stack, scene, geom, background, settings, workers)
+    # Side work in a thread, beside the workers' compiled kernels (not beside forked
+    # workers: a fork beside a running thread could inherit a held lock): the noise
+    # floor during the pose pass, the kinematics during the force and cluster pass.
+    regions = plan.runs("forces") or plan.runs("clusters")
+    side = ThreadPoolExecutor(max_workers=1) if (workers > 1 and
+                                                 settings.backend == "thread") else None
+    ahead = None
+    if side is not None and regions:
+        ahead = side.submit(_noise_floor, stack, scene, background,
+                            min(n, settings.background_frames), min(n, settings.noise_frames),
+                            quiet=True)
+    try:
+        track = _pose_pass(stack, scene, geom, background, settings, workers)
+    except BaseException:
+        if side is not None:
+            side.shutdown(wait=True)
+        raise
     t0 = timer.add("pose", t0)
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
@@ -360,9 +380,6 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     t0 = timer.add("pose", t0)
 
     # -- kinematics, and pass 3: forces and clusters ---------------------------------
-    # The kinematics (Python and small linear algebra) runs in a thread beside the force
-    # and cluster pass, whose compiled kernels release the GIL; with forked workers it
-    # runs first (a fork beside a running thread could inherit a held lock).
     def kinematics():
         ta = time.perf_counter()
         u_imp = _interp_at(impact_frame, track.u_px)
@@ -383,10 +400,8 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                 "omega_rad_s": omega}
         return cols, info, _interp_at(impact_frame, vz), z_stop, time.perf_counter() - ta
 
-    regions = plan.runs("forces") or plan.runs("clusters")
-    beside = regions and workers > 1 and settings.backend == "thread"
-    with ThreadPoolExecutor(max_workers=1) as side:
-        kin = side.submit(kinematics) if beside else None
+    try:
+        kin = side.submit(kinematics) if side is not None and regions else None
         if kin is None:
             kin_result = kinematics()
         if regions:
@@ -395,10 +410,13 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                 min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
             cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
                                             impact_frame, first, last, settings, timer,
-                                            workers)
+                                            workers, ahead)
             warn += extra_warn
         if kin is not None:
             kin_result = kin.result()
+    finally:
+        if side is not None:
+            side.shutdown(wait=True)
     table, kin_info, v0, z_stop, kin_s = kin_result
     timer.seconds["kinematics"] = timer.seconds.get("kinematics", 0.0) + kin_s
     if regions:
@@ -525,7 +543,7 @@ def _seam_agrees(a, b) -> bool:
 
 
 def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_frame: float,
-                           settings: ProcessSettings, warn: list):
+                           settings: ProcessSettings, warn: list, ahead=None):
     """Background and noise floor from frames strictly before impact.
 
     The first background comes from the opening ``background_frames`` frames,
@@ -533,26 +551,37 @@ def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_f
     background already; otherwise (a recording that starts late) it is estimated
     again from the frames before impact only, since the force and cluster stages
     need the unloaded bed. The camera's noise model comes from the first
-    ``noise_frames`` of the same frames (bed rows).
+    ``noise_frames`` of the same frames (bed rows). ``ahead`` is the floor
+    computed in advance on the assumption that the opening frames precede the
+    impact (:func:`_noise_floor`), used when they do.
+    """
+    n_pre = max(0, int(math.floor(impact_frame)))
+    n_open = min(len(stack), settings.background_frames)
+    if ahead is not None and n_pre >= max(n_open, settings.noise_frames):
+        return background, ahead.result()
+    if n_pre < n_open:
+        n_open = max(n_pre, 1)
+        background = _background(stack, scene, np.arange(n_open), warn)
+    return background, _noise_floor(stack, scene, background, n_open,
+                                    min(n_pre, settings.noise_frames))
+
+
+def _noise_floor(stack: FrameStack, scene: Scene, background, n_background: int,
+                 n_noise: int, quiet: bool = False):
+    """G2 noise floor map from the first ``n_noise`` frames' noise model (None below 2).
+
+    ``quiet``: no floating-point warnings (work done in advance, for a stack that may
+    yet turn out to have no impact).
     """
     from .stages import g2 as g2_stage
-    n_pre = max(0, int(math.floor(impact_frame)))
-    n_used = min(len(stack), settings.background_frames)
-    if n_pre < n_used:
-        n_used = max(n_pre, 1)
-        background = _background(stack, scene, np.arange(n_used), warn)
-    if n_pre >= 2:
-        bed = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
-        frames = stack[:min(n_pre, settings.noise_frames)][:, bed]
-        noise = g2_stage.fit_noise_model(frames)
-    else:
-        noise = None
-    floor = None
-    if noise is not None:
-        floor = g2_stage.g2_floor_map(
-            background.static, background.illumination, noise,
-            static_variance_factor=g2_stage.MEDIAN_VARIANCE_FACTOR / n_used)
-    return background, floor
+    if n_noise < 2:
+        return None
+    bed = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
+    with np.errstate(**({"all": "ignore"} if quiet else {})):
+        noise = g2_stage.fit_noise_model(stack[:n_noise][:, bed, ::NOISE_MODEL_COLUMN_STEP])
+    return g2_stage.g2_floor_map(background.static, background.illumination, noise,
+                                 static_variance_factor=g2_stage.MEDIAN_VARIANCE_FACTOR
+                                 / n_background)
 
 
 class _RegionMeasure:
@@ -667,7 +696,7 @@ class _RegionMeasure:
 
 def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry, plan: Plan,
                  background, impact_frame: float, first: int, last: int,
-                 settings: ProcessSettings, timer: _Timer, workers: int
+                 settings: ProcessSettings, timer: _Timer, workers: int, ahead=None
                  ) -> tuple[dict, list[str]]:
     """G2 forces and cluster sizes on frames ``first`` to ``last`` (exclusive).
 
@@ -678,7 +707,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     warn: list[str] = []
     t0 = time.perf_counter()
     background, floor = _pre_impact_background(stack, scene, background, impact_frame,
-                                                settings, warn)
+                                                settings, warn, ahead)
     t0 = timer.add("background", t0)
     meas = _RegionMeasure(scene, geom, plan, background, floor, settings)
     n = len(stack)
