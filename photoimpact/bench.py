@@ -272,6 +272,13 @@ def _child(job: dict) -> dict:
         return json.loads(rpath.read_text())
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process (all its threads) and of its reaped children."""
+    a = resource.getrusage(resource.RUSAGE_SELF)
+    b = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def _peak_rss_mb() -> tuple[float, float]:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
@@ -303,12 +310,12 @@ def _child_process(job: dict) -> dict:
         settings = ProcessSettings(progress=False, **kw)
         timed = []
         for _ in range(max(1, job.get("repeats", 2))):
-            ta = time.perf_counter()
+            ta, ca = time.perf_counter(), _cpu_s()
             run = process_stack(item["frames"], scene, item["out"], settings=settings)
-            timed.append((time.perf_counter() - ta, run))
+            timed.append((time.perf_counter() - ta, _cpu_s() - ca, run))
         cold = timed[0][0]
-        wall, run = min(timed, key=lambda x: x[0])
-        runs.append({"frames": run["frames"], "wall_s": wall, "cold_wall_s": cold,
+        wall, cpu, run = min(timed[1:] or timed, key=lambda x: x[0])
+        runs.append({"frames": run["frames"], "wall_s": wall, "cpu_s": cpu, "cold_wall_s": cold,
                      "timings_s": run["timings_s"], "workers": run["workers"]})
     own, kids = _peak_rss_mb()
     return {"import_s": t_import, "runs": runs, "rss_mb": own, "workers_rss_mb": kids}
@@ -406,7 +413,9 @@ class Row:
     frames: int = 0
     seconds: dict = field(default_factory=dict)     # stage -> wall s (summed over stacks)
     wall_s: float = float("nan")
+    cpu_s: float = float("nan")
     cold_wall_s: float = float("nan")
+    load: float = float("nan")
     import_s: float = float("nan")
     rss_mb: float = float("nan")
     workers_rss_mb: float = float("nan")
@@ -425,9 +434,10 @@ def _mean_errors(per_stack: list[dict]) -> dict:
 
 
 def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
-                fit_stacks: list[Stack] | None = None, repeats: int = 2) -> Row:
+                fit_stacks: list[Stack] | None = None, repeats: int = 3) -> Row:
     """Measure one setting in a fresh process (module docstring, steps 3-4)."""
     row = Row(name, overrides)
+    row.load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     slug = "".join(c if c.isalnum() else "_" for c in name)
     items = [{"frames": str(s.frames), "scene": str(s.scene), "calibration": str(s.calibration),
               "out": str(work / slug / s.path.name)} for s in stacks]
@@ -435,6 +445,7 @@ def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
                   "repeats": repeats})
     row.frames = sum(r["frames"] for r in res["runs"])
     row.wall_s = sum(r["wall_s"] for r in res["runs"])
+    row.cpu_s = sum(r["cpu_s"] for r in res["runs"])
     row.cold_wall_s = sum(r["cold_wall_s"] for r in res["runs"])
     for r in res["runs"]:
         for k, v in r["timings_s"].items():
@@ -485,8 +496,8 @@ def measure_floor(stack: Stack, pepe_frames: int | None = None) -> Floor:
 
 
 COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
-    f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cold_s_per_kframe",
-    "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
+    f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cpu_s_per_kframe",
+    "cold_s_per_kframe", "load_average", "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
     "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
     "lambda_err_pct", "combined_error", "pareto", "overrides")
 
@@ -500,7 +511,9 @@ def row_record(row: Row) -> dict:
         sec = row.seconds.get(s, float("nan"))
         rec[f"{s}_s_per_kframe"] = row.s_per_kframe(s)
         rec[f"{s}_fps"] = row.frames / sec if sec and sec > 0 else float("nan")
+    rec["cpu_s_per_kframe"] = 1000.0 * row.cpu_s / row.frames if row.frames else np.nan
     rec["cold_s_per_kframe"] = 1000.0 * row.cold_wall_s / row.frames if row.frames else np.nan
+    rec["load_average"] = row.load
     rec.update(import_s=row.import_s, rss_mb=row.rss_mb, workers_rss_mb=row.workers_rss_mb)
     for k in ("x_rms_px", "z_rms_px", "theta_rms_deg", "v0_err_pct", "vz_rms_pct",
               "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct", "lambda_err_pct"):
@@ -564,7 +577,7 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
 
 def format_table(rows: list[Row], floor: Floor | None) -> str:
     """The table printed on the terminal."""
-    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'bg':>5} {'pose':>5} {'kin':>5} "
+    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'cpu':>5} {'bg':>5} {'pose':>5} {'kin':>5} "
             f"{'force':>5} {'clust':>5} {'RSS':>5} {'x px':>6} {'z px':>6} {'th deg':>6} "
             f"{'v0 %':>5} {'vz %':>5} {'az %':>5} {'Fz sl':>6} {'cl %':>5}")
     extra = any("h0_err_pct" in r.errors for r in rows)
@@ -578,7 +591,7 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
     for r in rows:
         e = r.errors
         line = (f"{r.name:<18} {f(r.s_per_kframe(), '6.3f')} "
-                f"{f(r.frames / r.wall_s, '6.0f')} "
+                f"{f(r.frames / r.wall_s, '6.0f')} {f(1000.0 * r.cpu_s / r.frames, '5.3f')} "
                 + " ".join(f(r.s_per_kframe(s), "5.3f") for s in
                            ("background", "pose", "kinematics", "forces", "clusters"))
                 + f" {f(r.rss_mb, '5.0f')} {f(e.get('x_rms_px'), '6.4f')} "
@@ -590,8 +603,9 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
             line += f" {f(e.get('h0_err_pct'), '5.1f')} {f(e.get('lambda_err_pct'), '5.1f')}"
         line += f" {f(r.combined, '5.2f')}  {'*' if r.pareto else ''}"
         lines.append(line)
-    lines.append("s/kfr: wall seconds per 1,000 frames (warm, stages from run.json); "
-                 "RSS: peak MB of the process (its workers' peak is in the CSV); "
+    lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
+                 "from run.json, overlapping ones each counted); cpu: CPU seconds per 1,000 "
+                 "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front")
     return "\n".join(lines)
 
@@ -617,7 +631,7 @@ def format_floor(floor: Floor, default: Row | None) -> str:
 
 def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = None,
               quick: bool = False, with_fit: bool = False, only: list[str] | None = None,
-              scene_path: str | os.PathLike | None = None, repeats: int = 2,
+              scene_path: str | os.PathLike | None = None, repeats: int = 3,
               long_frames: int | None = None, say=print) -> list[Row]:
     """The whole benchmark (module docstring); writes ``bench.csv`` and ``bench.png``.
 
@@ -636,7 +650,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     scene_path : path, optional
         Scene of the stacks (default :data:`DEFAULT_SCENE`).
     repeats : int
-        Runs per stack and setting; the fastest is reported.
+        Runs per stack and setting; the first loads the compiled kernels, the
+        fastest of the others is reported.
     long_frames : int, optional
         Also time the default on a stack this long (rest after the stop) for the
         memory's flatness.

@@ -32,8 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", metavar="SCENE.toml",
                         help="scene of the stacks (default: the repository's "
                              "pipelines/triangle_s1.5.toml)")
-    parser.add_argument("--repeats", type=int, default=2, metavar="N",
-                        help="runs per stack and setting, the fastest reported (default 2)")
+    parser.add_argument("--repeats", type=int, default=3, metavar="N",
+                        help="runs per stack and setting; the first loads the compiled "
+                             "kernels, the fastest of the others is reported (default 3)")
     parser.add_argument("--long-frames", type=int, metavar="N",
                         help="also time the default on an N-frame stack (memory flatness)")
 
