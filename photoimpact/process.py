@@ -768,24 +768,37 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
 CSV_FLOAT_FORMAT = "%.9g"
 
 
-def csv_text(table: dict) -> str:
-    """``trajectory.csv`` as text: a header, then one row per frame.
+#: Rows formatted at a time when trajectory.csv is written (memory flat in stack length).
+CSV_BLOCK_ROWS = 4096
+
+
+def csv_blocks(table: dict):
+    """``trajectory.csv`` as text blocks: the header, then rows of :data:`CSV_BLOCK_ROWS` frames.
 
     Integer columns as integers, float columns in :data:`CSV_FLOAT_FORMAT`, NaN
     as an empty field -- what ``pandas.DataFrame.to_csv(index=False,
     float_format=CSV_FLOAT_FORMAT)`` writes, done here because pandas spends
-    ~40 us per row on it (a tenth of a fast run).
+    ~40 us per row on it (a tenth of a fast run) and holds every row's text.
     """
-    cols = []
-    for values in table.values():
-        a = np.asarray(values)
-        if a.dtype.kind in "iub":
-            cols.append([str(int(v)) for v in a.tolist()])
-        else:
-            fmt = CSV_FLOAT_FORMAT
-            cols.append([fmt % v if v == v else "" for v in a.astype(float).tolist()])
-    lines = [",".join(table)] + [",".join(row) for row in zip(*cols)]
-    return "\n".join(lines) + "\n"
+    arrays = [np.asarray(v) for v in table.values()]
+    ints = [a.dtype.kind in "iub" for a in arrays]
+    n = len(arrays[0]) if arrays else 0
+    yield ",".join(table) + "\n"
+    fmt = CSV_FLOAT_FORMAT
+    for a in range(0, n, CSV_BLOCK_ROWS):
+        cols = []
+        for arr, is_int in zip(arrays, ints):
+            part = arr[a:a + CSV_BLOCK_ROWS]
+            if is_int:
+                cols.append([str(int(v)) for v in part.tolist()])
+            else:
+                cols.append([fmt % v if v == v else "" for v in part.astype(float).tolist()])
+        yield "".join(",".join(row) + "\n" for row in zip(*cols))
+
+
+def csv_text(table: dict) -> str:
+    """``trajectory.csv`` as one string (:func:`csv_blocks`)."""
+    return "".join(csv_blocks(table))
 
 
 def _write_outputs(out_dir: Path, table: dict, run: dict) -> None:
@@ -802,7 +815,7 @@ def _write_outputs(out_dir: Path, table: dict, run: dict) -> None:
             os.close(fd)
             tmp.append((path, out_dir / name))
         with open(tmp[0][0], "w") as fh:
-            fh.write(csv_text(table))
+            fh.writelines(csv_blocks(table))
         with open(tmp[1][0], "w") as fh:
             json.dump(_finite_or_null(run), fh, indent=2, allow_nan=False)
             fh.write("\n")
