@@ -422,6 +422,7 @@ class Row:
     errors: dict = field(default_factory=dict)
     combined: float = float("nan")
     pareto: bool = False
+    error: str = ""
 
     def s_per_kframe(self, stage: str | None = None) -> float:
         s = self.wall_s if stage is None else self.seconds.get(stage, float("nan"))
@@ -499,7 +500,7 @@ COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
     f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cpu_s_per_kframe",
     "cold_s_per_kframe", "load_average", "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
     "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
-    "lambda_err_pct", "combined_error", "pareto", "overrides")
+    "lambda_err_pct", "combined_error", "pareto", "overrides", "error")
 
 
 def row_record(row: Row) -> dict:
@@ -521,6 +522,7 @@ def row_record(row: Row) -> dict:
     rec["combined_error"] = row.combined
     rec["pareto"] = bool(row.pareto)
     rec["overrides"] = json.dumps(row.settings, sort_keys=True)
+    rec["error"] = row.error
     return rec
 
 
@@ -589,6 +591,9 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
     def f(v, fmt):
         return format(v, fmt) if v is not None and np.isfinite(v) else "-"
     for r in rows:
+        if r.error:
+            lines.append(f"{r.name:<18} failed: {r.error}")
+            continue
         e = r.errors
         line = (f"{r.name:<18} {f(r.s_per_kframe(), '6.3f')} "
                 f"{f(r.frames / r.wall_s, '6.0f')} {f(1000.0 * r.cpu_s / r.frames, '5.3f')} "
@@ -695,12 +700,18 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     settings = dict(SWEEP)
     for name in chosen:
         say(f"  {name} ...")
-        rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
-                                repeats=repeats))
+        try:
+            rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
+                                    repeats=repeats))
+        except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
+            say(f"    failed: {exc}")
+            rows.append(Row(name, settings[name], error=str(exc)))
     front = pareto_front([r.s_per_kframe() for r in rows], [r.combined for r in rows])
     for r, p in zip(rows, front):
         r.pareto = bool(p)
     default = next(r for r in rows if r.name == "default")
+    if default.error:
+        raise InputError(f"the default setting failed: {default.error}")
     say("")
     say(format_table(rows, floor))
     say("")
@@ -722,7 +733,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             f"the {stacks[0].n_frames()}-frame stacks: {default.rss_mb:.0f} MB")
         rows.append(lr)
     write_csv(out / "bench.csv", rows)
-    plot(out / "bench.png", [r for r in rows if r.name != "default, long stack"], floor)
+    plot(out / "bench.png", [r for r in rows if r.name != "default, long stack" and not r.error],
+         floor)
     say(f"wrote {out / 'bench.csv'} and {out / 'bench.png'}")
     return rows
 
