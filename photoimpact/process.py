@@ -77,7 +77,8 @@ NOISE_MODEL_FRAMES = 16
 #: from pixel to pixel, and half the pixels fix the model as well (0.05 % in its gain on
 #: the benchmark's stacks) at half the cost.
 NOISE_MODEL_COLUMN_STEP = 2
-#: Pieces the pose pass cuts a stack into (results depend on this, not on the cores).
+#: Pieces the pose pass cuts a stack into (results depend on this, not on the cores; the
+#: force and cluster pass uses every core it is given whatever this is).
 DEFAULT_SEGMENTS = 2
 #: A pose piece shorter than this is not worth its own detection and warm-up.
 MIN_SEGMENT_FRAMES = 1024
@@ -90,8 +91,8 @@ POSE_OVERLAP_FRAMES = 16
 #: the process issue (0.1 px, 0.05 deg) on every frame of the overlap.
 SEAM_MAX_DIFF_PX = 0.1
 SEAM_MAX_DIFF_RAD = math.radians(0.05)
-#: Frames the driver tracks once before it starts the workers, so that they inherit the
-#: compiled kernels instead of each loading them (~0.2 s per kernel and process).
+#: Frames the driver tracks once before it starts forked workers, so that they inherit
+#: the compiled kernels instead of each loading them (~0.2 s per kernel and process).
 WARM_UP_FRAMES = 8
 #: The force and cluster pass gives each worker about this many pieces (at most a chunk
 #: each, at least ``MIN_TASK_FRAMES`` frames), so that none waits long for the last.
