@@ -564,8 +564,11 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
         if np.isfinite(floor.pepe_s_per_kframe):
             ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
                        label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
+    ax.set_yscale("log")
+    ax.set_xlim(left=0.0)
+    ax.axhline(1.0, color="0.3", ls=":", lw=1)
     ax.set_xlabel("seconds per 1,000 frames (whole process, warm)")
-    ax.set_ylabel("combined error (RMS of error / target)")
+    ax.set_ylabel("combined error (RMS of error / target; 1: on target)")
     ax.set_title("photoimpact process: run time against error")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
