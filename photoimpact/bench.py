@@ -58,8 +58,9 @@ from .errors import InputError
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "pipelines" / "triangle_s1.5.toml"
 #: (v0 [m/s], seed) of the sweep's stacks.
 SWEEP_STACKS = ((3.55, 1), (3.0, 2))
-#: (v0 [m/s], seed) of the ensemble that ``with_fit`` fits.
-FIT_STACKS = ((2.5, 11), (3.25, 12), (4.0, 13))
+#: (v0 [m/s], seed) of the ensemble that ``with_fit`` fits: fast enough that the tilt grows
+#: enough for the fit to measure lambda+ (by 1.5 over its exponential part).
+FIT_STACKS = ((4.5, 11), (5.25, 12), (6.0, 13))
 #: Small stacks of ``quick``: the tests' camera (1 mm/px, 5 px per grain, 10 kHz).
 QUICK_CAMERA = dict(fps=10000.0, m_per_px=1.0e-3, surface_row=60.0)
 QUICK_SIZE_PX = (288, 128)
