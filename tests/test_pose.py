@@ -24,8 +24,9 @@ from photoimpact.frames import open_frames
 from photoimpact.geometry import IntruderGeometry
 from photoimpact.scene import load_scene
 from photoimpact.stages.flatten import estimate_background
-from photoimpact.stages.pose import (PoseTrack, PoseTracker, find_impact, find_stop,
-                                     fit_impact, outline_probes, track_pose)
+from photoimpact.stages.pose import (THETA_HOLD_DEFAULT_RAD, THETA_HOLD_SIGMA_RAD, PoseTrack,
+                                     PoseTracker, find_impact, find_stop, fit_impact,
+                                     outline_probes, track_pose)
 from photoimpact.synth.bed import make_packing
 from photoimpact.synth.driver import scene_with_overrides, synthesize
 from photoimpact.synth.render import Optics, Renderer
@@ -186,6 +187,88 @@ def test_bright_intruder(tmp_path_factory, repo_root):
                            sc.camera.fps)
     assert frame == pytest.approx(float(np.interp(0.0, run["truth"].t_s, run["truth"].frame)),
                                   abs=0.3)
+
+
+# ---------------------------------------------------------------------------
+# the bed surface line at the study's camera (1 mm/px, 20 kHz)
+
+STUDY_M_PER_PX = 1.0e-3
+STUDY_FPS = 2.0e4
+STUDY_WIDTH = 128
+
+
+def _study_run(tmp_path_factory, repo_root, name, v0, surface_row, height, duration_s):
+    """A short impact at the study's camera, its background estimated the way the
+    driver does it: from the opening frames, which here run well past the impact (so
+    the static scene shows the intruder just above and below the surface)."""
+    sc = scene_with_overrides(load_scene(repo_root / "pipelines" / f"{name}.toml"),
+                              fps=STUDY_FPS, m_per_px=STUDY_M_PER_PX, surface_row=surface_row)
+    out = tmp_path_factory.mktemp(f"study_{name}")
+    synthesize(sc, v0, 1, out, height_px=height, width_px=STUDY_WIDTH, duration_s=duration_s,
+               progress=False)
+    scene = load_scene(out / "scene.toml")
+    truth = pd.read_csv(out / "truth.csv")
+    frames = open_frames(out / "frames.tif")[:]
+    bg = estimate_background(frames[:201], surface_row=scene.bed.surface_row,
+                             appearance=scene.intruder.appearance)
+    geom = IntruderGeometry(scene.intruder)
+    track = track_pose(frames, geom, STUDY_M_PER_PX, scene.intruder.appearance, background=bg,
+                       fps=STUDY_FPS, surface_row=scene.bed.surface_row)
+    fit = fit_impact(track, geom, STUDY_M_PER_PX, scene.bed.surface_row, STUDY_FPS,
+                     gravity_m_s2=scene.bed.gravity_m_s2)
+    return dict(scene=scene, truth=truth, geom=geom, track=track, fit=fit, v0=v0)
+
+
+def test_flat_bottom_through_the_bed_surface_line(tmp_path_factory, repo_root):
+    """The s = 0 nose's flat bottom crosses the surface line, an edge parallel to it:
+    a pose on every frame, sub-pixel, and the impact and speed from the free fall."""
+    run = _study_run(tmp_path_factory, repo_root, "triangle_s0", 3.0, 110.0, 200, 0.005)
+    track, truth, sc = run["track"], run["truth"], run["scene"]
+    eu, er, et = _errors(track, truth)
+    assert (~track.visible).sum() <= 2                 # (before: ~20 frames lost)
+    assert _rms(er) <= 0.05 and np.nanmax(np.abs(er)) <= 0.15, (_rms(er), np.nanmax(np.abs(er)))
+    assert _rms(eu) <= 0.05 and _rms(et) <= 0.05
+    # while the bottom lies on the line its depth is held at the prediction, with an
+    # uncertainty that covers the error
+    held = track.r_held
+    assert held.any() and not held[:30].any()
+    assert np.all(np.abs(er[held]) <= 3.0 * track.sigma_r_px[held])
+    true_frame = float(np.interp(0.0, truth.t_s, truth.frame))
+    assert run["fit"].frame == pytest.approx(true_frame, abs=0.1)   # (before: 3 frames late)
+    v0 = run["fit"].v0_px_per_frame * STUDY_M_PER_PX * STUDY_FPS
+    assert v0 == pytest.approx(run["v0"], rel=0.005)
+    assert track.partly_out[:50].all()                 # the tail's top is above the frame
+
+
+def test_round_nose_with_only_its_arc_in_view(tmp_path_factory, repo_root):
+    """With the surface near the top of the frame only the circular nose's arc shows
+    before impact: its tilt is held, u and r follow from the arc, and the impact fit
+    gets its free-fall frames."""
+    run = _study_run(tmp_path_factory, repo_root, "circle", 6.0, 50.0, 200, 0.003)
+    track, truth, geom = run["track"], run["truth"], run["geom"]
+    eu, er, et = _errors(track, truth)
+    pre = truth.t_s.to_numpy() < 0
+    assert track.visible[pre].sum() >= pre.sum() - 2   # (before: none until the bed)
+    held = track.theta_held & track.visible
+    assert held[pre].sum() >= 0.5 * pre.sum() and track.partly_out[held].all()
+    np.testing.assert_allclose(track.theta_rad[held][:5], THETA_HOLD_DEFAULT_RAD)
+    np.testing.assert_allclose(track.sigma_theta_rad[held], THETA_HOLD_SIGMA_RAD)
+    # the arc fixes the circle's centre: r to a small fraction of a pixel, u within
+    # its stated uncertainty (the lever from the centre to the centre of mass times
+    # the tilt's)
+    assert _rms(er[held]) <= 0.05
+    lever_px = abs(geom.junction_body[1]) / STUDY_M_PER_PX
+    np.testing.assert_allclose(track.sigma_u_px[held], lever_px * THETA_HOLD_SIGMA_RAD,
+                               rtol=0.1)
+    assert np.all(np.abs(eu[held]) <= 2.0 * track.sigma_u_px[held])
+    # frames with the tail's sides in view measure the tilt again
+    seen = track.visible & ~track.theta_held
+    assert seen.any() and _rms(et[seen]) <= 0.1
+    true_frame = float(np.interp(0.0, truth.t_s, truth.frame))
+    assert run["fit"].frame == pytest.approx(true_frame, abs=0.1)
+    assert run["fit"].n_fit >= 20
+    v0 = run["fit"].v0_px_per_frame * STUDY_M_PER_PX * STUDY_FPS
+    assert v0 == pytest.approx(run["v0"], rel=0.005)
 
 
 # ---------------------------------------------------------------------------

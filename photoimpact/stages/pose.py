@@ -21,30 +21,48 @@ intensity edges of the frame:
    estimates disagree, whose contrast has the wrong sign for the scene's
    ``appearance`` or is below ``MIN_CONTRAST_SIGMAS`` times the image noise (a dark
    gap between grains next to a dark intruder, a bright loaded grain next to a
-   bright one), is dropped, and so is a probe whose first pixels outside straddle
-   the bed surface line (which the optics blur into the edge).
+   bright one), is dropped, and so is the estimate of a probe whose profile
+   straddles the bed surface line (which the optics blur into the edge).
 3. **Against the unloaded scene.** In the bed, grains and gaps just outside the
-   edge make ``b`` a poor guess of what lies right at the edge. When a
-   :class:`~photoimpact.stages.flatten.Background` is given, its static scene
-   ``B`` (the median of the pre-impact frames) models the profile instead:
-   ``p_j = a + (B_j - a) o(j - e)``, ``o`` a blurred-step template; one
-   Gauss-Newton step gives ``e``, weighted by ``sum_j (B_j - a)^2 o'_j^2``, so a
-   dark gap behind the edge counts little instead of pulling it. It is used only
-   where ``B`` matches the frame outside the edge, differs from the intruder inside
-   it (above the bed the pre-impact median may still show the falling intruder),
-   and fits the profile within the noise (no loaded or moved grain).
-4. **Robust Gauss-Newton.** The offsets are the residuals of the outline's rigid
+   edge make ``b`` a poor guess of what lies right at the edge. A static scene
+   ``B`` models the profile instead: ``p_j = a + (B_j - a) o(j - e)``, ``o`` a
+   blurred-step template; one Gauss-Newton step gives ``e``, weighted by
+   ``sum_j (B_j - a)^2 o'_j^2``, so a dark gap behind the edge counts little
+   instead of pulling it. It is used only where ``B`` matches the frame outside
+   the edge, differs from the intruder inside it, and fits the profile within the
+   noise (no loaded or moved grain). ``B`` is the tracker's own record of the scene
+   around the bed surface where it has one (``_SceneRecord``: the mean of the
+   frames tracked before contact, the pixels near the tracked outline left out),
+   else the :class:`~photoimpact.stages.flatten.Background`'s static scene (a
+   median of opening frames, which, when they run past the impact, still shows the
+   intruder just above and below the surface).
+4. **The bed surface line.** Where the line crosses a steep fine profile (a flat
+   or gently sloping bottom near the surface), the scene is lit background on one
+   side and bed on the other, a step far stronger than the intruder's edge against
+   the bed. The profile is then modelled as the static scene minus what the
+   intruder hides (two constant pieces, lit background and bed, blurred), fitted
+   within the probe (``_line_model``): exact for an edge above the line, where
+   only lit background is hidden. A probe whose edge lies on the line itself
+   (within ``LINE_AMBIGUOUS_PX``) is not used: there the dark bed below the line
+   looks like a dark intruder, and the edge's position would rest on the blur's
+   shape alone.
+5. **Robust Gauss-Newton.** The offsets are the residuals of the outline's rigid
    motion: ``e_i = n_i . (du, dr) + dtheta * n_i . d p_i / d theta``. The 3 x 3
    normal equations are solved with inverse-variance weights (contrast^2 / 5.25
    for the area estimate, the template information for the static model) and Huber
    weights on the standardised residuals, rescaled from their median absolute
    deviation (IRLS); this takes out probes dragged by grain texture or by force
    chains touching the nose. The prediction from the previous frames is a weak
-   prior, which holds what the visible probes leave open (the depth of a flat
-   bottom crossing the surface line while only vertical walls are measured). The
-   frame is re-sampled at the new pose while the step is larger than
-   ``SETTLED_STEP_PX``.
-5. **Tracking.** Each frame starts from the linear extrapolation of the previous
+   prior. A parameter that the visible probes leave open is *held* at the
+   prediction and the others fitted: the tilt when only a circular arc is in view
+   (its rotation about its centre is invisible; u and r then follow from the arc
+   with the tilt's stated uncertainty ``THETA_HOLD_SIGMA_RAD``; without a
+   prediction the tilt is held at ``THETA_HOLD_DEFAULT_RAD``), the depth while a
+   flat bottom lies on the surface line (its uncertainty the extrapolation error
+   for ``max_accel_m_s2``). Held parameters are flagged (``theta_held``,
+   ``r_held``). The frame is re-sampled at the new pose while the step is larger
+   than ``SETTLED_STEP_PX``.
+6. **Tracking.** Each frame starts from the linear extrapolation of the previous
    frames, in batches whose length keeps the extrapolation error within the fine
    profiles' reach for an acceleration up to ``max_accel_m_s2``. The per-probe
    work of a batch is one compiled loop (numba). The first frame (or the first
@@ -52,12 +70,11 @@ intensity edges of the frame:
    (bright) blobs of a downsampled frame are matched to the outline by
    point-to-line ICP, and the candidates are refined with wide capture profiles;
    the blob gives only the initial guess.
-6. **Visibility.** Probes whose profile leaves the frame are not used; a frame in
+7. **Visibility.** Probes whose profile leaves the frame are not used; a frame in
    which part of the outline lies outside the image is flagged ``partly_out``. A
-   frame without the intruder, or whose visible probes do not fix the pose to
-   ``max_pose_sigma_px`` / ``max_theta_sigma_rad`` (e.g. only a circular nose in
-   view, whose rotation about its centre is invisible), has a NaN pose and
-   ``visible = False``.
+   frame without the intruder, or whose visible probes (and held parameters) do
+   not fix the pose to ``max_pose_sigma_px`` / ``max_theta_sigma_rad``, has a NaN
+   pose and ``visible = False``.
 
 :func:`find_impact` gives the impact instant (``t_s = 0``): the lowest point of
 the tilted outline reaches ``bed.surface_row``, from the free-fall parabola of the
@@ -138,9 +155,62 @@ STATIC_MATCH_SIGMAS = 5.0
 #: this far above it [px] (the falling intruder covers those rows only in the last
 #: few pre-impact frames, so their median is the unloaded scene).
 STATIC_ABOVE_SURFACE_PX = 4.0
-#: A probe is not used when the bed surface row lies between these offsets along its
-#: outward normal [px] (from just inside the edge to two pixels beyond it).
-SURFACE_STRADDLE_PX = (0.5, 2.5)
+#: The tracker records the scene around the bed surface itself (``_SceneRecord``) from
+#: this many rows above the surface (plus a fine profile's reach) down [px]: what the
+#: surface-line model reads above the line (``LINE_MODEL_REACH_PX`` beyond a fine
+#: profile, ``LINE_LEVEL_OFFSET_PX`` further).
+SCENE_ABOVE_SURFACE_PX = 8.0
+#: ... down to this many intruder widths below the surface: the depth the intruder
+#: reaches within the opening frames the background's median is taken from (10 ms at
+#: 20 kHz, 5 ms at 40 kHz: a few cm at most at the synthetic world's speeds).
+SCENE_BELOW_SURFACE_WIDTHS = 0.5
+#: Pixels within this distance of the tracked outline are not recorded [px]: the
+#: optics' blur (~1 px), the motion during the exposure (< 0.5 px at 6 m/s and 20 kHz,
+#: 1 mm/px) and the pose's own error.
+SCENE_MASK_MARGIN_PX = 2
+#: Frames are recorded only while the outline's lowest point is at least this far
+#: above the surface [px]: until contact the bed is unloaded and at rest.
+SCENE_CONTACT_GUARD_PX = 1.0
+#: Least recorded frames for a pixel's record to replace the background's static
+#: scene (the mean of n frames has 1/n of a frame's noise variance).
+MIN_SCENE_FRAMES = 3
+#: A probe's two-level (or capture) estimate is not used when the bed surface row lies
+#: between these offsets along its outward normal [px]: from just inside the edge to
+#: the profile's outer end (its half length K) plus the blur beyond it; its
+#: static-model estimate may be.
+SURFACE_STRADDLE_PX = (0.5, 1.5)
+#: Where the bed surface line crosses a fine profile within this many pixels beyond its
+#: window, or at most ``LINE_HIDDEN_REACH_PX`` inside the edge (further inside, the
+#: intruder hides it beyond the blur), the static model takes the line into account
+#: (what the intruder hides is lit background on one side of it and bed on the
+#: other) [px] ...
+LINE_MODEL_REACH_PX = 2.0
+LINE_HIDDEN_REACH_PX = 1.5
+#: ... for profiles at least this steep (|n_z|; along flatter ones the line does not
+#: make a step, and the plain static model holds).
+LINE_MODEL_MIN_NZ = 0.5
+#: The two levels on either side of the line are read this far from it [rows]: beyond
+#: the optics' blur (~0.7 px).
+LINE_LEVEL_OFFSET_PX = 2.0
+#: Model error of the line model, as a fraction of the step across the line (per
+#: sample, r.m.s., falling off as a Gaussian of ``LINE_MODEL_ERROR_WIDTH_PX`` from the
+#: line): its blur is a Gaussian template, not the camera's own spread, and a 2 %
+#: misfit of the ~1500-count step is ~30 counts. It enters the fit check and the
+#: probe's weight, so an edge near the line weighs what it is worth.
+LINE_MODEL_ERROR_FRACTION = 0.02
+LINE_MODEL_ERROR_WIDTH_PX = 1.0
+#: A probe whose edge comes within this distance of the line is not used [px]: within
+#: the blur (~0.7 px) of the line the two edges are not told apart (the bed just below
+#: the line is about as dark as a dark intruder, and the edge's position would rest
+#: on the blur of the hidden lit background alone); the depth is then held at the
+#: prediction where no other probe fixes it.
+LINE_AMBIGUOUS_PX = 0.7
+#: A probe's own fit against the line model: the best of a grid of offsets within
+#: +-``LINE_FIT_GRID_STEPS * LINE_FIT_GRID_PX`` of the trial edge, then at most
+#: ``LINE_FIT_ITERATIONS`` Gauss-Newton steps of at most one grid step each.
+LINE_FIT_GRID_PX = 0.1
+LINE_FIT_GRID_STEPS = 10
+LINE_FIT_ITERATIONS = 4
 #: The static-scene model must fit a profile within this many noise sigmas (RMS).
 STATIC_FIT_SIGMAS = 3.0
 #: Variance of the two-level area estimate in units of (noise / contrast)^2:
@@ -187,6 +257,22 @@ MAX_TRACK_SIGMA_PX = 1.0
 #: view, whose rotation about its centre is invisible) are reported as NaN.
 MAX_POSE_SIGMA_PX = 0.1
 MAX_THETA_SIGMA_RAD = math.radians(0.1)
+#: Flags of the parameters a fit holds at the prediction (``_step_kernel``'s ``hold``).
+HOLD_THETA = 1
+HOLD_DEPTH = 2
+#: The depth is held at the prediction only where its measurement is worse than this
+#: [px] (three times a typical frame's, ``benchmarks/bench_pose.py``) ...
+DEPTH_HOLD_MIN_SIGMA_PX = 0.03
+#: ... and than this many times the prediction's uncertainty (which bounds only the
+#: extrapolation error of the acceleration, not the history's own noise).
+DEPTH_HOLD_RATIO = 2.0
+#: Tilt held when the visible outline does not fix it and there is no prediction
+#: (a first detection) [rad]: the intruders are released upright.
+THETA_HOLD_DEFAULT_RAD = 0.0
+#: Standard uncertainty stated for a held tilt [rad]: the synthetic world releases the
+#: intruders within ~1 deg of upright (issue 3: ``initial_tilt_rad``) and in free fall
+#: nothing turns them; twice that covers the real drops' release.
+THETA_HOLD_SIGMA_RAD = math.radians(2.0)
 #: Most frames tracked together in one batch.
 DEFAULT_BATCH_FRAMES = 32
 #: Bound on the intruder's acceleration used to size batches [m/s^2]: impacts at
@@ -260,7 +346,17 @@ class PoseTrack:
     n_probes : ndarray of int
         Probes that carried the fit.
     sigma_u_px, sigma_r_px, sigma_theta_rad : ndarray of float64
-        Standard errors of the pose from the fit's normal equations.
+        Standard errors of the pose from the fit's normal equations; where the tilt
+        was held, ``THETA_HOLD_SIGMA_RAD`` and what it implies for u and r added.
+    theta_held : ndarray of bool
+        The visible outline did not fix the tilt (e.g. only a circular nose in view):
+        theta was held at the prediction from the previous frames (or at
+        ``THETA_HOLD_DEFAULT_RAD`` without any) and u, r fitted to the visible edges.
+    r_held : ndarray of bool
+        The visible outline did not fix the depth (a flat bottom on the bed surface
+        line, where the two edges coincide): r was held at the prediction from the
+        previous frames, whose uncertainty (the extrapolation error for an
+        acceleration of ``max_accel_m_s2``) is ``sigma_r_px``.
     """
 
     u_px: np.ndarray
@@ -273,13 +369,16 @@ class PoseTrack:
     sigma_u_px: np.ndarray
     sigma_r_px: np.ndarray
     sigma_theta_rad: np.ndarray
+    theta_held: np.ndarray
+    r_held: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> "PoseTrack":
         """A track of ``n`` frames with nothing found."""
         nan = lambda: np.full(n, np.nan)  # noqa: E731
         return cls(nan(), nan(), nan(), nan(), np.zeros(n, bool), np.zeros(n, bool),
-                   np.zeros(n, np.int64), nan(), nan(), nan())
+                   np.zeros(n, np.int64), nan(), nan(), nan(), np.zeros(n, bool),
+                   np.zeros(n, bool))
 
     @classmethod
     def concatenate(cls, parts: list["PoseTrack"]) -> "PoseTrack":
@@ -460,14 +559,66 @@ def _median_of(x, n):
     return np.median(x[:n])
 
 
+
 @njit(cache=True, nogil=True)
-def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, pts, nrm, lever,
-                 half_width, area, polarity, surface_row, has_surface, black_level,
+def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, deriv, mod,
+                cd):
+    """Profile model of an edge at offset ``e`` near the bed surface line at ``s0``.
+
+    On either side of the line the scene is air (lit background) and bed, so what
+    the intruder hides near the edge (offsets below ``e``) and what shows beyond it
+    are two constant pieces each, ``lv_lo`` below ``s0`` and ``lv_hi`` above it.
+    Beyond the edge the static scene itself gives what shows (``S_j``, blurred as the
+    frame is): ``p_j = S_j - H_j + a (1 - o(j - e))``, ``H_j`` the blurred hidden
+    pieces; on and inside the edge too where only lit background is hidden (smooth,
+    so that is exact); else (hidden grain texture would enter ``S_j``)
+    ``p_j = a (1 - o(j - e)) + V_j``, ``V_j`` the blurred visible pieces. ``c_s`` and
+    ``c_e`` are the template ``o`` at ``j - s0`` and ``j - e``. Writes the model into
+    ``mod`` and, with ``deriv``, ``-d mod / d e`` into ``cd``.
+    """
+    n_s = 2 * half_width + 1
+    norm = 1.0 / (math.sqrt(2.0 * math.pi) * EDGE_TEMPLATE_SIGMA_PX)
+    beyond = s0 > e                       # the line lies beyond the edge
+    hid_air = beyond and air_first        # only lit background hidden
+    lv_edge = lv_lo if beyond else lv_hi  # what the edge uncovers as it moves
+    for j in range(n_s):
+        oj = float(j - half_width)
+        if beyond:
+            hid = lv_lo * (1.0 - c_e[j])
+            shown = lv_lo * (c_e[j] - c_s[j]) + lv_hi * c_s[j]
+        else:
+            hid = lv_lo * (1.0 - c_s[j]) + lv_hi * (c_s[j] - c_e[j])
+            shown = lv_hi * c_e[j]
+        if (oj >= e + 1.0 or hid_air) and np.isfinite(stat[j]):
+            mod[j] = stat[j] - hid + a * (1.0 - c_e[j])
+        else:
+            mod[j] = a * (1.0 - c_e[j]) + shown
+        if deriv:
+            cd[j] = (lv_edge - a) * norm * math.exp(
+                -0.5 * ((oj - e) / EDGE_TEMPLATE_SIGMA_PX) ** 2)
+
+
+@njit(cache=True, nogil=True)
+def _template_at(half_width, e, out):
+    """The edge template ``o(j - e)`` at the profile's offsets ``j`` into ``out``."""
+    k = 1.0 / (math.sqrt(2.0) * EDGE_TEMPLATE_SIGMA_PX)
+    for j in range(2 * half_width + 1):
+        out[j] = 0.5 * (1.0 + math.erf((j - half_width - e) * k))
+
+
+@njit(cache=True, nogil=True)
+def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, hold, pts, nrm,
+                 lever, half_width, area, polarity, surface_row, has_surface, black_level,
                  tmpl, dtmpl, min_contrast_sigmas, min_probes, min_inlier_fraction,
-                 out_delta, out_sigma, out_rms, out_nin, out_nvis, out_ok):
+                 out_delta, out_sigma, out_free, out_sens, out_rms, out_nin, out_nvis, out_ok,
+                 out_probe):
     """One sampling of each frame at its trial pose and the robust solve; see
     :meth:`_Fitter.step` for the method. Entry ``b`` is frame ``frames[frame_idx[b]]``
-    at ``pose[b]``. Results go to the ``out_*`` arrays."""
+    at ``pose[b]``; the parameters flagged in ``hold[b]`` (``HOLD_THETA``,
+    ``HOLD_DEPTH``) are held and only the others solved for. Results go to the
+    ``out_*`` arrays; ``out_probe`` (B, N, 3), when it has that shape, receives each
+    probe's offset, weight and kind (0 unused, 1 two-level, 2 static model, 3 static
+    model with the surface line) for diagnosis."""
     nb = pose.shape[0]
     n = pts.shape[0]
     ns = LEVEL_SAMPLES
@@ -475,6 +626,17 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
     h, w = frames.shape[1], frames.shape[2]
     prof = np.empty((n, n_s))
     stat = np.empty(n_s)
+    mod = np.empty(n_s)
+    cd = np.empty(n_s)
+    c_s = np.empty(n_s)
+    c_e = np.empty(n_s)
+    # the template at the line fit's grid of offsets, by whole grid steps
+    grid_per_px = int(round(1.0 / LINE_FIT_GRID_PX))
+    grid_mid = half_width * grid_per_px + LINE_FIT_GRID_STEPS
+    grid_tmpl = np.empty(2 * grid_mid + 1)
+    for q in range(2 * grid_mid + 1):
+        grid_tmpl[q] = 0.5 * (1.0 + math.erf((q - grid_mid) * LINE_FIT_GRID_PX
+                                             / (math.sqrt(2.0) * EDGE_TEMPLATE_SIGMA_PX)))
     rx = np.empty(n)
     rz = np.empty(n)
     nx = np.empty(n)
@@ -490,6 +652,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
     a_mat = np.zeros((3, 3))
     gvec = np.zeros(3)
     sol = np.zeros(3)
+    probe_out = out_probe.shape[0] == nb and out_probe.shape[1] == n
     for b in range(nb):
         img = frames[frame_idx[b]]
         c = math.cos(pose[b, 2])
@@ -574,33 +737,117 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                                 e_loc = pos
                     ok_loc = best < np.inf
             pz = rz[i] + pose[b, 1]
-            if area and has_surface:
-                # the bed surface line just beyond an edge blurs into it and drags
-                # every estimate; probes whose first pixels outside straddle it go
+            if has_surface:
+                # the bed surface line within the profile beyond the edge drags the
+                # two-level estimates and, in a capture profile, is the stronger edge
+                # (the static model below knows the line)
                 ra = pz - SURFACE_STRADDLE_PX[0] * nz[i]
-                rb = pz + SURFACE_STRADDLE_PX[1] * nz[i]
+                rb = pz + (half_width + SURFACE_STRADDLE_PX[1]) * nz[i]
                 if min(ra, rb) <= surface_row + 0.5 and max(ra, rb) >= surface_row - 0.5:
-                    continue
+                    ok_loc = False
             ok_loc = ok_loc and cst >= min_contrast_sigmas * noise
             w_i = cst * cst / AREA_ESTIMATE_VARIANCE if ok_loc else 0.0
             e_i = e_loc
             use = False
+            line = False
+            near_line = False
             if area and has_static:
                 px = rx[i] + pose[b, 0]
                 for j in range(n_s):
                     o = j - half_width
                     stat[j] = _bilinear(static, px + o * nx[i], pz + o * nz[i])
-                # what lies behind the intruder does not show through the blur: up to
-                # the trial edge the model takes the level of the first sample beyond
+                # the profile's model at the trial edge (mod) and its derivative with
+                # respect to the edge offset (-cd)
+
+                if has_surface and abs(nz[i]) >= LINE_MODEL_MIN_NZ:
+                    s0 = (surface_row - pz) / nz[i]   # offset of the surface line
+                    if -LINE_HIDDEN_REACH_PX <= s0 <= half_width + LINE_MODEL_REACH_PX:
+                        # levels on either side of the line, beyond the blur: the lit
+                        # background above it (air) and the bed below it (at least
+                        # the first sample beyond the edge)
+                        off_air = s0 - LINE_LEVEL_OFFSET_PX / nz[i]
+                        off_bed = s0 + LINE_LEVEL_OFFSET_PX / nz[i]
+                        if nz[i] > 0.0:
+                            off_bed = max(off_bed, 1.0)
+                        lvl_air = _bilinear(static, px + off_air * nx[i], pz + off_air * nz[i])
+                        lvl_bed = _bilinear(static, px + off_bed * nx[i], pz + off_bed * nz[i])
+                        line = np.isfinite(lvl_air) and np.isfinite(lvl_bed)
+                if line:
+                    # the bed surface line within reach: on either side of it the scene
+                    # is air (lit background) and bed, so what the intruder hides near
+                    # the edge and what shows beyond it are two constant pieces each.
+                    # Beyond the edge the static scene itself gives what shows (S_j,
+                    # blurred as the frame is): p_j = S_j - H_j + a (1 - o_j), H_j the
+                    # blurred hidden pieces; on and inside the edge too where only lit
+                    # background is hidden; else (hidden grain texture would enter
+                    # S_j) p_j = a (1 - o_j) + V_j, V_j the blurred visible pieces.
+                    if nz[i] > 0.0:
+                        lv_lo = lvl_air    # offsets below s0 (above the line)
+                        lv_hi = lvl_bed
+                    else:
+                        lv_lo = lvl_bed
+                        lv_hi = lvl_air
+                    # the pieces switch where the edge passes the line, and the fit
+                    # can have a second minimum on its other side: the offset is fitted
+                    # within the probe (the best of a grid, then Gauss-Newton steps on
+                    # the same samples), so that it does not depend on the trial pose
+                    e_ln = 0.0
+                    best = np.inf
+                    _template_at(half_width, s0, c_s)
+                    for g in range(-LINE_FIT_GRID_STEPS, LINE_FIT_GRID_STEPS + 1):
+                        e_g = g * LINE_FIT_GRID_PX
+                        # the template on the grid: a table lookup (offsets j - e_g are
+                        # whole multiples of the grid step)
+                        for j in range(n_s):
+                            c_e[j] = grid_tmpl[(j - half_width) * grid_per_px - g + grid_mid]
+                        _line_model(stat, a, e_g, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
+                                    c_s, c_e, False, mod, cd)
+                        sse = 0.0
+                        for j in range(n_s):
+                            sse += (prof[i, j] - mod[j]) ** 2
+                        if sse < best:
+                            best = sse
+                            e_ln = e_g
+                    for it in range(LINE_FIT_ITERATIONS):
+                        _template_at(half_width, e_ln, c_e)
+                        _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
+                                    c_s, c_e, True, mod, cd)
+                        inf_l = 0.0
+                        num_l = 0.0
+                        for j in range(n_s):
+                            inf_l += cd[j] * cd[j]
+                            num_l += (prof[i, j] - mod[j]) * cd[j]
+                        if not inf_l > 0.0:
+                            break
+                        step = min(max(-num_l / inf_l, -LINE_FIT_GRID_PX), LINE_FIT_GRID_PX)
+                        e_ln += step
+                        if abs(step) < 1e-3:
+                            break
+                    _template_at(half_width, e_ln, c_e)
+                    _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
+                                c_s, c_e, True, mod, cd)
+                    # as a model about the trial edge, linear in the offset, whose
+                    # estimate below is the converged one
+                    for j in range(n_s):
+                        mod[j] += e_ln * cd[j]
+                    # an edge on the line itself is not told from it: there the bed
+                    # beyond is about as dark as a dark intruder, and what is left, the
+                    # blur of the hidden lit background, depends on the blur's shape
+                    near_line = abs(e_ln - s0) < LINE_AMBIGUOUS_PX
+                else:
+                    # what lies behind the intruder does not show through the blur: up
+                    # to the trial edge the model takes the level of the first sample
+                    # beyond: p_j = a + (B_j - a) o_j
+                    for j in range(n_s):
+                        bj = stat[j] if j > half_width else stat[half_width + 1]
+                        cj = bj - a
+                        mod[j] = a + cj * tmpl[j]
+                        cd[j] = cj * dtmpl[j]
                 info = 0.0
                 num = 0.0
                 for j in range(n_s):
-                    bj = stat[j] if j > half_width else stat[half_width + 1]
-                    cj = bj - a
-                    rj = prof[i, j] - a - cj * tmpl[j]
-                    cdj = cj * dtmpl[j]
-                    info += cdj * cdj
-                    num += rj * cdj
+                    info += cd[j] * cd[j]
+                    num += (prof[i, j] - mod[j]) * cd[j]
                 if info > 0.0:
                     e_st = -num / info
                     out_f = 0.0
@@ -616,30 +863,49 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # the static scene shows what the frame shows outside the edge, and
                     # something else than the intruder inside it
                     tol = STATIC_MATCH_FRACTION * abs(out_s - a) + STATIC_MATCH_SIGMAS * noise
-                    hidden = abs(in_s - a) > STATIC_MATCH_SIGMAS * noise
+                    # (unknown inside, NaN: the tracker's own record, which is clean)
+                    hidden = not (abs(in_s - a) <= STATIC_MATCH_SIGMAS * noise)
                     # only the bed and a few rows above it are free of the falling intruder
+                    # (the surface line's model needs the lit background above it, which
+                    # the tracker's record has where it is not NaN)
                     r_min = np.inf
                     for j in range(half_width + 1, n_s):
                         r_min = min(r_min, pz + (j - half_width) * nz[i])
-                    in_bed = r_min >= surface_row - STATIC_ABOVE_SURFACE_PX
+                    in_bed = line or r_min >= surface_row - STATIC_ABOVE_SURFACE_PX
                     # the model fits the profile to within its (photon) noise
+                    # near the line the blur's shape matters across its strong step: the
+                    # template is a Gaussian, not the camera's own spread; a model error
+                    # of LINE_MODEL_ERROR_FRACTION of the step, within about a pixel of
+                    # the line, enters the fit check and the probe's weight
                     fit2 = 0.0
                     var = 0.0
                     a_lvl = max(a - black_level, 1.0)
+                    spread = 0.0
                     for j in range(n_s):
-                        bj = stat[j] if j > half_width else stat[half_width + 1]
-                        cj = bj - a
-                        post = prof[i, j] - a - cj * tmpl[j] + e_st * cj * dtmpl[j]
+                        post = prof[i, j] - mod[j] + e_st * cd[j]
                         fit2 += post * post
-                        var += noise * noise * max(prof[i, j] - black_level, 1.0) / a_lvl
-                    use = (abs(out_f - out_s) <= tol and hidden and in_bed
+                        vj = noise * noise * max(prof[i, j] - black_level, 1.0) / a_lvl
+                        if line:
+                            mj = (LINE_MODEL_ERROR_FRACTION * abs(lvl_air - lvl_bed)
+                                  * math.exp(-0.5 * ((j - half_width - s0)
+                                                     / LINE_MODEL_ERROR_WIDTH_PX) ** 2))
+                            spread += cd[j] * cd[j] * (1.0 + mj * mj / (noise * noise))
+                            vj += mj * mj
+                        var += vj
+                    use = (abs(out_f - out_s) <= tol and hidden and in_bed and not near_line
                            and fit2 <= STATIC_FIT_SIGMAS ** 2 * var
                            and polarity * (out_s - a) > 0.0 and abs(e_st) <= 1.0
                            and info >= (min_contrast_sigmas * noise) ** 2 * EDGE_TEMPLATE_INFO)
                     if use:
                         e_i = e_st
-                        w_i = info
+                        # inverse variance in the units of the others' (noise^2 = 1)
+                        w_i = info * info / spread if line else info
             ok[i] = ok_loc or use
+            if probe_out:
+                out_probe[b, i, 0] = e_i
+                out_probe[b, i, 1] = w_i
+                out_probe[b, i, 2] = 0.0 if not ok[i] else (1.0 if not use else
+                                                              (3.0 if line else 2.0))
             if ok[i]:
                 e[i] = e_i
                 wgt0[i] = w_i
@@ -656,6 +922,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         d0 = 0.0
         d1 = 0.0
         d2 = 0.0
+        held_th = (hold[b] & HOLD_THETA) != 0
+        held_r = (hold[b] & HOLD_DEPTH) != 0
         if has_prior:
             p0 = prior[b, 0] - pose[b, 0]
             p1 = prior[b, 1] - pose[b, 1]
@@ -684,19 +952,59 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
             a_mat[2, 0] = a_mat[0, 2]
             a_mat[2, 1] = a_mat[1, 2]
             tr = a_mat[0, 0] + a_mat[1, 1] + a_mat[2, 2]
+            # what the probes alone say about the tilt: the Schur complement of the
+            # translation block (the tilt's information once u, r are free), and how
+            # u, r follow a tilt at fixed edges (-A_uu^-1 A_u theta, per lever px)
+            # (the translation held by the prior where the probes leave it open, as in
+            # tracking: a flat bottom out of reach must not make the tilt look free)
+            t00 = a_mat[0, 0] + PRIOR_WEIGHT
+            t11 = a_mat[1, 1] + PRIOR_WEIGHT
+            det2 = t00 * t11 - a_mat[0, 1] * a_mat[0, 1]
+            if det2 > 0.0:
+                sens0 = -(t11 * a_mat[0, 2] - a_mat[0, 1] * a_mat[1, 2]) / det2
+                sens1 = -(t00 * a_mat[1, 2] - a_mat[0, 1] * a_mat[0, 2]) / det2
+                schur = a_mat[2, 2] + sens0 * a_mat[0, 2] + sens1 * a_mat[1, 2]
+            else:
+                sens0 = 0.0
+                sens1 = 0.0
+                schur = 0.0
+            # the same for the depth r, given u and theta
+            q00 = a_mat[0, 0] + PRIOR_WEIGHT
+            q22 = a_mat[2, 2] + PRIOR_WEIGHT
+            detq = q00 * q22 - a_mat[0, 2] * a_mat[0, 2]
+            schur_r = 0.0
+            if detq > 0.0:
+                schur_r = a_mat[1, 1] - (q22 * a_mat[0, 1] * a_mat[0, 1]
+                                         - 2.0 * a_mat[0, 2] * a_mat[0, 1] * a_mat[1, 2]
+                                         + q00 * a_mat[1, 2] * a_mat[1, 2]) / detq
+            # held parameters stay where they are: solve for the others only
+            for k in range(1, 3):
+                if (k == 2 and held_th) or (k == 1 and held_r):
+                    for q in range(3):
+                        a_mat[k, q] = 0.0
+                        a_mat[q, k] = 0.0
+                    a_mat[k, k] = 1.0
+                    gvec[k] = 0.0
             # a tiny ridge keeps empty frames solvable; poorly fixed directions show
             # up as large standard errors
             ridge = 1e-9 * tr + 1e-12
             for k in range(3):
                 a_mat[k, k] += ridge
             if has_prior:
-                for k in range(3):
-                    a_mat[k, k] += PRIOR_WEIGHT
+                a_mat[0, 0] += PRIOR_WEIGHT
                 gvec[0] += PRIOR_WEIGHT * p0
-                gvec[1] += PRIOR_WEIGHT * p1
-                gvec[2] += PRIOR_WEIGHT * p2
+                if not held_r:
+                    a_mat[1, 1] += PRIOR_WEIGHT
+                    gvec[1] += PRIOR_WEIGHT * p1
+                if not held_th:
+                    a_mat[2, 2] += PRIOR_WEIGHT
+                    gvec[2] += PRIOR_WEIGHT * p2
             _solve3(a_mat, gvec, sol)         # a_mat now holds the inverse
             d0, d1, d2 = sol[0], sol[1], sol[2]
+            if held_r:
+                d1 = 0.0
+            if held_th:
+                d2 = 0.0
             m = 0
             for i in range(n):
                 j2 = (nx[i] * rz[i] - nz[i] * rx[i]) / lever
@@ -729,11 +1037,16 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         # covariance of the weighted least squares, s^2 (J'WJ)^-1, s^2 the variance of a
         # unit-weight probe; a direction the probes do not fix gets a huge variance
         cov = a_mat
-        s2 = wrr / max(n_in - 3, 1)
+        n_par = 3 - int(held_th) - int(held_r)
+        s2 = wrr / max(n_in - n_par, 1)
         out_rms[b] = math.sqrt(rr / n_in) if n_in > 0 else np.nan
         out_sigma[b, 0] = math.sqrt(abs(cov[0, 0]) * s2)
-        out_sigma[b, 1] = math.sqrt(abs(cov[1, 1]) * s2)
-        out_sigma[b, 2] = math.sqrt(abs(cov[2, 2]) * s2) / lever
+        out_sigma[b, 1] = 0.0 if held_r else math.sqrt(abs(cov[1, 1]) * s2)
+        out_sigma[b, 2] = 0.0 if held_th else math.sqrt(abs(cov[2, 2]) * s2) / lever
+        out_free[b, 0] = math.sqrt(s2 / schur) / lever if schur > 0.0 else np.inf
+        out_free[b, 1] = math.sqrt(s2 / schur_r) if schur_r > 0.0 else np.inf
+        out_sens[b, 0] = sens0 * lever
+        out_sens[b, 1] = sens1 * lever
         out_nin[b] = n_in
         out_nvis[b] = n_vis
         good = (tr > 0.0 and n_in >= min_probes and n_in >= min_inlier_fraction * n_vis
@@ -744,15 +1057,19 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         out_delta[b, 2] = d2 / lever if good else 0.0
 
 
-
 @dataclass
 class _Step:
     delta: np.ndarray        # (B, 3) du, dr, dtheta [px, px, rad]
-    sigma: np.ndarray        # (B, 3) standard errors
+    sigma: np.ndarray        # (B, 3) standard errors (0 where held)
     rms: np.ndarray          # (B,) RMS residual of the inliers [px]
     n_inliers: np.ndarray    # (B,)
-    n_inframe: np.ndarray     # (B,) probes whose profile lies in the frame
+    n_inframe: np.ndarray    # (B,) probes whose profile lies in the frame
     ok: np.ndarray           # (B,) a well-determined solution
+    free_sigma: np.ndarray   # (B, 2) standard errors of theta [rad] and r [px] from the
+                             # probes alone (the other parameters free)
+    sens: np.ndarray         # (B, 2) du, dr that follow a tilt at fixed edges [px/rad]
+    held: np.ndarray         # (B,) flags of the held parameters (HOLD_THETA, HOLD_DEPTH)
+    step_px: np.ndarray | None = None   # (B,) size of the last step [px] (refine)
 
 
 class _Fitter:
@@ -780,28 +1097,40 @@ class _Fitter:
         self._dtmpl = np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)
         self._static_arr = self.static if self.static is not None else np.zeros((2, 2), np.float32)
 
+    def set_static(self, static: np.ndarray) -> None:
+        """Replace the static scene (NaN where unknown)."""
+        if self.surface_row is None or np.shape(static) != (self.h, self.w):
+            return
+        self.static = np.ascontiguousarray(static, dtype=np.float32)
+        self._static_arr = self.static
+
     def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool,
-             prior: np.ndarray | None = None, idx: np.ndarray | None = None) -> _Step:
+             prior: np.ndarray | None = None, idx: np.ndarray | None = None,
+             hold: np.ndarray | None = None, probe_out: np.ndarray | None = None) -> _Step:
         """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
 
         Per probe: the profile along its normal (bilinear samples at whole-pixel
         offsets ``-K..K``); the inside and outside levels from the two samples at each
         end; the edge offset (``area``: the area estimate checked against the 50 %
         crossing; else the 50 % crossing nearest to the trial point); with a static
-        scene, in the bed, the template fit against it (``p_j = a + (B_j - a)
-        o(j - e)``), used where it matches the frame outside the edge, shows something
-        else than the intruder inside, and fits the profile within the noise. Probes
-        with too little contrast for the image noise, or whose first pixels outside
-        straddle the bed surface, are dropped. Then the weighted (inverse variance:
-        ``info`` for the template fit, ``contrast^2 / 5.25`` for the area estimate),
-        Huber-reweighted least squares for the rigid motion.
+        scene, in the bed and just above it, the template fit against it (``p_j = a +
+        (B_j - a) o(j - e)``), used where it matches the frame outside the edge, shows
+        something else than the intruder inside, and fits the profile within the
+        noise. Probes with too little contrast for the image noise are dropped, and
+        so are the two-level estimates of probes whose profile straddles the bed
+        surface line (their static-scene estimate, which models the line, stays).
+        Then the weighted (inverse variance: ``info`` for the template fit,
+        ``contrast^2 / 5.25`` for the area estimate), Huber-reweighted least squares
+        for the rigid motion.
 
         ``prior`` (B, 3), the prediction from the previous frames, enters as a weak
         prior (``PRIOR_WEIGHT``): it holds the directions that the visible probes do
-        not fix (e.g. the depth of a flat-bottomed intruder while its bottom crosses
-        the bed surface and only its vertical walls are measured) and is negligible
-        in the others. ``idx`` picks the frames of ``frames`` that the poses belong to
-        (default: all, in order).
+        not fix (e.g. the depth of a flat-bottomed intruder while only its vertical
+        walls are measured) and is negligible in the others. ``idx`` picks the frames
+        of ``frames`` that the poses belong to (default: all, in order). Where
+        ``hold`` (B,) is true the tilt stays at ``pose[:, 2]`` and only u, r are
+        fitted (a circular arc alone does not fix the rotation about its centre);
+        likewise the depth r where it has ``HOLD_DEPTH``.
         """
         bsz = len(pose)
         idx = np.arange(bsz) if idx is None else np.asarray(idx, np.int64)
@@ -809,67 +1138,120 @@ class _Fitter:
             frames = frames.astype(np.float32)
         delta = np.zeros((bsz, 3))
         sigma = np.zeros((bsz, 3))
+        free = np.zeros((bsz, 2))
+        sens = np.zeros((bsz, 2))
         rms = np.zeros(bsz)
         n_in = np.zeros(bsz, np.int64)
         n_vis = np.zeros(bsz, np.int64)
         ok = np.zeros(bsz, bool)
         has_prior = prior is not None
+        hold = (np.zeros(bsz, np.int64) if hold is None
+                else np.ascontiguousarray(hold, dtype=np.int64))
         _step_kernel(frames, idx, self._static_arr, self.static is not None,
                      np.ascontiguousarray(pose, dtype=np.float64),
                      np.ascontiguousarray(prior if has_prior else pose, dtype=np.float64),
-                     has_prior, self.probes.points, self.probes.normals, float(self.lever),
+                     has_prior, hold, self.probes.points, self.probes.normals, float(self.lever),
                      int(half_width), bool(area), float(self.polarity),
                      float(self.surface_row if self.surface_row is not None else 0.0),
-                     self.surface_row is not None, self.black_level,
-                     self._tmpl, self._dtmpl, float(self.p["min_contrast_sigmas"]),
-                     float(self.p["min_probes"]), float(self.p["min_inlier_fraction"]),
-                     delta, sigma, rms, n_in, n_vis, ok)
-        return _Step(delta=delta, sigma=sigma, rms=rms, n_inliers=n_in, n_inframe=n_vis, ok=ok)
+                     self.surface_row is not None, self.black_level, self._tmpl, self._dtmpl,
+                     float(self.p["min_contrast_sigmas"]), float(self.p["min_probes"]),
+                     float(self.p["min_inlier_fraction"]),
+                     delta, sigma, free, sens, rms, n_in, n_vis, ok,
+                     np.zeros((0, 0, 3)) if probe_out is None else probe_out)
+        return _Step(delta=delta, sigma=sigma, rms=rms, n_inliers=n_in, n_inframe=n_vis, ok=ok,
+                     free_sigma=free, sens=sens, held=hold.copy())
 
-    def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
-               prior: bool = False) -> tuple[np.ndarray, _Step, np.ndarray]:
-        """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence.
+    def _step_px(self, st: _Step) -> np.ndarray:
+        return np.maximum(np.abs(st.delta[:, :2]).max(axis=1), np.abs(st.delta[:, 2]) * self.lever)
 
-        With ``prior``, ``pose0`` (a prediction) is the prior of every step.
-        """
-        pose = pose0.astype(np.float64).copy()
-        pri = pose0.astype(np.float64) if prior else None
+    def _iterate(self, frames, pose, schedule, pri, hold, idx) -> _Step:
+        """Steps of ``schedule`` on the frames ``idx`` (poses updated in place), then up
+        to ``EXTRA_ITERATIONS`` more fine steps for those whose last step was large."""
         last = None
         for half_width, area in schedule:
-            last = self.step(frames, pose, half_width, area, pri)
-            pose += last.delta
-
-        def step_px(st):
-            return np.maximum(np.abs(st.delta[:, :2]).max(axis=1),
-                              np.abs(st.delta[:, 2]) * self.lever)
-
-        # frames whose last step was not yet small get more fine steps (alone)
+            last = self.step(frames, pose[idx], half_width, area,
+                             None if pri is None else pri[idx], idx=idx, hold=hold[idx])
+            pose[idx] += last.delta
         half_width, area = schedule[-1]
         for _ in range(EXTRA_ITERATIONS):
-            redo = np.flatnonzero(last.ok & (step_px(last) > SETTLED_STEP_PX))
+            redo = np.flatnonzero(last.ok & (self._step_px(last) > SETTLED_STEP_PX))
             if len(redo) == 0:
                 break
-            st = self.step(frames, pose[redo], half_width, area,
-                           None if pri is None else pri[redo], idx=redo)
-            pose[redo] += st.delta
+            sel = idx[redo]
+            st = self.step(frames, pose[sel], half_width, area,
+                           None if pri is None else pri[sel], idx=sel, hold=hold[sel])
+            pose[sel] += st.delta
             for f in fields(_Step):
                 if f.name != "step_px":
                     getattr(last, f.name)[redo] = getattr(st, f.name)
+        last.step_px = self._step_px(last)
+        return last
+
+    def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
+               prior: bool = False, depth_gap: np.ndarray | None = None, depth_sigma=None
+               ) -> tuple[np.ndarray, _Step, np.ndarray]:
+        """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence.
+
+        With ``prior``, ``pose0`` (a prediction) is the prior of every step. A parameter
+        that the probes alone leave open is then held and the others fitted again: the
+        tilt where its standard error exceeds ``max_theta_sigma_rad`` (e.g. a circular
+        nose whose tail is out of view; held at the prediction's, or without a prior
+        at ``THETA_HOLD_DEFAULT_RAD``), the depth where its exceeds
+        ``max_pose_sigma_px``, or exceeds ``DEPTH_HOLD_MIN_SIGMA_PX`` and
+        ``DEPTH_HOLD_RATIO`` times the prediction's own uncertainty (a flat bottom on
+        or just below the bed surface line; held at the prediction's, only with a
+        prior): ``depth_sigma(h)`` [px] for a prediction ``h`` frames past the last
+        measured depth, ``depth_gap`` (B,) that ``h`` for each frame. :meth:`precise` counts held parameters as
+        fixed; :meth:`PoseTracker._store` reports them with their stated uncertainty.
+        """
+        pose = pose0.astype(np.float64).copy()
+        pri = pose0.astype(np.float64) if prior else None
+        bsz = len(pose)
+        all_idx = np.arange(bsz)
+        hold = np.zeros(bsz, np.int64)
+        last = self._iterate(frames, pose, schedule, pri, hold, all_idx)
+        if self.p["hold_theta"]:
+            hold[last.ok & (last.free_sigma[:, 0] > self.p["max_theta_sigma_rad"])] |= HOLD_THETA
+        if prior and self.p["hold_depth"]:
+            lim = np.full(bsz, float(self.p["max_pose_sigma_px"]))
+            if depth_gap is not None and depth_sigma is not None:
+                lim = np.minimum(lim, np.maximum(DEPTH_HOLD_RATIO * depth_sigma(depth_gap),
+                                                 DEPTH_HOLD_MIN_SIGMA_PX))
+            hold[last.ok & (last.free_sigma[:, 1] > lim)] |= HOLD_DEPTH
+        need = np.flatnonzero(hold)
+        if len(need):
+            th = (hold[need] & HOLD_THETA) != 0
+            theta = pri[need, 2] if prior else np.full(len(need), THETA_HOLD_DEFAULT_RAD)
+            theta = np.where(th, theta, pose[need, 2])
+            # move along the direction the probes leave open: tilt to the held value,
+            # translation as the edges require
+            pose[need, :2] += last.sens[need] * (theta - pose[need, 2])[:, None]
+            pose[need, 2] = theta
+            dep = need[(hold[need] & HOLD_DEPTH) != 0]   # (only with a prior)
+            if len(dep):
+                pose[dep, 1] = pri[dep, 1]
+            sched = [(self.p["capture_half_width_px"], False)] + \
+                [sc for sc in schedule if sc[1]]
+            st = self._iterate(frames, pose, sched, pri, hold, need)
+            for f in fields(_Step):
+                getattr(last, f.name)[need] = getattr(st, f.name)
         tol = self.p["converged_step_px"]
-        last.step_px = step_px(last)
         if prior:  # the prior bounds what the probes leave open
             return pose, last, last.ok & (last.step_px <= TRACK_STEP_PX)
-        good = (last.ok & (step_px(last) <= tol)
+        good = (last.ok & (last.step_px <= tol)
                 & np.all(last.sigma[:, :2] <= MAX_TRACK_SIGMA_PX, axis=1)
-                & (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX))
+                & (((last.held & HOLD_THETA) != 0)
+                   | (last.sigma[:, 2] * self.lever <= MAX_TRACK_SIGMA_PX)))
         return pose, last, good
 
     def precise(self, st: _Step) -> np.ndarray:
-        """Frames whose pose is fixed well enough to be reported."""
+        """Frames whose pose is fixed well enough to be reported (held parameters count
+        as fixed: their stated uncertainty is reported instead)."""
         settled = np.ones(len(st.sigma), bool) if st.step_px is None else \
             st.step_px <= self.p["converged_step_px"]
         return (settled & np.all(st.sigma[:, :2] <= self.p["max_pose_sigma_px"], axis=1)
-                & (st.sigma[:, 2] <= self.p["max_theta_sigma_rad"]))
+                & (((st.held & HOLD_THETA) != 0)
+                   | (st.sigma[:, 2] <= self.p["max_theta_sigma_rad"])))
 
     def partly_out(self, pose: np.ndarray) -> np.ndarray:
         """True where part of the outline polygon lies outside the frame."""
@@ -1088,7 +1470,96 @@ _PARAM_DEFAULTS = dict(
     fps=None,
     min_visible_fraction=DEFAULT_MIN_VISIBLE_FRACTION,
     surface_row=None,
+    hold_theta=True,
+    hold_depth=True,
+    record_scene=True,
 )
+
+
+class _SceneRecord:
+    """The scene around the bed surface as the tracker sees it, without the intruder.
+
+    The background's static scene is the median of opening frames; when those run past
+    the impact (a recording that starts shortly before it), the pixels the intruder
+    covered in most of them, just above and below the surface, show the intruder, and
+    the static model of the edge profiles cannot be used exactly where the flat bottom
+    of a nose meets the surface line. Every frame tracked before contact shows those
+    pixels uncovered wherever the outline is not (the unloaded bed and the lit
+    background above it), so their mean over such frames, with the pixels within
+    ``SCENE_MASK_MARGIN_PX`` of the tracked outline left out, is the scene behind the
+    intruder there. Rows from ``SCENE_ABOVE_SURFACE_PX`` (plus a profile's reach)
+    above the surface to ``SCENE_BELOW_SURFACE_WIDTHS`` intruder widths below it are
+    recorded; recording stops at the first frame whose lowest point comes within
+    ``SCENE_CONTACT_GUARD_PX`` of the surface.
+    """
+
+    def __init__(self, shape: tuple[int, int], surface_row: float, vertices: np.ndarray,
+                 base: np.ndarray | None, reach_px: int, below_px: float):
+        self.h, self.w = shape
+        self.surface_row = float(surface_row)
+        self.row0 = int(np.clip(math.floor(surface_row - SCENE_ABOVE_SURFACE_PX) - reach_px - 1,
+                                0, self.h))
+        self.row1 = int(np.clip(math.ceil(surface_row + below_px), self.row0, self.h))
+        nb = self.row1 - self.row0
+        self.sum = np.zeros((nb, self.w))
+        self.masked = np.zeros((nb, self.w), np.int32)  # frames not recorded (near it)
+        self.covered = np.zeros((nb, self.w), bool)   # under the intruder while recording
+        self.vertices = vertices
+        self.static = (np.full(shape, np.nan, np.float32) if base is None
+                       else np.array(base, dtype=np.float32))
+        self._base_band = self.static[self.row0:self.row1].copy()
+        self.frozen = nb == 0
+        self.n_frames = 0
+        m = 2 * SCENE_MASK_MARGIN_PX + 1
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (m, m))
+
+    def add(self, frames: np.ndarray, poses: np.ndarray, use: np.ndarray) -> bool:
+        """Record the frames (n, H, W) at their poses (n, 3) where ``use``; returns
+        whether the record changed."""
+        if self.frozen:
+            return False
+        added = False
+        m = SCENE_MASK_MARGIN_PX
+        for frame, pose, u in zip(frames, poses, use):
+            if not (u and np.all(np.isfinite(pose))):
+                continue
+            v = _rotate(self.vertices, pose[2:3])[0] + pose[:2]
+            if v[:, 1].max() >= self.surface_row - SCENE_CONTACT_GUARD_PX:
+                self.frozen = True
+                break
+            # every pixel of the band is added, and those near the outline (a small box)
+            # taken out again: no per-pixel selection over the whole band
+            self.sum += frame[self.row0:self.row1]
+            self.n_frames += 1
+            added = True
+            v_b = v - (0.0, self.row0)
+            r0 = max(int(math.floor(v_b[:, 1].min())) - m - 1, 0)
+            r1 = min(int(math.ceil(v_b[:, 1].max())) + m + 2, self.row1 - self.row0)
+            c0 = max(int(math.floor(v_b[:, 0].min())) - m - 1, 0)
+            c1 = min(int(math.ceil(v_b[:, 0].max())) + m + 2, self.w)
+            if r1 <= r0 or c1 <= c0:
+                continue
+            mask = np.zeros((r1 - r0, c1 - c0), np.uint8)
+            pts = np.round((v_b - (c0, r0)) * 16.0).astype(np.int32)
+            cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
+            self.covered[r0:r1, c0:c1] |= mask.astype(bool)
+            near = cv2.dilate(mask, self._kernel)
+            self.sum[r0:r1, c0:c1] -= near * frame[self.row0 + r0:self.row0 + r1, c0:c1]
+            self.masked[r0:r1, c0:c1] += near
+        if added:
+            # recorded pixels; the background's where the intruder never covered them
+            # while recording (it may show the intruder where it did); else unknown
+            count = self.n_frames - self.masked
+            known = count >= MIN_SCENE_FRAMES
+            band = np.where(self.covered, np.float32(np.nan), self._base_band)
+            band[known] = (self.sum[known] / count[known]).astype(np.float32)
+            self.static[self.row0:self.row1] = band
+        return added
+
+    @property
+    def count(self) -> np.ndarray:
+        """Frames recorded at each pixel of the band."""
+        return self.n_frames - self.masked
 
 
 class PoseTracker:
@@ -1119,7 +1590,10 @@ class PoseTracker:
         ``max_accel_m_s2``, ``fps`` (frame rate, sizes the batches with
         ``max_accel_m_s2``; without it batches grow only with the tracked history),
         ``min_visible_fraction``, ``surface_row`` (the bed surface row; default the
-        background's: edge probes whose outside straddles it are left out).
+        background's: the surface line is modelled near the edges, and the scene
+        around it recorded), ``hold_theta`` and ``hold_depth`` (hold what the
+        probes leave open, module docstring step 5; default True), ``record_scene``
+        (keep the record of the scene around the surface; default True).
     """
 
     def __init__(self, geom: IntruderGeometry, m_per_px: float, appearance: str,
@@ -1139,6 +1613,8 @@ class PoseTracker:
         self.area_px = geom.area_m2 / m_per_px ** 2
         self.background = background
         self._fitter: _Fitter | None = None
+        self._scene: _SceneRecord | None = None
+        self._last_depth_frame: int | None = None
         self._hist_f: list[int] = []
         self._hist_p: list[np.ndarray] = []
         self._run = 0  # consecutive tracked frames up to the last one
@@ -1152,10 +1628,24 @@ class PoseTracker:
             surface = self.p["surface_row"]
             if surface is None:
                 surface = getattr(self.background, "surface_row", None)
+            static = getattr(self.background, "static", None)
+            if static is not None and np.shape(static) != tuple(shape):
+                static = None
             self._fitter = _Fitter(self.probes, self.polarity, tuple(shape), self.p,
-                                   static=getattr(self.background, "static", None),
-                                   surface_row=surface,
+                                   static=static, surface_row=surface,
                                    black_level=getattr(self.background, "black_level", 0.0))
+            self._scene = None
+            if surface is not None and self.p["record_scene"]:
+                base = None
+                if static is not None:
+                    # the background is trusted as before: in the bed and a few rows above
+                    base = np.array(static, np.float32)
+                    base[:max(0, int(math.ceil(surface - STATIC_ABOVE_SURFACE_PX)))] = np.nan
+                self._scene = _SceneRecord(tuple(shape), surface, self.probes.vertices, base,
+                                           self.p["fine_half_width_px"],
+                                           SCENE_BELOW_SURFACE_WIDTHS
+                                           * 2.0 * self.probes.half_width_px)
+                self._fitter.set_static(self._scene.static)
         return self._fitter
 
     def _schedule(self, first_half_width: int | None) -> list[tuple[int, bool]]:
@@ -1287,7 +1777,7 @@ class PoseTracker:
             if not (self._hist_f and self._hist_f[-1] == g - 1):
                 pose, st, good = self._detect_one(frames[i])
                 if good:
-                    self._store(out, i, pose[None], st, fit)
+                    self._accept(out, i, frames[i:i + 1], pose[None], st, fit, start)
                     self._remember(np.array([g]), pose[None])
                 i += 1
                 continue
@@ -1295,10 +1785,16 @@ class PoseTracker:
             idx = np.arange(g, g + bsz)
             pred = self._predict(idx.astype(float))
             cap = self.p["capture_half_width_px"] if capture else None
-            pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True)
+            pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True,
+                                        depth_gap=self._depth_gap(idx), depth_sigma=self._hold_sigma)
             n_ok = bsz if good.all() else int(np.argmin(good))
+            # a frame whose depth is held at the prediction is redone after the frames
+            # before it are in the history, so that it is held at the best prediction
+            held_r = np.flatnonzero((st.held[:n_ok] & HOLD_DEPTH) != 0)
+            if len(held_r) and held_r[0] > 0:
+                n_ok = int(held_r[0])
             if n_ok:
-                self._store(out, i, pose[:n_ok], st, fit)
+                self._accept(out, i, frames[i:i + n_ok], pose[:n_ok], st, fit, start)
                 self._remember(idx[:n_ok], pose[:n_ok])
                 i += n_ok
                 continue
@@ -1306,9 +1802,11 @@ class PoseTracker:
             # from the last good pose; if that fails too, the next frame is a detection
             pose1, st1, good1 = fit.refine(frames[i:i + 1], pred[:1],
                                            self._schedule(self.p["capture_half_width_px"])
-                                           + self._schedule(None), prior=True)
+                                           + self._schedule(None), prior=True,
+                                           depth_gap=self._depth_gap(idx[:1]),
+                                           depth_sigma=self._hold_sigma)
             if good1[0]:
-                self._store(out, i, pose1, st1, fit)
+                self._accept(out, i, frames[i:i + 1], pose1, st1, fit, start)
                 self._remember(idx[:1], pose1)
             else:
                 self._forget()
@@ -1316,17 +1814,65 @@ class PoseTracker:
         self.next_frame = start + n
         return out
 
-    @staticmethod
-    def _store(out: PoseTrack, i: int, pose: np.ndarray, st: _Step, fit: _Fitter) -> None:
+    def _accept(self, out: PoseTrack, i: int, frames: np.ndarray, pose: np.ndarray, st: _Step,
+                fit: _Fitter, start: int) -> None:
+        """Store tracked frames ``i, i+1, ...`` (global index ``start + i``) and record
+        the scene around them."""
+        m = len(pose)
+        idx = start + i + np.arange(m)
+        # the last frame with a measured depth before each frame (this batch's included)
+        measured = st.ok[:m] & ((st.held[:m] & HOLD_DEPTH) == 0)
+        last = np.where(measured, idx, -1)
+        last = np.maximum.accumulate(np.concatenate(
+            [[-1 if self._last_depth_frame is None else self._last_depth_frame], last]))[:-1]
+        self._store(out, i, pose, st, fit, self._depth_sigma(idx, last))
+        seen = out.visible[i:i + m] & ~out.r_held[i:i + m]
+        if seen.any():
+            self._last_depth_frame = int(idx[np.flatnonzero(seen)[-1]])
+        rec = self._scene
+        if rec is not None and rec.add(frames, pose, out.visible[i:i + m]):
+            fit.set_static(rec.static)
+
+    def _depth_gap(self, idx: np.ndarray) -> np.ndarray | None:
+        """Frames from the last measured depth to each of ``idx`` (None: none measured)."""
+        return None if self._last_depth_frame is None else idx - self._last_depth_frame
+
+    def _hold_sigma(self, h):
+        """Standard uncertainty of a depth held at the prediction ``h`` frames past the
+        last measured one [px]: the error of the linear extrapolation over the history
+        for an acceleration of ``max_accel_m_s2`` (as in :meth:`_batch_plan`)."""
+        fps = self.p["fps"]
+        if not fps:
+            return np.inf * np.ones_like(np.asarray(h, float))
+        a_px = self.p["max_accel_m_s2"] / fps ** 2 / self.m_per_px
+        return 0.5 * a_px * (np.maximum(h, 1) + 0.5 * PREDICTION_HISTORY_FRAMES) ** 2
+
+    def _depth_sigma(self, idx: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """:meth:`_hold_sigma` for the frames ``idx``, ``last`` the last frame before
+        each whose depth was measured (-1: none)."""
+        return np.where(last >= 0, self._hold_sigma(idx - last), np.inf)
+
+    def _store(self, out: PoseTrack, i: int, pose: np.ndarray, st: _Step, fit: _Fitter,
+               depth_sigma: np.ndarray) -> None:
         """Write the poses of consecutive frames ``i, i+1, ...`` into ``out``."""
         m = len(pose)
         sl = slice(i, i + m)
-        ok = fit.precise(st)[:m]
+        held_th = (st.held[:m] & HOLD_THETA) != 0
+        held_r = (st.held[:m] & HOLD_DEPTH) != 0
+        sig = st.sigma[:m].copy()
+        # held parameters: their stated uncertainty (a held tilt also moves u and r)
+        sig[held_th, :2] = np.hypot(sig[held_th, :2],
+                                    st.sens[:m][held_th] * THETA_HOLD_SIGMA_RAD)
+        sig[held_th, 2] = THETA_HOLD_SIGMA_RAD
+        sig[held_r, 1] = np.hypot(sig[held_r, 1], depth_sigma[held_r])
+        ok = fit.precise(st)[:m] & (~held_r | (sig[:, 1] <= self.p["max_pose_sigma_px"]))
         out.u_px[sl], out.r_px[sl], out.theta_rad[sl] = np.where(ok[:, None], pose, np.nan).T
         out.residual[sl] = np.where(ok, st.rms[:m], np.nan)
         out.visible[sl] = ok
         out.n_probes[sl] = np.where(ok, st.n_inliers[:m], 0)
-        out.sigma_u_px[sl], out.sigma_r_px[sl], out.sigma_theta_rad[sl] = st.sigma[:m].T
+        out.sigma_u_px[sl], out.sigma_r_px[sl], out.sigma_theta_rad[sl] = sig.T
+        out.theta_held[sl] = ok & held_th
+        out.r_held[sl] = ok & held_r
         out.partly_out[sl] = fit.partly_out(pose)
 
 
