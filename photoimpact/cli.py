@@ -27,8 +27,12 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every command's sub-parser."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser with every command's sub-parser (or only ``only``'s).
+
+    Importing a command module pulls in its stack (the renderer, the fit, ...), so a
+    run of one command imports only that one; ``--help`` lists them all.
+    """
     parser = argparse.ArgumentParser(
         prog="photoimpact",
         description="High-speed photoelastic video of granular impacts into physics.")
@@ -36,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, help_text in COMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=help_text)
+            continue
         try:
             module = importlib.import_module(f"photoimpact.commands.{name}")
         except ModuleNotFoundError as exc:
@@ -56,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     int
         0 on success, 2 on bad input, 130 when interrupted.
     """
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
