@@ -7,7 +7,16 @@ Renders impacts with ``photoimpact synth`` at the paper's camera (256 x 584 px a
 * RMS and largest errors of the centre of mass (x, z in px and mm) and of theta;
 * the impact instant (frames), the speed at impact (%), the stop time (ms);
 * the time per frame of the tracking (best of a few passes over the stack held in
-  memory, wall clock and CPU), and of one pass straight from the TIFF file.
+  memory, wall clock and CPU), and of one pass straight from the TIFF file;
+* the frames whose tilt or depth the visible outline left open and the tracker held
+  at its prediction (a round nose with only its arc in view, a flat bottom on the
+  bed surface line).
+
+Another camera (``--fps``, ``--m-per-px``, ``--height``, ``--width``,
+``--surface-row``: e.g. the default study's 1 mm/px, 20 kHz, 400 x 128 px, surface at
+row 110) and the driver's background (``--background opening``: the median of the
+opening frames, which at 20 kHz run well past the impact, as ``photoimpact process``
+takes it) show the bed surface line's effect on a flat bottom.
 
 A sweep over the settings that trade speed for accuracy follows (probe count,
 fine iterations, with and without the pre-impact background), one row each, so
@@ -16,7 +25,8 @@ the speed/accuracy trade-off of the default can be seen.
 Usage::
 
     /tmp/venv/bin/python benchmarks/bench_pose.py [--scene pipelines/triangle_s1.5.toml]
-        [--v0 3.5] [--seed 1] [--keep DIR] [--no-sweep]
+        [--v0 3.5] [--seed 1] [--keep DIR] [--no-sweep] [--background pre|opening]
+        [--fps 20000 --m-per-px 1e-3 --height 400 --width 128 --surface-row 110]
 """
 
 from __future__ import annotations
@@ -38,20 +48,35 @@ import pandas as pd  # noqa: E402
 from photoimpact.frames import open_frames  # noqa: E402
 from photoimpact.geometry import IntruderGeometry  # noqa: E402
 from photoimpact.scene import load_scene  # noqa: E402
+from photoimpact import process  # noqa: E402
+from photoimpact.stages import flatten  # noqa: E402
 from photoimpact.stages.flatten import estimate_background  # noqa: E402
 from photoimpact.stages.pose import fit_impact, find_stop, track_pose  # noqa: E402
-from photoimpact.synth.driver import synthesize  # noqa: E402
+from photoimpact.synth.driver import scene_with_overrides, synthesize  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 #: The paper's camera (Sec. III A): the synth driver's default frame, 40 kHz, 0.5 mm/px.
 HEIGHT_PX, WIDTH_PX = 584, 256
 
 
-def _render(scene_path: Path, v0: float, seed: int, out: Path) -> float:
+def _render(scene_path: Path, v0: float, seed: int, out: Path, args) -> float:
     t0 = time.perf_counter()
-    synthesize(load_scene(scene_path), v0, seed, out, height_px=HEIGHT_PX, width_px=WIDTH_PX,
+    scene = scene_with_overrides(load_scene(scene_path), fps=args.fps, m_per_px=args.m_per_px,
+                                 surface_row=args.surface_row)
+    synthesize(scene, v0, seed, out, height_px=args.height, width_px=args.width,
                progress=False)
     return time.perf_counter() - t0
+
+
+def _background(frames: np.ndarray, pre: int, scene, how: str):
+    """The pre-impact background, or the driver's from the opening frames."""
+    if how == "pre":
+        sub = frames[:pre]
+    else:   # the driver's frames (photoimpact.process)
+        n_open = min(len(frames), flatten.MAX_BACKGROUND_FRAMES)
+        sub = frames[process._evenly_spaced(0, n_open, process.DEFAULT_BACKGROUND_FRAMES)]
+    return estimate_background(sub, surface_row=scene.bed.surface_row,
+                               appearance=scene.intruder.appearance)
 
 
 def _evaluate(run: Path, frames: np.ndarray, background, params: dict, passes: int = 3):
@@ -78,6 +103,7 @@ def _evaluate(run: Path, frames: np.ndarray, background, params: dict, passes: i
                rms_theta_deg=float(np.sqrt(np.nanmean(et ** 2))),
                max_x_px=float(np.nanmax(np.abs(eu))), max_z_px=float(np.nanmax(np.abs(er))),
                max_theta_deg=float(np.nanmax(np.abs(et))),
+               theta_held=int(track.theta_held.sum()), r_held=int(track.r_held.sum()),
                ms_per_frame=min(walls) / n * 1e3, cpu_ms_per_frame=min(cpus) / n * 1e3,
                mpp=mpp)
     try:
@@ -102,28 +128,39 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", type=Path, help="render into / reuse this folder")
     ap.add_argument("--no-sweep", action="store_true", help="default settings only")
+    ap.add_argument("--background", choices=("pre", "opening"), default="pre",
+                    help="background from the pre-impact frames (default) or, as the driver "
+                         "takes it, from the opening frames")
+    ap.add_argument("--fps", type=float, help="frame rate [1/s] (default: the scene's)")
+    ap.add_argument("--m-per-px", type=float, help="scale [m/px] (default: the scene's)")
+    ap.add_argument("--height", type=int, default=HEIGHT_PX, help="frame height [px]")
+    ap.add_argument("--width", type=int, default=WIDTH_PX, help="frame width [px]")
+    ap.add_argument("--surface-row", type=float, help="bed surface row (default: the scene's)")
     args = ap.parse_args()
     scenes = args.scene or [REPO / "pipelines" / "triangle_s1.5.toml",
                             REPO / "pipelines" / "triangle_s0.toml"]
     base = args.keep or Path(tempfile.mkdtemp(prefix="bench_pose_"))
     for scene_path in scenes:
-        run = base / f"{scene_path.stem}_v{args.v0:g}_s{args.seed}"
+        cam = "" if (args.fps, args.m_per_px, args.surface_row) == (None, None, None) and \
+            (args.height, args.width) == (HEIGHT_PX, WIDTH_PX) else \
+            f"_{args.fps}_{args.m_per_px}_{args.height}x{args.width}_{args.surface_row}"
+        run = base / f"{scene_path.stem}_v{args.v0:g}_s{args.seed}{cam}"
         if not (run / "truth.csv").exists():
-            secs = _render(scene_path, args.v0, args.seed, run)
+            secs = _render(scene_path, args.v0, args.seed, run, args)
             print(f"rendered {run.name} in {secs:.1f} s")
         scene = load_scene(run / "scene.toml")
         truth = pd.read_csv(run / "truth.csv")
         stack = open_frames(run / "frames.tif")
         frames = np.ascontiguousarray(stack[:])
         pre = int((truth.t_s < 0).sum())
-        bg = estimate_background(frames[:pre], surface_row=scene.bed.surface_row,
-                                 appearance=scene.intruder.appearance)
+        bg = _background(frames, pre, scene, args.background)
         print(f"\n== {scene.intruder.label()}, v0 = {args.v0:g} m/s: {len(frames)} frames "
               f"{frames.shape[2]}x{frames.shape[1]} px at {scene.camera.m_per_px * 1e3:g} mm/px, "
               f"{scene.camera.fps:g} fps ({pre} before impact)")
         r = _evaluate(run, frames, bg, {})
         mm = scene.camera.m_per_px * 1e3
-        print(f"visible {r['visible']}/{r['frames']}, partly out {r['partly_out']}")
+        print(f"visible {r['visible']}/{r['frames']}, partly out {r['partly_out']}, held: tilt "
+              f"{r['theta_held']}, depth {r['r_held']} (background: {args.background} frames)")
         for c in ("x", "z"):
             print(f"{c} RMS {r[f'rms_{c}_px']:.4f} px ({r[f'rms_{c}_px'] * mm:.4f} mm), "
                   f"max {r[f'max_{c}_px']:.3f} px")

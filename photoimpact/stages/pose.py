@@ -794,7 +794,10 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     e_ln = 0.0
                     best = np.inf
                     _template_at(half_width, s0, c_s)
-                    for g in range(-LINE_FIT_GRID_STEPS, LINE_FIT_GRID_STEPS + 1):
+                    # (a second minimum only where the line is within the grid's reach)
+                    n_grid = LINE_FIT_GRID_STEPS if abs(s0) <= LINE_FIT_GRID_STEPS \
+                        * LINE_FIT_GRID_PX + LINE_AMBIGUOUS_PX else -1
+                    for g in range(-n_grid, n_grid + 1):
                         e_g = g * LINE_FIT_GRID_PX
                         # the template on the grid: a table lookup (offsets j - e_g are
                         # whole multiples of the grid step)
@@ -1201,8 +1204,9 @@ class _Fitter:
         ``DEPTH_HOLD_RATIO`` times the prediction's own uncertainty (a flat bottom on
         or just below the bed surface line; held at the prediction's, only with a
         prior): ``depth_sigma(h)`` [px] for a prediction ``h`` frames past the last
-        measured depth, ``depth_gap`` (B,) that ``h`` for each frame. :meth:`precise` counts held parameters as
-        fixed; :meth:`PoseTracker._store` reports them with their stated uncertainty.
+        measured depth, ``depth_gap`` (B,) that ``h`` for each frame.
+        :meth:`precise` counts held parameters as fixed; :meth:`PoseTracker._store`
+        reports them with their stated uncertainty.
         """
         pose = pose0.astype(np.float64).copy()
         pri = pose0.astype(np.float64) if prior else None
@@ -1556,11 +1560,6 @@ class _SceneRecord:
             self.static[self.row0:self.row1] = band
         return added
 
-    @property
-    def count(self) -> np.ndarray:
-        """Frames recorded at each pixel of the band."""
-        return self.n_frames - self.masked
-
 
 class PoseTracker:
     """Streaming pose tracker: feed it consecutive chunks of frames.
@@ -1786,7 +1785,8 @@ class PoseTracker:
             pred = self._predict(idx.astype(float))
             cap = self.p["capture_half_width_px"] if capture else None
             pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True,
-                                        depth_gap=self._depth_gap(idx), depth_sigma=self._hold_sigma)
+                                        depth_gap=self._depth_gap(idx),
+                                        depth_sigma=self._hold_sigma)
             n_ok = bsz if good.all() else int(np.argmin(good))
             # a frame whose depth is held at the prediction is redone after the frames
             # before it are in the history, so that it is held at the best prediction
