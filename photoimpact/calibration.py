@@ -488,6 +488,7 @@ def write_calibration(out: Path, photo, report, scene) -> None:
     out = Path(out)
     folder = out.parent if str(out.parent) else Path(".")
     try:
+        folder.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
