@@ -381,6 +381,18 @@ class RegionForce:
     max_patch_g2: float
 
 
+def _profile_bins(region: Region) -> tuple[float, float, float, int]:
+    """Arc-coordinate layout of a region's profile: tip centre and scale, number of bins.
+
+    A side band's bins run along its arc coordinate (one per px); the tip disk's
+    around the tip, ``scale`` px of arc per radian.
+    """
+    if region.tip_uv is not None:
+        tu, tr, scale = region.tip_uv
+        return float(tu), float(tr), float(scale), int(math.ceil(2 * math.pi * scale)) + 1
+    return 0.0, 0.0, 0.0, int(math.ceil(float(region.spans[:, 6].max()))) + 1
+
+
 def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
                       g2_floor=0.0, clip_negative: bool = CLIP_NEGATIVE):
     """G^2 of a region's pixels, summed into 1-px bins of its arc coordinate.
@@ -416,12 +428,7 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
         z = np.zeros(0)
         return z, z, z, 0.0
     _check_covers(region, flat.shape, origin, halo=1)
-    if region.tip_uv is not None:
-        tu, tr, scale = region.tip_uv
-        n_bins = int(math.ceil(2 * math.pi * scale)) + 1
-    else:
-        tu = tr = scale = 0.0
-        n_bins = int(math.ceil(float(region.spans[:, 6].max()))) + 1
+    tu, tr, scale, n_bins = _profile_bins(region)
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
@@ -645,12 +652,7 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
                                     False, float("nan"))
             continue
         _check_covers(region, flat.shape, origin, halo=1)
-        if region.tip_uv is not None:
-            tu, tr, scale = region.tip_uv
-            n_bins = int(math.ceil(2 * math.pi * scale)) + 1
-        else:
-            tu = tr = scale = 0.0
-            n_bins = int(math.ceil(float(region.spans[:, 6].max()))) + 1
+        tu, tr, scale, n_bins = _profile_bins(region)
         normals = region.arc_normals
         normals = _NO_NORMALS if normals is None else np.ascontiguousarray(normals, float)
         _region_force(a, int(origin[0]), int(origin[1]), region.spans, float(tu), float(tr),
