@@ -241,7 +241,7 @@ TRACK_STEP_PX = 0.5
 #: Frames whose last step exceeds this [px] get up to ``EXTRA_ITERATIONS`` more fine
 #: iterations (alone), so that the result hardly depends on where the fit started.
 SETTLED_STEP_PX = 0.02
-EXTRA_ITERATIONS = 3
+EXTRA_ITERATIONS = 4
 #: Weight of the prediction as a prior of the fit, in units of one median probe:
 #: (0.1 px / 1 px)^2, a probe of ~0.1 px error against a prediction good to ~1 px.
 PRIOR_WEIGHT = 0.01
@@ -1169,13 +1169,23 @@ class _Fitter:
 
     def _iterate(self, frames, pose, schedule, pri, hold, idx) -> _Step:
         """Steps of ``schedule`` on the frames ``idx`` (poses updated in place), then up
-        to ``EXTRA_ITERATIONS`` more fine steps for those whose last step was large."""
+        to ``EXTRA_ITERATIONS`` more fine steps for those whose last step was large.
+
+        The extra steps are damped where they reverse (each reversal halves the
+        frame's gain): probes that switch between estimates as the trial pose moves
+        (an edge at the bed surface line) can make the plain iteration cycle; damped,
+        it settles between the states, and half the last undamped step is added to
+        the pose's standard errors.
+        """
         last = None
         for half_width, area in schedule:
             last = self.step(frames, pose[idx], half_width, area,
                              None if pri is None else pri[idx], idx=idx, hold=hold[idx])
             pose[idx] += last.delta
         half_width, area = schedule[-1]
+        gain = np.ones(len(idx))
+        raw = last.delta.copy()
+        scale = np.array([1.0, 1.0, self.lever])
         for _ in range(EXTRA_ITERATIONS):
             redo = np.flatnonzero(last.ok & (self._step_px(last) > SETTLED_STEP_PX))
             if len(redo) == 0:
@@ -1183,10 +1193,19 @@ class _Fitter:
             sel = idx[redo]
             st = self.step(frames, pose[sel], half_width, area,
                            None if pri is None else pri[sel], idx=sel, hold=hold[sel])
+            back = np.einsum("ij,ij->i", st.delta * scale, raw[redo] * scale) < 0.0
+            gain[redo[back]] *= 0.5
+            raw[redo] = st.delta
+            st.delta = st.delta * gain[redo][:, None]
             pose[sel] += st.delta
             for f in fields(_Step):
                 if f.name != "step_px":
                     getattr(last, f.name)[redo] = getattr(st, f.name)
+        damped = gain < 1.0
+        if damped.any():
+            last.sigma[damped] = np.hypot(last.sigma[damped], 0.5 * np.abs(raw[damped]))
+            last.sigma[damped & ((last.held & HOLD_DEPTH) != 0), 1] = 0.0
+            last.sigma[damped & ((last.held & HOLD_THETA) != 0), 2] = 0.0
         last.step_px = self._step_px(last)
         return last
 
