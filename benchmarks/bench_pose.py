@@ -4,7 +4,10 @@ Renders impacts with ``photoimpact synth`` at the paper's camera (256 x 584 px a
 0.5 mm/px, 40 kHz; Clark, Petersen & Behringer, Sec. III A), tracks them with
 :func:`photoimpact.stages.pose.track_pose` and prints, against ``truth.csv``:
 
-* RMS and largest errors of the centre of mass (x, z in px and mm) and of theta;
+* RMS and largest errors of the centre of mass (x, z in px and mm) and of theta,
+  over the frames where the visible outline fixed the whole pose (held frames, whose
+  held tilt or depth comes with a stated uncertainty instead, are reported apart:
+  their largest error in units of that uncertainty);
 * the impact instant (frames), the speed at impact (%), the stop time (ms);
 * the time per frame of the tracking (best of a few passes over the stack held in
   memory, wall clock and CPU), and of one pass straight from the TIFF file;
@@ -97,13 +100,20 @@ def _evaluate(run: Path, frames: np.ndarray, background, params: dict, passes: i
     eu = track.u_px - truth.u_com_px.to_numpy()
     er = track.r_px - truth.r_com_px.to_numpy()
     et = np.degrees(track.theta_rad - truth.theta_rad.to_numpy())
+    held = track.theta_held | track.r_held
+    meas = track.visible & ~held
+    z_u = np.abs(eu[held]) / track.sigma_u_px[held]
+    z_r = np.abs(er[held]) / track.sigma_r_px[held]
+    z_t = np.abs(np.radians(et[held])) / track.sigma_theta_rad[held]
     res = dict(frames=n, visible=int(track.visible.sum()), partly_out=int(track.partly_out.sum()),
-               rms_x_px=float(np.sqrt(np.nanmean(eu ** 2))),
-               rms_z_px=float(np.sqrt(np.nanmean(er ** 2))),
-               rms_theta_deg=float(np.sqrt(np.nanmean(et ** 2))),
-               max_x_px=float(np.nanmax(np.abs(eu))), max_z_px=float(np.nanmax(np.abs(er))),
-               max_theta_deg=float(np.nanmax(np.abs(et))),
+               rms_x_px=float(np.sqrt(np.mean(eu[meas] ** 2))),
+               rms_z_px=float(np.sqrt(np.mean(er[meas] ** 2))),
+               rms_theta_deg=float(np.sqrt(np.mean(et[meas] ** 2))),
+               max_x_px=float(np.max(np.abs(eu[meas]))), max_z_px=float(np.max(np.abs(er[meas]))),
+               max_theta_deg=float(np.max(np.abs(et[meas]))),
                theta_held=int(track.theta_held.sum()), r_held=int(track.r_held.sum()),
+               held_max_sigmas=float(max(np.max(z_u), np.max(z_r), np.max(z_t)))
+               if held.any() else float("nan"),
                ms_per_frame=min(walls) / n * 1e3, cpu_ms_per_frame=min(cpus) / n * 1e3,
                mpp=mpp)
     try:
@@ -160,7 +170,8 @@ def main() -> int:
         r = _evaluate(run, frames, bg, {})
         mm = scene.camera.m_per_px * 1e3
         print(f"visible {r['visible']}/{r['frames']}, partly out {r['partly_out']}, held: tilt "
-              f"{r['theta_held']}, depth {r['r_held']} (background: {args.background} frames)")
+              f"{r['theta_held']}, depth {r['r_held']} (largest error {r['held_max_sigmas']:.2f} "
+              f"of their stated sigma; background: {args.background} frames)")
         for c in ("x", "z"):
             print(f"{c} RMS {r[f'rms_{c}_px']:.4f} px ({r[f'rms_{c}_px'] * mm:.4f} mm), "
                   f"max {r[f'max_{c}_px']:.3f} px")

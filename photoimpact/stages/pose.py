@@ -260,6 +260,10 @@ MAX_THETA_SIGMA_RAD = math.radians(0.1)
 #: Flags of the parameters a fit holds at the prediction (``_step_kernel``'s ``hold``).
 HOLD_THETA = 1
 HOLD_DEPTH = 2
+#: ... and the flag that the prediction's tilt is no measurement (it was held): the fit
+#: then takes no prior on the tilt, so that a held value does not pull the first
+#: frames that measure it again.
+PRIOR_NO_THETA = 4
 #: The depth is held at the prediction only where its measurement is worse than this
 #: [px] (three times a typical frame's, ``benchmarks/bench_pose.py``) ...
 DEPTH_HOLD_MIN_SIGMA_PX = 0.03
@@ -927,6 +931,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         d2 = 0.0
         held_th = (hold[b] & HOLD_THETA) != 0
         held_r = (hold[b] & HOLD_DEPTH) != 0
+        prior_th = (hold[b] & PRIOR_NO_THETA) == 0
         if has_prior:
             p0 = prior[b, 0] - pose[b, 0]
             p1 = prior[b, 1] - pose[b, 1]
@@ -999,7 +1004,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                 if not held_r:
                     a_mat[1, 1] += PRIOR_WEIGHT
                     gvec[1] += PRIOR_WEIGHT * p1
-                if not held_th:
+                if not held_th and prior_th:
                     a_mat[2, 2] += PRIOR_WEIGHT
                     gvec[2] += PRIOR_WEIGHT * p2
             _solve3(a_mat, gvec, sol)         # a_mat now holds the inverse
@@ -1210,8 +1215,8 @@ class _Fitter:
         return last
 
     def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
-               prior: bool = False, depth_gap: np.ndarray | None = None, depth_sigma=None
-               ) -> tuple[np.ndarray, _Step, np.ndarray]:
+               prior: bool = False, depth_gap: np.ndarray | None = None, depth_sigma=None,
+               theta_prior: bool = True) -> tuple[np.ndarray, _Step, np.ndarray]:
         """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence.
 
         With ``prior``, ``pose0`` (a prediction) is the prior of every step. A parameter
@@ -1223,7 +1228,8 @@ class _Fitter:
         ``DEPTH_HOLD_RATIO`` times the prediction's own uncertainty (a flat bottom on
         or just below the bed surface line; held at the prediction's, only with a
         prior): ``depth_sigma(h)`` [px] for a prediction ``h`` frames past the last
-        measured depth, ``depth_gap`` (B,) that ``h`` for each frame.
+        measured depth, ``depth_gap`` (B,) that ``h`` for each frame. Without
+        ``theta_prior`` the prediction's tilt (itself held) is no prior of the fit.
         :meth:`precise` counts held parameters as fixed; :meth:`PoseTracker._store`
         reports them with their stated uncertainty.
         """
@@ -1231,7 +1237,7 @@ class _Fitter:
         pri = pose0.astype(np.float64) if prior else None
         bsz = len(pose)
         all_idx = np.arange(bsz)
-        hold = np.zeros(bsz, np.int64)
+        hold = np.full(bsz, 0 if theta_prior else PRIOR_NO_THETA, np.int64)
         last = self._iterate(frames, pose, schedule, pri, hold, all_idx)
         if self.p["hold_theta"]:
             hold[last.ok & (last.free_sigma[:, 0] > self.p["max_theta_sigma_rad"])] |= HOLD_THETA
@@ -1241,7 +1247,7 @@ class _Fitter:
                 lim = np.minimum(lim, np.maximum(DEPTH_HOLD_RATIO * depth_sigma(depth_gap),
                                                  DEPTH_HOLD_MIN_SIGMA_PX))
             hold[last.ok & (last.free_sigma[:, 1] > lim)] |= HOLD_DEPTH
-        need = np.flatnonzero(hold)
+        need = np.flatnonzero(hold & (HOLD_THETA | HOLD_DEPTH))
         if len(need):
             th = (hold[need] & HOLD_THETA) != 0
             theta = pri[need, 2] if prior else np.full(len(need), THETA_HOLD_DEFAULT_RAD)
@@ -1633,6 +1639,7 @@ class PoseTracker:
         self._fitter: _Fitter | None = None
         self._scene: _SceneRecord | None = None
         self._last_depth_frame: int | None = None
+        self._theta_was_held = False   # the history's last tilt was held, not measured
         self._hist_f: list[int] = []
         self._hist_p: list[np.ndarray] = []
         self._run = 0  # consecutive tracked frames up to the last one
@@ -1805,7 +1812,8 @@ class PoseTracker:
             cap = self.p["capture_half_width_px"] if capture else None
             pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True,
                                         depth_gap=self._depth_gap(idx),
-                                        depth_sigma=self._hold_sigma)
+                                        depth_sigma=self._hold_sigma,
+                                        theta_prior=not self._theta_was_held)
             n_ok = bsz if good.all() else int(np.argmin(good))
             # a frame whose depth is held at the prediction is redone after the frames
             # before it are in the history, so that it is held at the best prediction
@@ -1823,7 +1831,8 @@ class PoseTracker:
                                            self._schedule(self.p["capture_half_width_px"])
                                            + self._schedule(None), prior=True,
                                            depth_gap=self._depth_gap(idx[:1]),
-                                           depth_sigma=self._hold_sigma)
+                                           depth_sigma=self._hold_sigma,
+                                           theta_prior=not self._theta_was_held)
             if good1[0]:
                 self._accept(out, i, frames[i:i + 1], pose1, st1, fit, start)
                 self._remember(idx[:1], pose1)
@@ -1848,6 +1857,7 @@ class PoseTracker:
         seen = out.visible[i:i + m] & ~out.r_held[i:i + m]
         if seen.any():
             self._last_depth_frame = int(idx[np.flatnonzero(seen)[-1]])
+        self._theta_was_held = bool(st.held[m - 1] & HOLD_THETA)
         rec = self._scene
         if rec is not None and rec.add(frames, pose, out.visible[i:i + m]):
             fit.set_static(rec.static)
