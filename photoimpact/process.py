@@ -374,9 +374,12 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
                          "in any frame")
-    impact_frame, t_s = pose_stage.find_impact(track, geom, m_per_px, bed.surface_row, fps,
-                                               gravity_m_s2=bed.gravity_m_s2,
-                                               source=str(stack.path))
+    impact = pose_stage.fit_impact(track, geom, m_per_px, bed.surface_row, fps,
+                                   gravity_m_s2=bed.gravity_m_s2, source=str(stack.path))
+    impact_frame, t_s = impact.frame, impact.t_s
+    # v0 from the free-fall fit before contact: the first frames after it are where a
+    # flat bottom lies on the surface line and the low-passed vz leans on them
+    v0_fit = impact.v0_px_per_frame * m_per_px * fps
     stop_frame, t_stop_s = pose_stage.find_stop(track, impact_frame, fps)
     t0 = timer.add("pose", t0)
 
@@ -434,7 +437,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     run = {
         "frames": int(n),
         "impact_frame": float(impact_frame),
-        "v0_m_s": float(v0),
+        "v0_m_s": float(v0_fit),
         "t_stop_s": None if not np.isfinite(t_stop_s) else float(t_stop_s),
         "z_stop_m": None if not np.isfinite(z_stop) else float(z_stop),
         "stages": dict(plan.stages),
