@@ -379,7 +379,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     impact_frame, t_s = impact.frame, impact.t_s
     # v0 from the free-fall fit before contact: the first frames after it are where a
     # flat bottom lies on the surface line and the low-passed vz leans on them
-    v0_fit = impact.v0_px_per_frame * m_per_px * fps
+    v0_m_s = impact.v0_px_per_frame * m_per_px * fps
     stop_frame, t_stop_s = pose_stage.find_stop(track, impact_frame, fps)
     t0 = timer.add("pose", t0)
 
@@ -402,7 +402,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         cols = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,
                 "theta_rad": track.theta_rad, "vx_m_s": vx, "vz_m_s": vz, "az_m_s2": az,
                 "omega_rad_s": omega}
-        return cols, info, _interp_at(impact_frame, vz), z_stop, time.perf_counter() - ta
+        return cols, info, z_stop, time.perf_counter() - ta
 
     try:
         kin = side.submit(kinematics) if side is not None and regions else None
@@ -421,7 +421,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     finally:
         if side is not None:
             side.shutdown(wait=True)
-    table, kin_info, v0, z_stop, kin_s = kin_result
+    table, kin_info, z_stop, kin_s = kin_result
     timer.seconds["kinematics"] = timer.seconds.get("kinematics", 0.0) + kin_s
     if regions:
         table.update(cols)
@@ -437,7 +437,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     run = {
         "frames": int(n),
         "impact_frame": float(impact_frame),
-        "v0_m_s": float(v0_fit),
+        "v0_m_s": float(v0_m_s),
         "t_stop_s": None if not np.isfinite(t_stop_s) else float(t_stop_s),
         "z_stop_m": None if not np.isfinite(z_stop) else float(z_stop),
         "stages": dict(plan.stages),
