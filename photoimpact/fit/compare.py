@@ -39,6 +39,12 @@ from .rotation import RotationFit, RotationParams, fit_rotation, group_lambda
 #: Fewest tip groups for fitting both a and b of the tip law; with fewer, b is fixed to
 #: the paper's value (two parameters from two points leave no error estimate).
 MIN_TIP_GROUPS_FREE_B = 3
+#: The rotation fit starts this many grain diameters below impact: the paper's fits
+#: of ln|theta| against z (Fig. 10) run from the entry, and the two-mode fit
+#: (:mod:`.rotation`) carries the decaying mode, so the window does not wait for the
+#: nose to be submerged; one grain leaves out the first contact, where the tilt is
+#: still its value at impact.
+DEFAULT_ROTATION_START_GRAINS = 1.0
 
 
 @dataclass(frozen=True)
@@ -55,6 +61,8 @@ class FitParams:
     photo_min_speed_m_s, lowpass_hz, photo_min_points, tilt_correction : see
         :func:`.photodrag.photo_drag_run`.
     rotation : RotationParams
+    rotation_start_grains : float
+        The rotation fit window starts this many grain diameters below impact.
     """
 
     bin_width_m: float = DEFAULT_BIN_WIDTH_M
@@ -67,6 +75,7 @@ class FitParams:
     photo_min_points: int = DEFAULT_PHOTO_MIN_POINTS
     tilt_correction: bool = True
     rotation: RotationParams = RotationParams()
+    rotation_start_grains: float = DEFAULT_ROTATION_START_GRAINS
 
 
 @dataclass
@@ -139,6 +148,9 @@ class GroupResult:
     lambda_model_per_m, lambda_model_no_tip_per_m : float
         lambda+ from the measured h0 (the model's h0 if not measured) and the model's
         Gamma with and without tip.
+    gamma_for_rotation : float or None
+        Gamma [1/m^2] of the rotation fits' error estimate (the model's with the
+        measured constants; None: implied by each trajectory's first fit).
     rotation : dict of str to RotationFit
     lambda_plus_per_m, lambda_plus_err_per_m, lambda_plus_spread_per_m : float
     n_lambda : int
@@ -158,6 +170,7 @@ class GroupResult:
     model: dict = field(default_factory=dict)
     lambda_model_per_m: float = math.nan
     lambda_model_no_tip_per_m: float = math.nan
+    gamma_for_rotation: float | None = None
     rotation: dict = field(default_factory=dict)
     lambda_plus_per_m: float = math.nan
     lambda_plus_err_per_m: float = math.nan
@@ -250,6 +263,35 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
             min_points=params.photo_min_points)
     return out
+
+
+def fit_run_rotation(res: GroupResult, params: FitParams, t_s, z_m, theta_rad, vz_m_s, *,
+                     v0_m_s: float, gravity_m_s2: float) -> RotationFit:
+    """lambda+ of one trajectory with its group's measured inputs (h0, f(z), Gamma).
+
+    The same call on the true tilt of a synthetic run gives the growth rate the
+    trajectory realised, measured the same way (the study's check).
+
+    Parameters
+    ----------
+    res : GroupResult
+        The group, after its force law and model (``gamma_for_rotation``) are set.
+    params : FitParams
+    t_s, z_m, theta_rad, vz_m_s : ndarray
+        Samples from impact to stop.
+    v0_m_s, gravity_m_s2 : float
+
+    Returns
+    -------
+    RotationFit
+    """
+    g = res.group
+    law = res.force_law
+    f_n = law.f_of_z(z_m) if len(law.z_m) else None
+    return fit_rotation(t_s, z_m, theta_rad, vz_m_s, v0_m_s=v0_m_s, params=params.rotation,
+                        h0_kg_m=law.h0_kg_m, mass_kg=g.mass_kg, gravity_m_s2=gravity_m_s2,
+                        gamma_per_m2=res.gamma_for_rotation, f_N=f_n,
+                        z_min_m=params.rotation_start_grains * g.grain_diameter_m)
 
 
 def b0_input(res: GroupResult) -> tuple[float, float, str]:
@@ -535,17 +577,12 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
             res.lambda_model_per_m = lambda_roots(h_for_lambda, g.mass_kg, gamma)[0]
             res.lambda_model_no_tip_per_m = lambda_roots(h_for_lambda, g.mass_kg,
                                                          res.model["gamma_no_tip_per_m2"])[0]
-        law = res.force_law
-        z_min = submerged_depth_m(g) + params.h0_margin_grains * g.grain_diameter_m
-        if math.isfinite(law.z_plateau_m):
-            z_min = max(z_min, law.z_plateau_m)
+        res.gamma_for_rotation = gamma
         for run in g.runs:
             c = _moving_columns(run, ("t_s", "z_m", "theta_rad", "vz_m_s"))
-            f_n = law.f_of_z(c["z_m"]) if len(law.z_m) else None
-            res.rotation[run.name] = fit_rotation(
-                c["t_s"], c["z_m"], c["theta_rad"], c["vz_m_s"], v0_m_s=run.v0_m_s,
-                params=params.rotation, h0_kg_m=h0_meas, mass_kg=g.mass_kg,
-                gravity_m_s2=run.gravity_m_s2, gamma_per_m2=gamma, f_N=f_n, z_min_m=z_min)
+            res.rotation[run.name] = fit_run_rotation(
+                res, params, c["t_s"], c["z_m"], c["theta_rad"], c["vz_m_s"],
+                v0_m_s=run.v0_m_s, gravity_m_s2=run.gravity_m_s2)
         (res.lambda_plus_per_m, res.lambda_plus_err_per_m, res.lambda_plus_spread_per_m,
          res.n_lambda) = group_lambda(list(res.rotation.values()))
         if res.n_lambda == 0:

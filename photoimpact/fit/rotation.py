@@ -1,15 +1,31 @@
 """Rotation growth rate lambda+ from ln|theta| against depth (Clark et al. Sec. IV B).
 
 With the right-hand side of Eq. (theta-dynamics2) neglected and ``h = h0``, the
-tilt grows as ``theta(z) ~ exp(lambda+ z)``; ``lambda+`` is the slope of
-``ln|theta|`` against ``z`` over the exponential part of a trajectory.
+tilt obeys ``theta'' - (h0/m) theta' - Gamma theta = 0`` in depth, whose solution is
+the paper's Eq. (zdynamics)::
+
+    theta(z) = theta_0+ exp(lambda+ z) + theta_0- exp(lambda- z),
+    lambda+ + lambda- = h0 / m.
+
+The paper measures lambda+ as the slope of ln|theta| against z, i.e. once the
+decaying mode ``theta_0-`` has died out. An intruder that enters with a small tilt
+and no tilt rate starts with ``theta_0- / theta_0+ = lambda+ / |lambda-|`` (~1.3):
+the decaying mode needs ``~3 / (lambda+ - lambda-)`` (12 cm at s = 1) to fall
+below 5 %, longer than the whole stretch before the slow-down on most beds, and a
+straight line over the stretch then reads 20-40 % low. The default fit
+(``method="two_mode"``) is therefore the paper's whole solution, fitted to ln|theta|
+against z with ``lambda-`` tied to ``lambda+`` by the measured ``h0``: three free
+parameters (lambda+, ln|theta_0+|, theta_0-/theta_0+), no wait for the decaying
+mode; with ``theta_0- = 0`` it is the paper's straight line, which
+``method="line"`` fits alone (also the fallback when h0 is unknown). The line's
+slope over the same window is kept as ``line_lambda_per_m`` for comparison.
 
 The fit window of a trajectory is the longest stretch of samples between impact
 and stop that
 
-* lies deeper than ``z_min_m``: the fit passes the nose's entry, where neither
-  ``h = h0`` nor the torque of the whole nose holds yet (the caller passes the
-  start of the h0 plateau);
+* lies deeper than ``z_min_m``: the caller passes a grain diameter past impact;
+  like the paper's fits (Fig. 10), the window does not wait for the nose to be
+  submerged (a long nose, 14.5 cm for s = 3, would leave nothing before the slow-down);
 * lies after the last change of sign of theta (so that ``ln|theta|`` never
   meets ``theta = 0``: no NaN or infinity, and only the monotone part is fitted);
 * has ``|theta|`` above its noise floor (the larger of ``theta_floor_rad`` and
@@ -20,22 +36,33 @@ and stop that
   speed and depth (Fig. 11a); this removes the late part where the intruder slows
   down.
 
+The fit is robust (soft-L1 loss at a few times the ln|theta| noise, so a few bad
+tilt readings do not pull it). Its standard error comes from the Jacobian at the
+solution with the residual variance, inflated for the residuals' serial
+correlation (AR(1): a factor ``(1 + rho) / (1 - rho)`` on the variance): the
+residuals of a tracked tilt are smooth, and their raw count overstates the
+information.
+
 A trajectory is kept when ``v0 > min_v0_m_s`` (the paper's 3.5 m/s) and it spends
 at least ``min_tilted_duration_s`` with ``|theta| > min_tilt_rad``, and its window
 has at least ``min_points`` samples over which ``|theta|`` grows by ``min_growth``
-or more. The paper's pair is 75 ms (3000 frames at 40 kHz) above 10 deg
-(:data:`PAPER_MIN_TILTED_DURATION_S`, :data:`PAPER_MIN_TILT_RAD`); the defaults ask
-only that the tilt exceeds 3 deg once, because synthetic and short runs (stop
-times of 60-90 ms) can never spend 75 ms above 10 deg, and let the window's point
+or more. Both thresholds of the paper's selection are durations and angles, not
+frame counts, so that any frame rate works: the paper's pair is 75 ms (3000 frames
+at 40 kHz) above 10 deg (:data:`PAPER_MIN_TILTED_DURATION_S`,
+:data:`PAPER_MIN_TILT_RAD`, :meth:`RotationParams.paper`). The defaults ask for
+5 ms above 3 deg, because synthetic and short runs (stop times of 60-90 ms, tilts of
+5-20 deg at rest) can never spend 75 ms above 10 deg, and let the window's point
 count and growth factor guard the fit's quality.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.optimize import OptimizeWarning, least_squares
 
 from .forcelaw import linear_fit
 
@@ -47,8 +74,9 @@ PAPER_MIN_TILT_RAD = math.radians(10.0)
 PAPER_MIN_TILTED_DURATION_S = 3000 / 40000.0
 #: Default tilt threshold [rad]: 3 deg, 30x the pose tracker's tilt noise (~0.1 deg).
 DEFAULT_MIN_TILT_RAD = math.radians(3.0)
-#: Default duration above the tilt threshold: none (see the module notes).
-DEFAULT_MIN_TILTED_DURATION_S = 0.0
+#: Default time above the tilt threshold [s]: 5 ms (100 frames at 20 kHz), a sustained
+#: tilt rather than a few bad frames (see the module notes).
+DEFAULT_MIN_TILTED_DURATION_S = 5.0e-3
 #: Smallest |theta| fitted [rad]: 0.5 deg, ~10x the pose tracker's tilt noise on a
 #: 96.5 mm intruder at 0.5 mm/px (0.1 px over the half-width, ~1e-3 rad).
 DEFAULT_THETA_FLOOR_RAD = math.radians(0.5)
@@ -65,6 +93,19 @@ DEFAULT_MIN_POINTS = 20
 #: the ln-noise of a 0.5 deg tilt measured to 0.1 deg, and more once averaged over
 #: the window's points.
 DEFAULT_MIN_GROWTH = 1.5
+#: The soft-L1 loss turns linear beyond this many times the window's typical
+#: ln|theta| noise (noise / |theta|): the usual 1.5-3 sigma of robust regression.
+ROBUST_SCALE_NOISE = 2.0
+#: ... and never below this [-] (a noise-free tilt still has round-off and grid error).
+ROBUST_SCALE_MIN = 1.0e-3
+#: Bound on |theta_0- / theta_0+| at the window's start in the two-mode fit: far above
+#: the ~1.3 of an entry without tilt rate; a fit that reaches it is rejected.
+MAX_MODE_RATIO = 50.0
+#: Largest serial correlation of the residuals used in the error inflation (caps the
+#: variance factor (1 + rho) / (1 - rho) at 199).
+MAX_RESIDUAL_CORRELATION = 0.99
+
+METHODS = ("two_mode", "line")
 
 
 @dataclass(frozen=True)
@@ -89,6 +130,9 @@ class RotationParams:
         Fewest samples in the window.
     min_growth : float
         Smallest ``max|theta| / min|theta|`` across the window.
+    method : str
+        ``"two_mode"`` (the paper's Eq. zdynamics with lambda- = h0/m - lambda+) or
+        ``"line"`` (the straight line in ln|theta|).
     """
 
     min_v0_m_s: float = PAPER_MIN_V0_M_S
@@ -99,6 +143,17 @@ class RotationParams:
     max_lambda_error: float = DEFAULT_MAX_LAMBDA_ERROR
     min_points: int = DEFAULT_MIN_POINTS
     min_growth: float = DEFAULT_MIN_GROWTH
+    method: str = "two_mode"
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"rotation method must be one of {METHODS}, got {self.method!r}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "RotationParams":
+        """The paper's selection: v0 > 3.5 m/s and 75 ms with theta > 10 deg."""
+        return replace(cls(min_v0_m_s=PAPER_MIN_V0_M_S, min_tilt_rad=PAPER_MIN_TILT_RAD,
+                           min_tilted_duration_s=PAPER_MIN_TILTED_DURATION_S), **overrides)
 
 
 @dataclass
@@ -108,7 +163,7 @@ class RotationFit:
     Attributes
     ----------
     lambda_plus_per_m, lambda_err_per_m : float
-        Slope of ln|theta| against z [1/m] and its standard error (NaN if rejected).
+        lambda+ [1/m] and its standard error (NaN if rejected).
     n_points : int
         Samples in the fit window.
     reason : str
@@ -124,6 +179,20 @@ class RotationFit:
         Indices of ``z_m`` / ``ln_theta`` inside the fit window.
     theta_noise_rad, floor_rad : float
         Measured tilt noise and the floor used.
+    method : str
+        The fit used (``"two_mode"`` or ``"line"``).
+    intercept : float
+        ln|theta_0+| at ``z_ref_m`` (the window's start).
+    z_ref_m : float
+        Depth the fitted modes are referred to [m].
+    mode_ratio : float
+        theta_0- / theta_0+ at ``z_ref_m`` (0 for the line).
+    c_per_m : float
+        h0 / m = lambda+ + lambda- used by the two-mode fit [1/m].
+    line_lambda_per_m : float
+        Slope of a straight line in ln|theta| over the same window [1/m].
+    residual_correlation : float
+        Lag-1 correlation of the fit's residuals (the error inflation uses it).
     """
 
     lambda_plus_per_m: float = math.nan
@@ -138,11 +207,45 @@ class RotationFit:
     kind: str = ""
     theta_noise_rad: float = math.nan
     floor_rad: float = math.nan
+    method: str = ""
     intercept: float = math.nan
+    z_ref_m: float = 0.0
+    mode_ratio: float = 0.0
+    c_per_m: float = math.nan
+    line_lambda_per_m: float = math.nan
+    residual_correlation: float = math.nan
 
     @property
     def measured(self) -> bool:
         return not self.reason
+
+    @property
+    def z_window_m(self) -> tuple[float, float]:
+        """First and last depth of the fit window [m] (NaN when there is none)."""
+        zw = self.z_m[self.window]
+        return (float(zw[0]), float(zw[-1])) if len(zw) else (math.nan, math.nan)
+
+    def curve(self, z_m) -> np.ndarray:
+        """The fitted ln|theta| at depths ``z_m`` (NaN where the modes cancel)."""
+        return mode_curve(np.asarray(z_m, float) - self.z_ref_m, self.intercept,
+                          self.lambda_plus_per_m, self.mode_ratio, self.c_per_m)
+
+
+def mode_curve(u, ln_a: float, lam: float, ratio: float, c: float) -> np.ndarray:
+    """``ln|A (exp(lam u) + ratio exp((c - lam) u))|`` with ``ln_a = ln|A|``.
+
+    The paper's Eq. (zdynamics) in ln form, ``u`` the depth from the reference.
+    With ``ratio = 0`` it is the straight line ``ln_a + lam u`` (``c`` unused).
+    """
+    u = np.asarray(u, float)
+    if ratio == 0.0:
+        return ln_a + lam * u
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # factor exp(lam u) out: ln|1 + ratio exp((c - 2 lam) u)| stays finite
+        inner = 1.0 + ratio * np.exp((c - 2.0 * lam) * u)
+        out = ln_a + lam * u + np.log(np.abs(inner))
+    out[~np.isfinite(out)] = np.nan
+    return out
 
 
 def tilt_noise_rad(theta_rad: np.ndarray) -> float:
@@ -206,6 +309,122 @@ def _longest_run(mask: np.ndarray) -> slice:
     return slice(int(starts[k]), int(stops[k]))
 
 
+def _lag1_correlation(r: np.ndarray) -> float:
+    """Lag-1 autocorrelation of a residual series (0 for fewer than 3 samples)."""
+    if len(r) < 3:
+        return 0.0
+    d = r - r.mean()
+    den = float(np.dot(d, d))
+    return float(np.dot(d[1:], d[:-1]) / den) if den > 0 else 0.0
+
+
+@dataclass
+class ModeFit:
+    """Result of :func:`fit_modes`.
+
+    Attributes
+    ----------
+    lambda_plus_per_m, lambda_err_per_m : float
+    ln_a : float
+        ln|theta_0+| at ``z_ref_m``.
+    ratio : float
+        theta_0- / theta_0+ at ``z_ref_m``.
+    z_ref_m : float
+    residual_correlation : float
+    at_bound : bool
+        The ratio or lambda+ ended on a bound (the fit is not trusted).
+    """
+
+    lambda_plus_per_m: float
+    lambda_err_per_m: float
+    ln_a: float
+    ratio: float
+    z_ref_m: float
+    residual_correlation: float
+    at_bound: bool = False
+
+
+def fit_modes(z_m, ln_theta, *, c_per_m: float | None, noise_ln: float = 0.0) -> ModeFit:
+    """Fit ``ln|theta|`` against z with the paper's solution, robustly.
+
+    ``ln|theta| = ln|A| + ln|exp(lambda+ u) + r exp(lambda- u)|``, ``u = z - z[0]``,
+    ``lambda- = c - lambda+`` (``c = h0/m``); with ``c_per_m`` None the straight line
+    (``r = 0``).
+
+    Parameters
+    ----------
+    z_m, ln_theta : ndarray
+        At least 4 samples (3 for the line), z not constant.
+    c_per_m : float or None
+        h0/m [1/m]; None for the straight line.
+    noise_ln : float
+        Typical ln|theta| noise of the samples (sets the robust loss's scale).
+
+    Returns
+    -------
+    ModeFit
+    """
+    z = np.asarray(z_m, float)
+    y = np.asarray(ln_theta, float)
+    z0 = float(z[0])
+    u = z - z0
+    a0, lam0, *_ = linear_fit(u, y)
+    scale = max(ROBUST_SCALE_MIN, ROBUST_SCALE_NOISE * float(noise_ln))
+    two = c_per_m is not None and math.isfinite(c_per_m)
+    if two:
+        c = float(c_per_m)
+        lam_lo = 0.5 * c + 1e-6       # the growing root is at least h0/2m
+        lam_start = max(lam0, lam_lo + 1.0)
+
+        def resid(p):
+            return mode_curve(u, p[0], p[1], p[2], c) - y
+
+        def jac(p):
+            ln_a, lam, r = p
+            ep = np.exp(lam * u)
+            em = np.exp((c - lam) * u)
+            s_ = ep + r * em
+            return np.stack([np.ones_like(u), u * (ep - r * em) / s_, em / s_], axis=1)
+
+        x0 = [a0, lam_start, 0.0]
+        lower = [-np.inf, lam_lo, -MAX_MODE_RATIO]
+        upper = [np.inf, np.inf, MAX_MODE_RATIO]
+    else:
+        c = 0.0
+
+        def resid(p):
+            return p[0] + p[1] * u - y
+
+        def jac(p):
+            return np.stack([np.ones_like(u), u], axis=1)
+
+        x0, lower, upper = [a0, lam0], [-np.inf, -np.inf], [np.inf, np.inf]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", (RuntimeWarning, OptimizeWarning))
+        sol = least_squares(resid, x0, jac=jac, bounds=(lower, upper), loss="soft_l1",
+                            f_scale=scale, x_scale="jac", max_nfev=200)
+    p = sol.x
+    r = resid(p)
+    J = jac(p)
+    n, k = J.shape
+    ok = np.isfinite(r) & np.all(np.isfinite(J), axis=1)
+    r, J = r[ok], J[ok]
+    # robust residual variance: soft-L1 weights (1 + (r/scale)^2)^(-1/2) (IRLS form)
+    w = 1.0 / np.sqrt(1.0 + (r / scale) ** 2)
+    dof = max(len(r) - k, 1)
+    s2 = float(np.sum(w * r * r) / dof)
+    rho = min(max(_lag1_correlation(r), 0.0), MAX_RESIDUAL_CORRELATION)
+    inflation = (1.0 + rho) / (1.0 - rho)
+    try:
+        cov = np.linalg.inv((J * w[:, None]).T @ J) * s2 * inflation
+        lam_err = float(math.sqrt(max(cov[1, 1], 0.0)))
+    except np.linalg.LinAlgError:
+        lam_err = math.nan
+    at_bound = bool(two and (abs(p[2]) >= 0.999 * MAX_MODE_RATIO or p[1] <= lam_lo * 1.0001))
+    return ModeFit(float(p[1]), lam_err, float(p[0]), float(p[2]) if two else 0.0, z0, rho,
+                   at_bound)
+
+
 def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: RotationParams =
                  RotationParams(), h0_kg_m: float = math.nan, mass_kg: float = math.nan,
                  gravity_m_s2: float = 9.81, gamma_per_m2: float | None = None,
@@ -229,7 +448,7 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
         Measured f(z) at the samples [N]; ``None`` (no force law) uses ``f = m g``
         (the paper's "f(z) ~ mg for much of the trajectory"), so the cut is not applied.
     z_min_m : float
-        The window lies deeper than this [m] (the nose submerged).
+        The window lies deeper than this [m] (a grain past impact: see the notes).
 
     Returns
     -------
@@ -294,7 +513,9 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
         gamma = gamma_per_m2
         if gamma is None or not math.isfinite(gamma):
             deep = zs >= z_min_m
-            lam_first = linear_fit(zs[deep], ln_th[deep])[1] if deep.sum() > 2 else math.nan
+            lam_first = (_fit_window(zs[deep], ln_th[deep], noise / ths[deep], p.method,
+                                     h0_kg_m / mass_kg).lambda_plus_per_m
+                         if deep.sum() > 4 else math.nan)
             gamma = lam_first ** 2 - (h0_kg_m / mass_kg) * lam_first
         cut_ok = math.isfinite(gamma)
     if cut_ok:
@@ -324,9 +545,27 @@ def fit_rotation(t_s, z_m, theta_rad, vz_m_s, *, v0_m_s: float, params: Rotation
     if float(np.ptp(zs[win])) <= 0:
         out.kind = out.reason = "no depth change over the exponential part"
         return out
-    a, lam, _, lam_err = linear_fit(zs[win], ln_th[win])
-    out.lambda_plus_per_m, out.lambda_err_per_m, out.intercept = lam, lam_err, a
+    c = h0_kg_m / mass_kg if (math.isfinite(h0_kg_m) and math.isfinite(mass_kg)) else None
+    fit = _fit_window(zs[win], ln_th[win], noise / ths[win], p.method, c)
+    out.method = "two_mode" if (p.method == "two_mode" and c is not None) else "line"
+    out.line_lambda_per_m = linear_fit(zs[win], ln_th[win])[1]
+    out.intercept, out.z_ref_m, out.mode_ratio = fit.ln_a, fit.z_ref_m, fit.ratio
+    out.c_per_m = c if c is not None else math.nan
+    out.residual_correlation = fit.residual_correlation
+    if fit.at_bound or not math.isfinite(fit.lambda_plus_per_m):
+        out.kind = "two-mode fit did not converge"
+        out.reason = (f"the two-mode fit ended on a bound (lambda+ = {fit.lambda_plus_per_m:.3g}"
+                      f" 1/m, theta_0-/theta_0+ = {fit.ratio:.3g})")
+        return out
+    out.lambda_plus_per_m, out.lambda_err_per_m = fit.lambda_plus_per_m, fit.lambda_err_per_m
     return out
+
+
+def _fit_window(z, ln_th, noise_ln, method: str, c_per_m: float | None) -> ModeFit:
+    """:func:`fit_modes` with the method's choice (the line when h0/m is unknown)."""
+    noise = float(np.median(noise_ln)) if len(noise_ln) else 0.0
+    return fit_modes(z, ln_th, c_per_m=c_per_m if method == "two_mode" else None,
+                     noise_ln=noise)
 
 
 def group_lambda(fits: list[RotationFit]) -> tuple[float, float, float, int]:
