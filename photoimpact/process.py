@@ -600,7 +600,7 @@ class _RegionMeasure:
     """
 
     def __init__(self, scene: Scene, geom: IntruderGeometry, plan: Plan, background, floor,
-                 settings: ProcessSettings):
+                 settings: ProcessSettings, dtype=np.uint16):
         from .regions import default_margin_px, region_template
         from .stages import clusters as cluster_stage
         from .stages import g2 as g2_stage
@@ -624,6 +624,11 @@ class _RegionMeasure:
         self.min_edge = cluster_stage.min_edge_px(self.grain_m, self.m_per_px)
         self.thr = scene.photoelastic.bright_threshold
         self.fused = settings.g2_precision == "float32"
+        # the zones' integer bright levels, once for the run (integer frames only)
+        self.levels = (cluster_stage.bright_levels(background, self.thr)
+                       if self.clusters and self.fused and np.dtype(dtype).kind in "iu"
+                       and np.dtype(dtype).itemsize <= cluster_stage.LEVEL_MAX_ITEMSIZE
+                       else None)
 
     def chunk(self, frames: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, int, dict]:
         """Measure a chunk; pose (n, 3) NaN where a frame is not measured.
@@ -651,11 +656,10 @@ class _RegionMeasure:
                 busy["forces"] += t1 - t0
                 t0 = t1
             if self.clusters:
-                m = self.g2.measure_chunk(frames, u, r, th, grain_diameter_m=self.grain_m,
-                                          bright_threshold=self.thr, min_edge_px=self.min_edge,
-                                          **kw)
-                out[4] = self.cl.sizes_from_counts(m["n_bright_cluster"], m["n_bright_edge"],
-                                                   self.min_edge)
+                n_cluster, n_edge = self.cl.count_zones(
+                    frames, u, r, th, grain_diameter_m=self.grain_m, bright_threshold=self.thr,
+                    min_edge_px=self.min_edge, levels=self.levels, **kw)
+                out[4] = self.cl.sizes_from_counts(n_cluster, n_edge, self.min_edge)
                 busy["clusters"] += time.perf_counter() - t0
             return out, oor, busy
         for k in np.flatnonzero(np.isfinite(pose).all(axis=1)):
@@ -713,7 +717,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     background, floor = _pre_impact_background(stack, scene, background, impact_frame,
                                                 settings, warn, ahead)
     t0 = timer.add("background", t0)
-    meas = _RegionMeasure(scene, geom, plan, background, floor, settings)
+    meas = _RegionMeasure(scene, geom, plan, background, floor, settings, stack.dtype)
     n = len(stack)
     keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "cluster_size")
     todo = np.zeros(n, bool)

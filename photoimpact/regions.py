@@ -34,7 +34,9 @@ list of its spans (optionally cut by a circle), clipped to the frame minus a
 one-pixel border so the G^2 stencil always has its neighbours. Consumers (G^2
 sums, bright-pixel counts) walk the spans, so only the region's pixels are ever
 touched; a boolean mask over the bounding box is made only on request
-(:class:`Region` unpacks as ``(rows, cols, mask)``).
+(:class:`Region` unpacks as ``(rows, cols, mask)``). The zones, which need no arc
+coordinate, are scan-converted as one polygon where the quads tile it (a convex
+nose): the same pixels in one run per row instead of one per quad.
 
 Polygons are scan-converted by hand because ``cv2.fillPoly`` also fills pixels
 the boundary merely touches (about half a pixel of dilation, ~10 % on a band one
@@ -167,6 +169,15 @@ def _strip_spans(pts, nrm, arc, cos_t, sin_t, com_u, com_r, d_in, d_out,
         base2 = bu * bu + br * br
         i0 = int(math.ceil(rmin))
         i1 = int(math.ceil(rmax)) - 1
+        if circ_mode == CIRCLE_KEEP_INSIDE:
+            # only the circle's rows and columns can keep pixels (a row beyond it
+            # keeps none; one pixel of slack either side, the test below decides)
+            i0 = max(i0, int(math.floor(circ_r - circ_rad)) - 1)
+            i1 = min(i1, int(math.ceil(circ_r + circ_rad)) + 1)
+            umin = min(min(qu[k, 0], qu[k, 1]), min(qu[k, 2], qu[k, 3]))
+            umax = max(max(qu[k, 0], qu[k, 1]), max(qu[k, 2], qu[k, 3]))
+            if umax < circ_u - circ_rad - 1.0 or umin > circ_u + circ_rad + 1.0:
+                continue
         for i in range(i0, i1 + 1):
             y = float(i)
             m = 0
@@ -186,49 +197,72 @@ def _strip_spans(pts, nrm, arc, cos_t, sin_t, com_u, com_r, d_in, d_out,
             jb = int(math.ceil(xb)) - 1
             if jb < ja:
                 continue
-            # circle cut: pieces [ja, jb] kept
-            pa0, pb0, pa1, pb1 = ja, jb, 1, 0          # second piece empty
-            if circ_mode != 0:
-                dy = y - circ_r
-                h2 = rad2 - dy * dy
-                if h2 >= 0:
-                    hw = math.sqrt(h2)
-                    ca = int(math.ceil(circ_u - hw))      # inside: ca..cb
-                    cb = int(math.floor(circ_u + hw))
-                else:
-                    ca, cb = 1, 0
-                if circ_mode == 1:
-                    pa0, pb0 = max(ja, ca), min(jb, cb)
-                else:
-                    if cb < ca or cb < ja or ca > jb:
-                        pass
-                    else:
-                        pa0, pb0 = ja, ca - 1
-                        pa1, pb1 = cb + 1, jb
-            for piece in range(2):
-                a_ = pa0 if piece == 0 else pa1
-                b_ = pb0 if piece == 0 else pb1
-                if b_ < a_:
-                    continue
-                n_full += b_ - a_ + 1
-                if i < row_lo or i > row_hi:
-                    continue
-                a_ = max(a_, col_lo)
-                b_ = min(b_, col_hi)
-                if b_ < a_:
-                    continue
-                out[n, 0] = i
-                out[n, 1] = a_
-                out[n, 2] = b_
-                if base2 > 0:
-                    out[n, 3] = ((0.0 - au) * bu + (y - ar) * br) / base2
-                    out[n, 4] = bu / base2
-                else:
-                    out[n, 3] = 0.0
-                    out[n, 4] = 0.0
-                out[n, 5] = s_start[k]
-                out[n, 6] = s_end[k]
-                n += 1
+            if base2 > 0:
+                t0 = ((0.0 - au) * bu + (y - ar) * br) / base2
+                dt = bu / base2
+            else:
+                t0 = 0.0
+                dt = 0.0
+            n, n_full = _emit_row(out, n, n_full, i, ja, jb, t0, dt, s_start[k], s_end[k],
+                                  circ_u, circ_r, rad2, circ_mode, row_lo, row_hi, col_lo,
+                                  col_hi)
+    box, n_px = _spans_box(out, n)
+    return out[:n], n_full, box, n_px
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _emit_row(out, n, n_full, i, ja, jb, t0, dt, s0, s1, circ_u, circ_r, rad2, circ_mode,
+              row_lo, row_hi, col_lo, col_hi):
+    """Append the run ``[ja, jb]`` of row ``i``, cut by the circle and clipped, to ``out``.
+
+    Returns the new span count and the new pixel count before clipping.
+    """
+    y = float(i)
+    # circle cut: pieces [ja, jb] kept
+    pa0, pb0, pa1, pb1 = ja, jb, 1, 0          # second piece empty
+    if circ_mode != 0:
+        dy = y - circ_r
+        h2 = rad2 - dy * dy
+        if h2 >= 0:
+            hw = math.sqrt(h2)
+            ca = int(math.ceil(circ_u - hw))      # inside: ca..cb
+            cb = int(math.floor(circ_u + hw))
+        else:
+            ca, cb = 1, 0
+        if circ_mode == 1:
+            pa0, pb0 = max(ja, ca), min(jb, cb)
+        else:
+            if cb < ca or cb < ja or ca > jb:
+                pass
+            else:
+                pa0, pb0 = ja, ca - 1
+                pa1, pb1 = cb + 1, jb
+    for piece in range(2):
+        a_ = pa0 if piece == 0 else pa1
+        b_ = pb0 if piece == 0 else pb1
+        if b_ < a_:
+            continue
+        n_full += b_ - a_ + 1
+        if i < row_lo or i > row_hi:
+            continue
+        a_ = max(a_, col_lo)
+        b_ = min(b_, col_hi)
+        if b_ < a_:
+            continue
+        out[n, 0] = i
+        out[n, 1] = a_
+        out[n, 2] = b_
+        out[n, 3] = t0
+        out[n, 4] = dt
+        out[n, 5] = s0
+        out[n, 6] = s1
+        n += 1
+    return n, n_full
+
+
+@njit(cache=True, nogil=True)
+def _spans_box(out, n):
+    """Bounding box ``r0, r1, c0, c1`` (half-open; zeros when empty) and pixels of ``out[:n]``."""
     box = np.zeros(4, np.int64)
     n_px = 0
     if n > 0:
@@ -239,6 +273,98 @@ def _strip_spans(pts, nrm, arc, cos_t, sin_t, com_u, com_r, d_in, d_out,
             box[2] = min(box[2], int(out[q, 1]))
             box[3] = max(box[3], int(out[q, 2]) + 1)
             n_px += int(out[q, 2] - out[q, 1]) + 1
+    return box, n_px
+
+
+@njit(cache=True, nogil=True)
+def _strip_polygon_spans(pts, nrm, cos_t, sin_t, com_u, com_r, d_in, d_out,
+                         circ_u, circ_r, circ_rad, circ_mode, row_lo, row_hi, col_lo, col_hi):
+    """The pixels of :func:`_strip_spans`, scan-converted as one polygon (no arc coordinate).
+
+    Where the strip's quads tile it (an outline that turns one way only, offsets
+    outward: :attr:`_Strip.convex`), their union is the polygon of the inner
+    offset curve and the outer one reversed. Its edges are the quads' outer edges,
+    with the same end points in the same order, so every row crosses them at the
+    same abscissae and the same half-open rule keeps the same pixels; but a row
+    gets one run per crossing pair instead of one per quad (the rounded tip's fan
+    of ~30 wedges made the cluster zone ~5,000 runs, now ~300). The arc fields
+    are NaN (``s0``, ``s1``): the zones need none, and the tip's comes from its
+    angle.
+
+    Returns
+    -------
+    As :func:`_strip_spans`.
+    """
+    k_v = pts.shape[0]
+    nv = 2 * k_v
+    pu = np.empty(nv)
+    pr = np.empty(nv)
+    for v in range(nv):
+        idx = v if v < k_v else nv - 1 - v
+        dist = d_in if v < k_v else d_out
+        bx = pts[idx, 0] + dist * nrm[idx, 0]
+        bz = pts[idx, 1] + dist * nrm[idx, 1]
+        pu[v] = com_u + bx * cos_t + bz * sin_t
+        pr[v] = com_r - bx * sin_t + bz * cos_t
+    rmin = pr[0]
+    rmax = pr[0]
+    for v in range(1, nv):
+        rmin = min(rmin, pr[v])
+        rmax = max(rmax, pr[v])
+    i0 = int(math.ceil(rmin))
+    i1 = int(math.ceil(rmax)) - 1
+    if circ_mode == CIRCLE_KEEP_INSIDE:
+        i0 = max(i0, int(math.floor(circ_r - circ_rad)) - 1)
+        i1 = min(i1, int(math.ceil(circ_r + circ_rad)) + 1)
+    n_rows = max(i1 - i0 + 1, 0)
+    # crossings of each row: counted, then filled (edge v -> v + 1 crosses row y when
+    # y1 <= y < y2 or y2 <= y < y1, as in the quads)
+    start = np.zeros(n_rows + 1, np.int64)
+    for v in range(nv):
+        y1, y2 = pr[v], pr[(v + 1) % nv]
+        if y1 == y2:
+            continue
+        a = max(int(math.ceil(min(y1, y2))), i0)
+        b = min(int(math.ceil(max(y1, y2))) - 1, i1)
+        for i in range(a, b + 1):
+            start[i - i0 + 1] += 1
+    for q in range(n_rows):
+        start[q + 1] += start[q]
+    xs = np.empty(max(start[n_rows], 1))
+    fill = start[:n_rows].copy()
+    for v in range(nv):
+        y1, y2 = pr[v], pr[(v + 1) % nv]
+        if y1 == y2:
+            continue
+        x1, x2 = pu[v], pu[(v + 1) % nv]
+        a = max(int(math.ceil(min(y1, y2))), i0)
+        b = min(int(math.ceil(max(y1, y2))) - 1, i1)
+        for i in range(a, b + 1):
+            y = float(i)
+            xs[fill[i - i0]] = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+            fill[i - i0] += 1
+    out = np.empty((max(start[n_rows], 1), SPAN_FIELDS))
+    n = 0
+    n_full = 0
+    rad2 = circ_rad * circ_rad
+    for q in range(n_rows):
+        lo, hi = start[q], start[q + 1]
+        for p in range(lo + 1, hi):              # insertion sort: a few crossings a row
+            x = xs[p]
+            t = p - 1
+            while t >= lo and xs[t] > x:
+                xs[t + 1] = xs[t]
+                t -= 1
+            xs[t + 1] = x
+        for p in range(lo, hi - 1, 2):
+            ja = int(math.ceil(xs[p]))
+            jb = int(math.ceil(xs[p + 1])) - 1
+            if jb < ja:
+                continue
+            n, n_full = _emit_row(out, n, n_full, i0 + q, ja, jb, 0.0, 0.0, np.nan, np.nan,
+                                  circ_u, circ_r, rad2, circ_mode, row_lo, row_hi, col_lo,
+                                  col_hi)
+    box, n_px = _spans_box(out, n)
     return out[:n], n_full, box, n_px
 
 
@@ -361,11 +487,41 @@ class _Strip:
         idx = np.clip(np.searchsorted(cum, centres, side="right") - 1, 0, len(nrm) - 1)
         #: outward normal at 1-px arc bins, body frame
         self.bin_normals = nrm[idx]
+        #: the outline turns one way only, so that its outward normals diverge: the
+        #: strip's quads then tile it for any outward offsets, and it can be
+        #: scan-converted as one polygon (:func:`_strip_polygon_spans`)
+        self.convex = _normals_diverge(self.normals)
 
-    def spans(self, cos_t, sin_t, com_u, com_r, d_in, d_out, circle, clip):
-        """Spans of the strip between offsets ``d_in`` and ``d_out`` (see ``_strip_spans``)."""
+    def spans(self, cos_t, sin_t, com_u, com_r, d_in, d_out, circle, clip, arc=True):
+        """Spans of the strip between offsets ``d_in`` and ``d_out`` (see ``_strip_spans``).
+
+        ``arc=False``: the spans need no arc coordinate, so a convex strip offset
+        outwards is scan-converted as one polygon (the same pixels in far fewer runs).
+        """
+        if not arc and self.convex and d_in >= 0 and d_out >= d_in:
+            return _strip_polygon_spans(self.pts, self.normals, cos_t, sin_t, com_u, com_r,
+                                        float(d_in), float(d_out), *circle, *clip)
         return _strip_spans(self.pts, self.normals, self.arc, cos_t, sin_t, com_u, com_r,
                             float(d_in), float(d_out), *circle, *clip)
+
+
+#: Tolerance on the turn of consecutive offset directions [rad] for a strip to count as
+#: turning one way (straight runs turn by rounding error only).
+CONVEX_TURN_TOLERANCE_RAD = 1.0e-9
+
+
+def _normals_diverge(normals: np.ndarray) -> bool:
+    """True when consecutive offset directions turn one way, the way that makes them diverge.
+
+    With the outline's orientation (normals ``(-t_r, t_u)`` of the tangent ``t``),
+    normals that turn clockwise (negative cross products) point away from the
+    centre of curvature, so the outward offsets of the outline never cross; the
+    total turn must stay below a full turn.
+    """
+    a, b = normals[:-1], normals[1:]
+    turn = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.sum(a * b, axis=1))
+    return bool(np.all(turn <= CONVEX_TURN_TOLERANCE_RAD)
+                and -turn.sum() < 2.0 * math.pi - CONVEX_TURN_TOLERANCE_RAD)
 
 
 class Region:
@@ -568,7 +724,8 @@ class RegionTemplate:
                                                          * self.tip_radius_px))
             elif name in ZONE_REGIONS:
                 depth = self.edge_px if name == "edge" else self.cluster_px
-                res = self.nose.spans(*frame, m, m + depth, (0.0, 0.0, 0.0, CIRCLE_NONE), clip)
+                res = self.nose.spans(*frame, m, m + depth, (0.0, 0.0, 0.0, CIRCLE_NONE), clip,
+                                      arc=False)
                 out[name] = Region(name, *res)
             else:
                 raise ValueError(f"unknown region {name!r} (expected one of {ALL_REGIONS})")

@@ -77,7 +77,35 @@ def _measure(d):
         m_per_px=scene.camera.m_per_px, grain_diameter_m=scene.bed.grain_diameter_m,
         background=bg, bright_threshold=scene.photoelastic.bright_threshold,
         surface_row=scene.bed.surface_row)
+    _check_counts_against_the_bright_mask(scene, frames[sel][::9], truth[sel][::9], bg)
     return sizes, truth[sel]
+
+
+def _check_counts_against_the_bright_mask(scene, frames, truth, bg):
+    """count_zones counts what bright_mask and the placed zones count, pixel for pixel."""
+    from photoimpact.stages.clusters import count_zones
+    from photoimpact.stages.flatten import bright_mask
+
+    geom = IntruderGeometry(scene.intruder)
+    pose = [truth[c].to_numpy() for c in ("u_com_px", "r_com_px", "theta_rad")]
+    kw = dict(geom=geom, m_per_px=scene.camera.m_per_px,
+              grain_diameter_m=scene.bed.grain_diameter_m, background=bg,
+              bright_threshold=scene.photoelastic.bright_threshold,
+              surface_row=scene.bed.surface_row)
+    counts = count_zones(frames, *pose, **kw)                      # integer levels
+    assert frames.dtype == np.uint16
+    assert all(np.array_equal(a, b) for a, b in
+               zip(counts, count_zones(frames.astype(np.float32), *pose, **kw)))
+    for k in range(len(frames)):
+        regs = regions_for_frame(geom, pose[0][k], pose[1][k], pose[2][k],
+                                 scene.camera.m_per_px, scene.bed.grain_diameter_m,
+                                 frames.shape[1:], names=["edge", "cluster"],
+                                 surface_row=scene.bed.surface_row)
+        rows, cols = union_window(regs, frames.shape[1:], halo=0)
+        bright = bright_mask(frames[k], bg, scene.photoelastic.bright_threshold, rows, cols)
+        origin = (rows.start, cols.start)
+        assert counts[0][k] == regs["cluster"].count(bright, origin)
+        assert counts[1][k] == regs["edge"].count(bright, origin)
 
 
 @pytest.mark.parametrize("chain_mean_length", [6.0, 14.0])

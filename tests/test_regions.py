@@ -193,3 +193,47 @@ def test_bright_intruders_get_a_wider_margin():
     from photoimpact.regions import BRIGHT_INTRUDER_MARGIN_PX, default_margin_px
     assert default_margin_px("dark") == DEFAULT_MARGIN_PX
     assert default_margin_px("bright") == BRIGHT_INTRUDER_MARGIN_PX > DEFAULT_MARGIN_PX
+
+
+def test_zone_polygon_scan_keeps_exactly_the_quads_pixels(paper_triangle, paper_ellipse):
+    """The zones' one-polygon scan gives the pixels of the strip's quads, none twice."""
+    from photoimpact.regions import (CIRCLE_KEEP_INSIDE, CIRCLE_NONE, _Strip,
+                                     _strip_polygon_spans, _strip_spans, region_template)
+
+    def mask(spans):                  # pixels counted as often as the spans hold them
+        m = np.zeros((FRAME[0], FRAME[1] + 1), np.int32)
+        rows, j0, j1 = spans[:, :3].astype(int).T
+        np.add.at(m, (rows, j0), 1)
+        np.add.at(m, (rows, j1 + 1), -1)
+        return np.cumsum(m, axis=1)[:, :-1]
+
+    rng = np.random.default_rng(3)
+    for geom in (paper_triangle(1.5), paper_triangle(0.0), paper_ellipse(0.05)):
+        tpl = region_template(geom, M_PER_PX, GRAIN_M, DEFAULT_MARGIN_PX)
+        nose = tpl.nose
+        assert nose.convex
+        for _ in range(12):
+            u, r, th = rng.uniform(-30, 290), rng.uniform(-60, 620), rng.uniform(-0.6, 0.6)
+            c, s = math.cos(th), math.sin(th)
+            clip = (int(rng.integers(1, 120)), FRAME[0] - 2, 1, FRAME[1] - 2)
+            for d_out, circle in ((tpl.edge_px, (0.0, 0.0, 0.0, CIRCLE_NONE)),
+                                  (tpl.cluster_px, (0.0, 0.0, 0.0, CIRCLE_NONE)),
+                                  (2 * D_PX, (u, r + 40.0, D_PX, CIRCLE_KEEP_INSIDE))):
+                args = (c, s, u, r, 1.5, 1.5 + d_out, *circle, *clip)
+                quads = _strip_spans(nose.pts, nose.normals, nose.arc, *args)
+                poly = _strip_polygon_spans(nose.pts, nose.normals, *args)
+                mq, mp = mask(quads[0]), mask(poly[0])
+                assert mq.max() <= 1 and mp.max() <= 1
+                assert np.array_equal(mq, mp)
+                assert quads[1:2] + quads[3:] == poly[1:2] + poly[3:]     # n_full, n_px
+                assert np.array_equal(quads[2], poly[2])                   # box
+                assert len(poly[0]) <= len(quads[0])
+    # an arc run one way has its normals pointing away from its centre, run the other
+    # way towards it (a concave piece of outline): that one is left to the quads
+    t = np.linspace(0.2, 1.0, 12)
+    arc = 50.0 * np.stack([np.cos(t), np.sin(t)], axis=1)
+    strips = [_Strip(arc), _Strip(arc[::-1])]
+    for st in strips:
+        centre_side = np.sum(st.normals * -st.pts, axis=1)      # > 0: towards the centre
+        assert st.convex == bool(np.all(centre_side < 0))
+    assert strips[0].convex != strips[1].convex

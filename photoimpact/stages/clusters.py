@@ -13,6 +13,17 @@ grain of every chain touching the nose, so the ratio counts grains per chain.
 The paper's minimum of 50 bright edge pixels is one grain's worth at ~10 px per
 grain diameter; :func:`min_edge_px` scales it with the resolution, as the area of a
 grain in pixels.
+
+Speed
+-----
+:func:`count_zones` places both zones on every frame of a chunk and counts their
+bright pixels in one compiled pass: the zones are scan-converted as one polygon
+each (:func:`photoimpact.regions._strip_polygon_spans`: one run per row, where
+the strip's quads of the rounded tip gave ~5,000), and for integer frames the
+bright test ``frame > static + threshold * illumination`` is made against a
+precomputed integer level (:func:`bright_levels`; exact, since an integer exceeds a
+real number exactly when it exceeds its floor), so each pixel costs one load of
+the frame and one of the level.
 """
 
 from __future__ import annotations
@@ -20,6 +31,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
+
+from ..regions import (CIRCLE_NONE, _strip_polygon_spans, _strip_spans, default_margin_px,
+                       region_template)
+from .g2 import _bright_on_spans
 
 #: Bright edge pixels a frame needs to qualify, at the paper's resolution (Sec. II A).
 PAPER_MIN_EDGE_PX = 50.0
@@ -138,14 +154,12 @@ def frame_cluster_sizes(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     -------
     ndarray
     """
-    from .g2 import measure_chunk
-
     mn = min_edge_px(grain_diameter_m, m_per_px) if min_edge is None else float(min_edge)
-    m = measure_chunk(np.asarray(frames), u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
-                      grain_diameter_m=grain_diameter_m, background=background,
-                      bright_threshold=bright_threshold, surface_row=surface_row,
-                      margin_px=margin_px)
-    return sizes_from_counts(m["n_bright_cluster"], m["n_bright_edge"], mn)
+    n_cluster, n_edge = count_zones(np.asarray(frames), u_px, r_px, theta_rad, geom=geom,
+                                    m_per_px=m_per_px, grain_diameter_m=grain_diameter_m,
+                                    background=background, bright_threshold=bright_threshold,
+                                    surface_row=surface_row, margin_px=margin_px)
+    return sizes_from_counts(n_cluster, n_edge, mn)
 
 
 def sizes_from_counts(n_cluster, n_edge, min_edge: float) -> np.ndarray:
@@ -169,3 +183,165 @@ def sizes_from_counts(n_cluster, n_edge, min_edge: float) -> np.ndarray:
     out = np.full(nc.shape, np.nan)
     out[ok] = nc[ok] / ne[ok]
     return out
+
+
+# --------------------------------------------------------------------------- compiled pass
+
+#: Integer frames whose bright test goes through an integer level (:func:`bright_levels`):
+#: at most 16 bits, so that every pixel value compares exactly with an int32 level.
+LEVEL_MAX_ITEMSIZE = 2
+_INT32_LO, _INT32_HI = -2.0 ** 31, 2.0 ** 31 - 1.0
+
+
+@njit(cache=True, nogil=True)
+def _levels_kernel(static, illum, thr, out):
+    h, w = static.shape
+    for i in range(h):
+        for j in range(w):
+            t = static[i, j] + thr * illum[i, j]      # flatten's bright test, in float32
+            if t != t:
+                out[i, j] = 2 ** 31 - 1               # NaN: never bright
+            else:
+                out[i, j] = int(math.floor(min(max(t, _INT32_LO), _INT32_HI)))
+
+
+def bright_levels(background, bright_threshold: float) -> np.ndarray:
+    """Integer bright levels: an integer pixel ``f`` is bright exactly when ``f > level``.
+
+    ``level = floor(static + threshold * illumination)``, evaluated in float32 as
+    :func:`photoimpact.stages.flatten.bright_mask` does (an integer exceeds a
+    real number exactly when it exceeds its floor), clipped to int32.
+
+    Parameters
+    ----------
+    background : photoimpact.stages.flatten.Background
+    bright_threshold : float
+        ``photoelastic.bright_threshold``.
+
+    Returns
+    -------
+    ndarray (H, W) int32
+    """
+    out = np.empty(background.static.shape, np.int32)
+    _levels_kernel(background.static, background.illumination, np.float32(bright_threshold),
+                   out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _count_above(frames, k, spans, level):
+    """Pixels of frame ``k`` on the spans above their integer level."""
+    n = 0
+    for q in range(spans.shape[0]):
+        i = int(spans[q, 0])
+        f = frames[k, i]
+        lv = level[i]
+        for j in range(int(spans[q, 1]), int(spans[q, 2]) + 1):
+            n += f[j] > lv[j]
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _zone_spans(pts, nrm, arc, polygon, c, s, u, r, d_in, d_out, clip):
+    if polygon:
+        return _strip_polygon_spans(pts, nrm, c, s, u, r, d_in, d_out, 0.0, 0.0, 0.0,
+                                    CIRCLE_NONE, clip[0], clip[1], clip[2], clip[3])
+    return _strip_spans(pts, nrm, arc, c, s, u, r, d_in, d_out, 0.0, 0.0, 0.0, CIRCLE_NONE,
+                        clip[0], clip[1], clip[2], clip[3])
+
+
+@njit(cache=True, nogil=True)
+def _zones_kernel(frames, u, r, th, pts, nrm, arc, polygon, margin, edge_depth, cluster_depth,
+                  clip, level, use_level, static, illum, thr, min_edge, out):
+    """Bright pixels of the cluster (``out[k, 0]``) and edge (``out[k, 1]``) zones of each frame.
+
+    NaN where not measured; with ``min_edge >= 0`` the cluster zone is built and
+    counted only on frames whose edge zone has at least ``min_edge`` (and at least
+    one) bright pixels.
+    """
+    for k in range(u.shape[0]):
+        out[k, 0] = np.nan
+        out[k, 1] = np.nan
+        if not (math.isfinite(u[k]) and math.isfinite(r[k]) and math.isfinite(th[k])):
+            continue
+        c, s = math.cos(th[k]), math.sin(th[k])
+        se, fe, be, npe = _zone_spans(pts, nrm, arc, polygon, c, s, u[k], r[k], margin,
+                                      margin + edge_depth, clip)
+        n_edge = 0
+        if npe:
+            n_edge = (_count_above(frames, k, se, level) if use_level
+                      else _bright_on_spans(frames, k, se, static, illum, thr))
+        if min_edge >= 0 and (n_edge < min_edge or n_edge == 0):
+            out[k, 1] = n_edge        # does not qualify: the cluster zone is not needed
+            continue
+        sc, fc, bc, npc = _zone_spans(pts, nrm, arc, polygon, c, s, u[k], r[k], margin,
+                                      margin + cluster_depth, clip)
+        if npe or npc:
+            n_cl = 0
+            if npc:
+                n_cl = (_count_above(frames, k, sc, level) if use_level
+                        else _bright_on_spans(frames, k, sc, static, illum, thr))
+            out[k, 0] = n_cl
+            out[k, 1] = n_edge
+
+
+def count_zones(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
+                grain_diameter_m: float, background, bright_threshold: float,
+                surface_row: float | None = None, margin_px: float | None = None,
+                min_edge_px: float | None = None, levels: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Bright pixels of the cluster and edge zones of a chunk of frames, in one compiled pass.
+
+    The zones are those of :meth:`photoimpact.regions.RegionTemplate.place` and a
+    pixel is bright as in :func:`photoimpact.stages.flatten.bright_mask` (the
+    tests check both, pixel for pixel).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n, H, W)
+    u_px, r_px, theta_rad : array_like (n,)
+        Pose of each frame (NaN: nothing measured).
+    geom : IntruderGeometry
+    m_per_px, grain_diameter_m : float
+        Scale [m/px] and mean grain diameter [m].
+    background : photoimpact.stages.flatten.Background
+    bright_threshold : float
+        ``photoelastic.bright_threshold``.
+    surface_row : float, optional
+        Bed surface row: zone pixels above the bed are left out.
+    margin_px : float, optional
+        Gap between the outline and the zones (default: the appearance's).
+    min_edge_px : float, optional
+        Only frames with at least this many bright edge pixels get the cluster zone
+        (the others get NaN there); default every frame.
+    levels : ndarray (H, W) int32, optional
+        :func:`bright_levels` of this background and threshold, when the caller
+        keeps them from chunk to chunk (integer frames only).
+
+    Returns
+    -------
+    n_cluster, n_edge : ndarray (n,)
+        NaN where not measured.
+    """
+    frames = np.ascontiguousarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
+    n, h, w = frames.shape
+    if margin_px is None:
+        margin_px = default_margin_px(geom.intruder.appearance)
+    tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
+    use_level = frames.dtype.kind in "iu" and frames.dtype.itemsize <= LEVEL_MAX_ITEMSIZE
+    if use_level and levels is None:
+        levels = bright_levels(background, bright_threshold)
+    top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
+    clip = np.array([top, h - 2, 1, w - 2], np.int64)
+    nose = tpl.nose
+    out = np.empty((n, 2))
+    _zones_kernel(frames, np.asarray(u_px, float), np.asarray(r_px, float),
+                  np.asarray(theta_rad, float), nose.pts, nose.normals, nose.arc,
+                  bool(nose.convex and tpl.margin_px >= 0), float(tpl.margin_px),
+                  float(tpl.edge_px), float(tpl.cluster_px), clip,
+                  levels if use_level else np.zeros((1, 1), np.int32), use_level,
+                  background.static, background.illumination, np.float32(bright_threshold),
+                  -1.0 if min_edge_px is None else float(min_edge_px), out)
+    return out[:, 0].copy(), out[:, 1].copy()
