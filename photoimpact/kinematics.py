@@ -258,30 +258,64 @@ def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
     return origin, n_fit, c
 
 
-def _knot_design(y, left, right, knot, n_left, n_right, scale, degree):
-    """Design matrix and data of the C1-knot model (``n_left``/``n_right`` samples a side)."""
-    il = np.arange(max(left[0], left[1] - n_left), left[1])
-    ir = np.arange(right[0], min(right[1], right[0] + n_right))
-    x = (np.concatenate([il, ir]) - knot) / scale
-    isl = np.concatenate([np.ones(len(il), bool), np.zeros(len(ir), bool)])
-    cols, slots = [np.ones_like(x), x], [(0, 0), (0, 1)]
-    for side, n_side in ((True, len(il)), (False, len(ir))):
-        for k in range(2, min(degree, n_side - 1) + 1):
-            cols.append(np.where(isl == side, x ** k, 0.0))
-            slots.append((0 if side else 1, k))
-    return np.stack(cols, axis=1), y[np.concatenate([il, ir])], slots
+class _KnotMoments:
+    """Power sums of the samples on both sides of a break, nearest the break first.
 
+    The C1-knot model's normal equations for any window (the ``n`` samples nearest
+    the break on a side) are sums of ``x^p`` and ``x^p y`` over the window, so the
+    running sums over the longest window give every shorter window's in O(1): the
+    Lepski search of :func:`_knot_fit` solves eleven 6 x 6 systems instead of eleven
+    least-squares problems of up to ~3,000 rows (with ``x`` within [-1, 1] and
+    degree 3 the normal equations lose nothing: condition ~1e5).
+    """
 
-def _knot_solve(y, left, right, knot, n_left, n_right, scale, degree, noise):
-    A, b, slots = _knot_design(y, left, right, knot, n_left, n_right, scale, degree)
-    if A.shape[0] <= A.shape[1]:
-        return None
-    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
-    se = 0.0
-    if np.isfinite(noise) and noise > 0:
-        cov = np.linalg.pinv(A.T @ A)
-        se = noise * math.sqrt(max(cov[1, 1], 0.0)) / scale
-    return coef, slots, coef[1] / scale, se
+    def __init__(self, y, left, right, knot, n_max, scale, degree):
+        self.degree = degree
+        self.sides = []
+        powers = np.arange(2 * degree + 1)
+        for idx in (np.arange(left[1] - 1, max(left[0], left[1] - n_max) - 1, -1),
+                    np.arange(right[0], min(right[1], right[0] + n_max))):
+            x = (idx - knot) / scale
+            xp = x[:, None] ** powers
+            self.sides.append((np.cumsum(xp, axis=0),
+                               np.cumsum(xp[:, :degree + 1] * y[idx][:, None], axis=0)))
+
+    def solve(self, n_left, n_right, noise):
+        """Coefficients, their slots, the slope at the knot [1/scale] and its standard error.
+
+        ``None`` when the window has no more samples than the model has coefficients.
+        """
+        powers = [0, 1]
+        on = [[True, True], [True, True]]         # [side][column]: the column lives there
+        sums = []
+        n_rows = 0
+        for side, n_want in enumerate((n_left, n_right)):
+            sxx, sxy = self.sides[side]
+            m = min(int(n_want), len(sxx))
+            n_rows += m
+            sums.append((sxx[m - 1], sxy[m - 1]) if m > 0 else
+                        (np.zeros(sxx.shape[1]), np.zeros(sxy.shape[1])))
+            for k in range(2, min(self.degree, m - 1) + 1):
+                powers.append(k)
+                on[side].append(True)
+                on[1 - side].append(False)
+        if n_rows <= len(powers):
+            return None
+        pw = np.array(powers)
+        mat = np.zeros((len(pw), len(pw)))
+        vec = np.zeros(len(pw))
+        for side in (0, 1):
+            mask = np.array(on[side])
+            mat += np.where(mask[:, None] & mask[None, :], sums[side][0][pw[:, None] + pw], 0.0)
+            vec += np.where(mask, sums[side][1][pw], 0.0)
+        cov = np.linalg.inv(mat)
+        coef = cov @ vec
+        se = 0.0
+        if np.isfinite(noise) and noise > 0:
+            se = noise * math.sqrt(max(cov[1, 1], 0.0))
+        basis = list(zip(powers, [None, None] + [0 if o else 1 for o in on[0][2:]]))
+        slots = [(0, 0), (0, 1)] + [(side, k) for k, side in basis[2:]]
+        return coef, slots, coef[1], se
 
 
 def _lepski(fits):
@@ -319,12 +353,21 @@ def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot
     """
     ns = [max(MIN_END_SAMPLES, int(round(f * n_fit))) for f in KNOT_WINDOW_FRACTIONS]
     n_left, n_right = ns[0], ns[0]
+    moments = _KnotMoments(y, left, right, knot, max(ns), n_fit, degree)
+
+    def solve(nl, nr):
+        res = moments.solve(nl, nr, noise)
+        if res is None:
+            return None
+        coef, slots, slope, se = res
+        return coef, slots, slope / n_fit, se / n_fit
+
     if np.isfinite(noise) and noise > 0:
         for side in ("right", "left"):
             fits = []
             for n in ns:
                 nl, nr = (n_left, n) if side == "right" else (n, n_right)
-                res = _knot_solve(y, left, right, knot, nl, nr, n_fit, degree, noise)
+                res = solve(nl, nr)
                 if res is not None:
                     fits.append((n,) + res)
             if len(fits) > 1:
@@ -333,7 +376,7 @@ def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot
                     n_right = pick
                 else:
                     n_left = pick
-    res = _knot_solve(y, left, right, knot, n_left, n_right, n_fit, degree, noise)
+    res = solve(n_left, n_right)
     coef, slots = res[0], res[1]
     out = np.zeros((2, degree + 1))
     for (side, k), c in zip(slots, coef):
