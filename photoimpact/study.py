@@ -20,7 +20,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
@@ -227,6 +227,19 @@ def _num(text: str, scale: float = 1.0, fmt: str = ".3g") -> str:
     return f"{v * scale:{fmt}}" if v == v else "—"
 
 
+#: The figures of the paper's two main results, shown first in the report, with captions.
+MAIN_FIGURES = {
+    "h0_vs_I.png": "Collisional drag against the shape factor I: the sides' photoelastic drag "
+                   "of the triangles and h0 of the smooth noses fall on one line through the "
+                   "origin, h0 = B0 I (Clark et al. Fig. 9b); B0 is its slope.",
+    "gamma_lambda.png": "Top: the model's rotational instability Γ(s), with and without the tip. "
+                        "Bottom: the growth rate λ+ of the tilt with depth, measured per "
+                        "trajectory (error bars: fit error) and per intruder (mean ± standard "
+                        "error), against the model's λ+ with and without the tip, from the "
+                        "measured B0 and tip law — no free parameter (Clark et al. Fig. 12).",
+}
+
+
 def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: float,
                  n_failed: int = 0) -> Path:
     """Write ``OUT/report.md``: what was run, the summary table, the model constants, figures."""
@@ -263,10 +276,19 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
     if truth:
         lines += ["", "## Synthetic ground truth (for validation; the pipeline never reads it)", "",
                   truth]
+        checks = truth_checks(out, report.result)
+        if checks:
+            lines += ["", truth_table(checks)]
     figs = sorted(p.name for p in fit_dir.glob("*.png"))
-    if figs:
-        lines += ["", "## Figures", ""]
-        for f in figs:
+    main = [f for f in MAIN_FIGURES if f in figs]
+    if main:
+        lines += ["", "## The paper's two main results", ""]
+        for f in main:
+            lines += [f"![{f}](fit/{f})", "", MAIN_FIGURES[f], ""]
+    rest = [f for f in figs if f not in MAIN_FIGURES]
+    if rest:
+        lines += ["", "## Other figures", ""]
+        for f in rest:
             lines += [f"![{f}](fit/{f})", ""]
     if report.problems:
         lines += ["", "## Runs left out", ""] + [f"- {p}" for p in report.problems]
@@ -277,6 +299,152 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
     path = out / "report.md"
     os.replace(tmp, path)
     return path
+
+
+@dataclass
+class TruthCheck:
+    """One group's fit against the synthetic world it was rendered from.
+
+    Attributes
+    ----------
+    group : str
+    h0_kg_m, h0_world_kg_m : float
+        Measured h0 and the world's (``world.json``).
+    lambda_measured_per_m, lambda_realised_per_m : float
+        Group means over the trajectories measured on video: the video's lambda+ and
+        the same fit (same window rules, same h0, f(z) and Gamma) applied to the
+        trajectory's true tilt and depth (``truth.csv``).
+    lambda_model_per_m, lambda_model_world_per_m : float
+        The model's lambda+ with the measured constants (h0, B0, tip law) and with
+        the world's (its B0 and tip law, the model's h0).
+    n_lambda : int
+    runs : list of tuple
+        ``(run, measured, realised)`` per measured trajectory.
+    """
+
+    group: str
+    h0_kg_m: float
+    h0_world_kg_m: float
+    lambda_measured_per_m: float = float("nan")
+    lambda_realised_per_m: float = float("nan")
+    lambda_model_per_m: float = float("nan")
+    lambda_model_world_per_m: float = float("nan")
+    n_lambda: int = 0
+    runs: list = field(default_factory=list)
+
+
+def _truth_moving(path: Path):
+    """``t, z, theta, vz`` of a ``truth.csv`` from impact to rest (None if unreadable)."""
+    import numpy as np
+    import pandas as pd
+    try:
+        tab = pd.read_csv(path)
+    except (OSError, ValueError):
+        return None
+    need = ("t_s", "z_m", "theta_rad", "vz_m_s")
+    if any(c not in tab.columns for c in need):
+        return None
+    m = tab["t_s"].to_numpy() >= 0
+    if "at_rest" in tab.columns:
+        m &= tab["at_rest"].to_numpy() == 0
+    return tuple(np.asarray(tab[c].to_numpy(dtype=float)[m]) for c in need)
+
+
+def truth_checks(out: Path, result) -> list[TruthCheck]:
+    """The fit of each group against the rendered stacks' truth (``truth.csv``, ``world.json``).
+
+    The realised growth rate of a trajectory is the fit of :mod:`photoimpact.fit`
+    applied to its *true* tilt against its true depth, with the group's measured
+    inputs (:func:`photoimpact.fit.compare.fit_run_rotation`): what the video would
+    give with a perfect tracker. The synthetic world's static force (110 N/m) grows
+    well above m g, so the model's lambda+ (which neglects that term) is not what
+    the trajectories realise; the video is checked against the realised rate.
+
+    Parameters
+    ----------
+    out : Path
+        Study folder (``stacks/<run>/truth.csv`` and ``world.json``).
+    result : FitResult
+
+    Returns
+    -------
+    list of TruthCheck
+        Groups with at least one readable world; empty when none.
+    """
+    import numpy as np
+
+    from .fit.compare import fit_run_rotation
+    from .model import ModelParameters, TipLaw, lambda_roots, predict
+
+    checks = []
+    for res in result.groups:
+        worlds = []
+        for run in res.group.runs:
+            w = out / "stacks" / Path(run.path).name / "world.json"
+            try:
+                worlds.append(json.loads(w.read_text()))
+            except (OSError, ValueError):
+                continue
+        if not worlds:
+            continue
+        world = worlds[0]
+        derived, par = world.get("derived", {}), world.get("parameters", {})
+        check = TruthCheck(res.name, res.force_law.h0_kg_m,
+                           float(derived.get("h0_kg_m", float("nan"))), runs=[])
+        try:
+            row = predict(res.group.geometry, ModelParameters(
+                b0_kg_m2=float(par["b0_kg_m2"]),
+                tip=TipLaw(float(par["tip_a_kg_m"]), float(par["tip_b"]))))
+            check.lambda_model_world_per_m = lambda_roots(row["h0_model_kg_m"],
+                                                          res.group.mass_kg,
+                                                          row["gamma_per_m2"])[0]
+        except (KeyError, TypeError, ValueError):
+            pass
+        check.lambda_model_per_m = res.lambda_model_per_m
+        for run in res.group.runs:
+            fit = res.rotation.get(run.name)
+            if fit is None or not fit.measured:
+                continue
+            cols = _truth_moving(out / "stacks" / Path(run.path).name / "truth.csv")
+            if cols is None:
+                continue
+            true = fit_run_rotation(res, result.params, *cols, v0_m_s=run.v0_m_s,
+                                    gravity_m_s2=run.gravity_m_s2)
+            check.runs.append((run.name, fit.lambda_plus_per_m, true.lambda_plus_per_m))
+        pairs = [(m, r) for _, m, r in check.runs if np.isfinite(r)]
+        if pairs:
+            check.lambda_measured_per_m = float(np.mean([m for m, _ in pairs]))
+            check.lambda_realised_per_m = float(np.mean([r for _, r in pairs]))
+            check.n_lambda = len(pairs)
+        checks.append(check)
+    return checks
+
+
+def truth_table(checks: list[TruthCheck]) -> str:
+    """Markdown table of :func:`truth_checks`."""
+    def pct(a, b):
+        return f"{100.0 * (a / b - 1.0):+.1f} %" if (a == a and b == b and b) else "—"
+
+    def num(x, fmt):
+        return format(x, fmt) if x == x else "—"
+
+    lines = ["| group | h0 [kg/m] | h0 world [kg/m] | error | λ+ measured [1/m] | "
+             "λ+ realised (truth, same fit) [1/m] | error | λ+ model, measured constants | "
+             "λ+ model, world's constants |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in checks:
+        lines.append(f"| {c.group} | {num(c.h0_kg_m, '.4f')} | {num(c.h0_world_kg_m, '.4f')} | "
+                     f"{pct(c.h0_kg_m, c.h0_world_kg_m)} | {num(c.lambda_measured_per_m, '.2f')}"
+                     f" ({c.n_lambda}) | {num(c.lambda_realised_per_m, '.2f')} | "
+                     f"{pct(c.lambda_measured_per_m, c.lambda_realised_per_m)} | "
+                     f"{num(c.lambda_model_per_m, '.2f')} | "
+                     f"{num(c.lambda_model_world_per_m, '.2f')} |")
+    lines += ["", "λ+ realised: the same fit applied to each measured trajectory's true tilt "
+              "and depth (`truth.csv`), averaged like the measured one (number of trajectories "
+              "in brackets). The world's static force grows to several m g late in a run, the "
+              "term the model's λ+ neglects, so realised and model rates differ by a few per "
+              "cent."]
+    return "\n".join(lines)
 
 
 def _synthetic_truth(out: Path, recipe: Recipe) -> str:

@@ -156,7 +156,12 @@ def log_text(result: FitResult, problems: list[str]) -> str:
                 zw = fit.z_m[fit.window]
                 text = (f"{r.name}: {run.name}: lambda+ = {fit.lambda_plus_per_m:.4g} ± "
                         f"{fit.lambda_err_per_m:.2g} 1/m over z = {zw.min():.3g}-{zw.max():.3g} m "
-                        f"({fit.n_points} points)")
+                        f"({fit.n_points} points, {fit.method.replace('_', '-')} fit")
+                if fit.method == "two_mode":
+                    text += (f", theta_0-/theta_0+ = {fit.mode_ratio:+.2f} at "
+                             f"z = {fit.z_ref_m:.3g} m; straight line over the window "
+                             f"{fit.line_lambda_per_m:.4g} 1/m")
+                text += ")"
                 if len(fit.error):
                     inside = fit.error[fit.window]
                     text += f", error estimate lambda'/lambda - 1 from {inside.min():+.2f} to " \

@@ -11,9 +11,11 @@ h0_vs_s.png           h0 of triangles against s: trajectories, photoelastic tota
                       sides and tip, with the model lines (Fig. 9a)
 h0_vs_I.png           drag against the shape factor I with the B0 line (Fig. 9b)
 gamma_lambda.png      Gamma(s) of the model with and without tip, and lambda+
-                      against s: measured points, model with and without tip (Fig. 12)
-ln_theta.png          ln|theta| against z with the fits, and the error estimate
-                      lambda'+/lambda+ - 1 against z / z_stop (Figs. 11, 13)
+                      against s: measured points with error bars, model with and
+                      without tip (Fig. 12)
+ln_theta.png          ln|theta| against z with the two-mode fits and their growing
+                      mode, and the error estimate lambda'+/lambda+ - 1 against
+                      z / z_stop (Figs. 10, 11a)
 ====================  ==========================================================
 """
 
@@ -190,14 +192,29 @@ def fig_h0_vs_s(result, writer, curves):
 
 
 def fig_h0_vs_I(result, writer):
-    fig, ax = plt.subplots(figsize=(6, 4.8))
+    """Drag against the shape factor I with the B0 line (Fig. 9b).
+
+    Open markers: what the B0 fit uses (the sides' photoelastic drag of triangles,
+    h0 of smooth noses). Filled markers: h0 from the trajectories with the measured
+    tip law taken off (triangles only), the same collapse from the kinematics alone.
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 5.2))
     use = [r for r in result.groups if r.b0_input_source]
     for i, r in enumerate(result.groups):
-        if not r.b0_input_source:
-            continue
         st = _style(i)
-        ax.errorbar([r.I_m], [r.b0_input_kg_m], yerr=[np.nan_to_num(r.b0_input_err_kg_m)],
-                    ls="none", mfc="none", label=f"{r.name} ({r.b0_input_source})", **st)
+        if r.b0_input_source:
+            ax.errorbar([r.I_m], [r.b0_input_kg_m], yerr=[np.nan_to_num(r.b0_input_err_kg_m)],
+                        ls="none", mfc="none", ms=7, capsize=2,
+                        label=f"{r.name} ({r.b0_input_source.replace('_', ' ')})", **st)
+        law = r.force_law
+        if r.group.intruder.shape == "triangle" and math.isfinite(law.h0_kg_m):
+            h_tip = (result.tip.law.h_tip_kg_m(r.group.slope)
+                     if (r.group.intruder.has_tip and result.tip is not None) else 0.0)
+            ax.errorbar([r.I_m], [law.h0_kg_m - h_tip], yerr=[np.nan_to_num(law.h0_err_kg_m)],
+                        ls="none", ms=4, color=st["color"], marker=st["marker"])
+    if any(r.group.intruder.shape == "triangle" for r in result.groups):
+        ax.plot([], [], "k^", ms=4, ls="none",
+                label="filled: h0 from trajectories − tip law (triangles)")
     if result.tip is not None:
         ax.axhline(result.tip.a, color="k", ls=":", lw=1,
                    label=f"tip drag asymptote a = {result.tip.a:.3g} kg/m")
@@ -205,83 +222,114 @@ def fig_h0_vs_I(result, writer):
     if use and math.isfinite(b0.value):
         x = np.linspace(0.0, 1.1 * max(r.I_m for r in use), 50)
         ax.plot(x, b0.value * x, "k-",
-                label=f"B0 = {b0.value:.3g} ± {b0.stderr:.2g} kg/m² ({b0.n_groups} groups)")
+                label=f"h0 = B0 I, B0 = {b0.value:.3g} ± {b0.stderr:.2g} kg/m² "
+                      f"({b0.n_groups} groups)")
     ax.set_xlim(left=0)
     ax.set_ylim(bottom=0)
     ax.set_xlabel("shape factor I [m]")
-    ax.set_ylabel("collisional drag h0 (sides for triangles) [kg/m]")
+    ax.set_ylabel("collisional drag (sides for triangles) [kg/m]")
+    ax.set_title("collapse of the collisional drag on h0 = B0 I", fontsize=9)
     ax.grid(alpha=0.3)
-    _legend(ax, fontsize=7)
+    _legend(ax, fontsize=7, loc="upper left")
     return _save(fig, writer, "h0_vs_I.png")
 
 
+#: Horizontal spread of the per-trajectory lambda+ points around their s [-] (so that
+#: points of one intruder do not hide each other).
+TRAJECTORY_JITTER_S = 0.06
+
+
 def fig_gamma_lambda(result, writer, curves):
+    """Gamma(s) of the model, and lambda+ against s: measured and model (Fig. 12)."""
     tri, _ = _triangle_family(result)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.5, 7.5), sharex=True)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.5, 8.0), sharex=True,
+                                 gridspec_kw={"height_ratios": [1, 1.4]})
     if curves is not None and len(curves["s"]):
         a1.plot(curves["s"], curves["gamma"], "C3-", label="model with tip")
         a1.plot(curves["s"], curves["gamma_no_tip"], "C0--", label="model without tip")
-        a2.plot(curves["s"], curves["lam"], "k-", label="model with tip")
-        a2.plot(curves["s"], curves["lam_no_tip"], "k--", label="model without tip")
+        a2.plot(curves["s"], curves["lam"], "k-", lw=1.4, label="model with tip")
+        a2.plot(curves["s"], curves["lam_no_tip"], "k--", lw=1.2, label="model without tip")
     for r in tri:
         if r.model:
             a1.plot([r.group.slope], [r.model["gamma_per_m2"]], "C3o", ms=4)
     a1.axhline(0.0, color="0.5", lw=0.8)
     first = True
-    for i, r in enumerate(tri):
-        lam = [f.lambda_plus_per_m for f in r.rotation.values() if f.measured]
-        if lam:
-            a2.plot([r.group.slope] * len(lam), lam, "o", mfc="none", color="C2",
-                    label="measured, per trajectory" if first else None)
-            a2.errorbar([r.group.slope], [r.lambda_plus_per_m],
+    for r in tri:
+        fits = [f for f in r.rotation.values() if f.measured]
+        if fits:
+            s0 = r.group.slope
+            dx = TRAJECTORY_JITTER_S * (np.arange(len(fits)) - 0.5 * (len(fits) - 1))
+            a2.errorbar(s0 - 0.12 + dx, [f.lambda_plus_per_m for f in fits],
+                        yerr=np.nan_to_num([f.lambda_err_per_m for f in fits]), fmt="o",
+                        mfc="none", color="C2", ms=4, capsize=2, lw=0.8,
+                        label="measured, per trajectory (fit error)" if first else None)
+            a2.errorbar([s0], [r.lambda_plus_per_m],
                         yerr=[np.nan_to_num(r.lambda_plus_err_per_m)], fmt="D", color="C1",
-                        ms=5, label="measured, mean" if first else None)
+                        ms=6, capsize=3, label="measured, group mean (± standard error)"
+                        if first else None)
+            if math.isfinite(r.lambda_model_per_m):
+                a2.plot([s0 + 0.1], [r.lambda_model_per_m], "k_", ms=10, mew=2,
+                        label="model with tip at the measured h0" if first else None)
             first = False
+    if first:
+        a2.text(0.5, 0.5, "no trajectory rotated enough to measure λ+", ha="center",
+                transform=a2.transAxes)
     a1.set_ylabel("Γ [1/m²]")
+    a1.set_title("rotational instability Γ = B0 J1 / I_mom (measured B0 and tip law)",
+                 fontsize=9)
     a2.set_ylabel("growth rate λ+ [1/m]")
     a2.set_xlabel("nose slope s")
+    a2.set_title("λ+ from ln|θ| against z, and λ+ = h0/2m + √((h0/2m)² + Γ)", fontsize=9)
+    a2.set_ylim(bottom=0)
     for a in (a1, a2):
         a.grid(alpha=0.3)
-        _legend(a, fontsize=7)
+        _legend(a, fontsize=7, loc="lower right" if a is a2 else "best")
     return _save(fig, writer, "gamma_lambda.png")
 
 
 def fig_ln_theta(result, writer):
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.5, 7.5))
-    any_fit = False
-    for i, r in enumerate(result.groups):
-        first = True
-        for run in r.group.runs:
-            fit = r.rotation.get(run.name)
-            if fit is None or not fit.measured:
-                continue
-            any_fit = True
-            st = _style(i)
-            a1.plot(fit.z_m, fit.ln_theta, color=st["color"], lw=0.8, alpha=0.6,
-                    label=r.name if first else None)
+    """ln|theta| against z with the fits, and the error estimate (Figs. 10, 11a)."""
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.5, 8.0))
+    k = 0
+    for r in result.groups:
+        fits = [(run, r.rotation.get(run.name)) for run in r.group.runs]
+        fits = [(run, f) for run, f in fits if f is not None and f.measured]
+        if not fits:
+            continue
+        color = f"C{k % 10}"
+        k += 1
+        for j, (run, fit) in enumerate(fits):
+            label = r.name if j == 0 else None
+            a1.plot(fit.z_m, fit.ln_theta, color=color, lw=1.2, alpha=0.7, label=label)
             zw = fit.z_m[fit.window]
-            a1.plot(zw, fit.intercept + fit.lambda_plus_per_m * zw, color="k", lw=1.0,
-                    ls="--")
+            a1.plot(zw, fit.curve(zw), color="k", lw=0.9, ls="--",
+                    label="fit over the window" if (k == 1 and j == 0) else None)
+            if fit.method == "two_mode":
+                a1.plot(zw, fit.intercept + fit.lambda_plus_per_m * (zw - fit.z_ref_m),
+                        color=color, lw=0.8, ls=":",
+                        label="its growing mode, slope λ+" if (k == 1 and j == 0) else None)
             if len(fit.error) and math.isfinite(run.z_stop_m) and run.z_stop_m > 0:
                 e = np.where(np.isfinite(fit.error), fit.error, np.nan)
-                a2.plot(fit.error_z_m / run.z_stop_m, e, color=st["color"], lw=0.8,
-                        label=r.name if first else None)
-            first = False
-    if not any_fit:
+                a2.plot(fit.error_z_m / run.z_stop_m, e, color=color, lw=0.8, label=label)
+                a2.plot(zw[-1] / run.z_stop_m, fit.error[fit.window][-1], "|", color=color,
+                        ms=8)
+    if k == 0:
         a1.text(0.5, 0.5, "no trajectory rotated enough to measure λ+", ha="center",
                 transform=a1.transAxes)
     a1.set_xlabel("depth z [m]")
     a1.set_ylabel("ln |θ / 1 rad|")
-    a1.set_title("dashed: fits over the exponential part", fontsize=9)
-    a2.axhline(result.params.rotation.max_lambda_error, color="0.4", ls=":", lw=1)
-    a2.axhline(-result.params.rotation.max_lambda_error, color="0.4", ls=":", lw=1)
+    a1.set_title("θ = θ0+ exp(λ+ z) + θ0− exp(λ− z), λ+ + λ− = h0/m, fitted to ln|θ|",
+                 fontsize=9)
+    cut = result.params.rotation.max_lambda_error
+    a2.axhline(cut, color="0.4", ls=":", lw=1, label=f"window ends at |error| = {cut:g}")
+    a2.axhline(-cut, color="0.4", ls=":", lw=1)
     a2.set_ylim(-1.0, 1.0)
     a2.set_xlabel("normalised depth z / z_stop")
     a2.set_ylabel("error estimate λ'+/λ+ − 1")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-        if any_fit:
-            _legend(a, fontsize=7)
+        if k:
+            _legend(a, fontsize=7, loc="upper left")
     return _save(fig, writer, "ln_theta.png")
 
 
