@@ -3,6 +3,9 @@
 The world's tilt obeys I_mom theta'' = tau(theta) v^2 with the collisional model's
 torque (B0 and tip law of the world), so the growth rate with depth is the model's
 lambda+ as long as the neglected term of Eq. (theta-dynamics2) is small.
+
+The fit window starts a grain diameter past impact (as the study's fit does), not
+at the nose's submersion; the two-mode fit carries the decaying mode.
 """
 
 from __future__ import annotations
@@ -13,12 +16,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from photoimpact.fit.rotation import (RotationParams, fit_rotation, group_lambda,
-                                      lambda_error, tilt_noise_rad)
-from test_fit_world import G, World, simulate, triangle, truth
+from photoimpact.fit.forcelaw import linear_fit
+from photoimpact.fit.rotation import (PAPER_MIN_TILT_RAD, PAPER_MIN_TILTED_DURATION_S,
+                                      RotationParams, fit_modes, fit_rotation, group_lambda,
+                                      lambda_error, mode_curve, tilt_noise_rad)
+from test_fit_world import GRAIN_D_M, G, World, simulate, triangle, truth
+
+#: The study's window start: one grain past impact (FitParams.rotation_start_grains).
+Z_START_M = GRAIN_D_M
 
 
-def _fit(world, intruder, cols, meta, params=RotationParams(), theta_key="theta_rad"):
+def _fit(world, intruder, cols, meta, params=RotationParams(), theta_key="theta_rad",
+         z_min_m=Z_START_M):
     tr = truth(world, intruder)
     t = cols["t_s"]
     m = (t >= 0) & (t <= meta["t_stop_s"])
@@ -26,7 +35,7 @@ def _fit(world, intruder, cols, meta, params=RotationParams(), theta_key="theta_
     return fit_rotation(t[m], cols["z_m"][m], cols[theta_key][m], cols["vz_m_s"][m],
                         v0_m_s=meta["v0_m_s"], params=params, h0_kg_m=tr["h0"],
                         mass_kg=intruder.mass_kg, gravity_m_s2=G, gamma_per_m2=tr["gamma"],
-                        f_N=f, z_min_m=tr["z_sub"] + 2 * 0.0052)
+                        f_N=f, z_min_m=z_min_m)
 
 
 @pytest.mark.parametrize("slope", [1.0, 2.0])
@@ -44,10 +53,10 @@ def test_lambda_plus_recovered(slope):
         assert fit.lambda_plus_per_m == pytest.approx(exact.lambda_plus_per_m, rel=0.03)
         assert abs(fit.lambda_plus_per_m - exact.lambda_plus_per_m) < 5 * fit.lambda_err_per_m \
             + 0.01 * exact.lambda_plus_per_m
-        # ... over a window that is long, after the nose's entry and before the slow-down
+        # ... over a window that is long, from a grain past impact to before the slow-down
         assert fit.n_points >= 100
         zw = fit.z_m[fit.window]
-        assert zw.min() >= tr["z_sub"] + 2 * 0.0052
+        assert Z_START_M <= zw.min() < Z_START_M + 0.01
         assert np.all(np.abs(fit.error[fit.window]) <= RotationParams().max_lambda_error)
         assert zw.max() < meta["z_stop_m"]
         lams.append(fit.lambda_plus_per_m)
@@ -136,3 +145,139 @@ def test_lambda_error_estimate():
     err = lambda_error(z[:3], v[:3], h0_kg_m=h0, mass_kg=m, gravity_m_s2=G,
                        gamma_per_m2=gamma, f_N=np.full(3, 2 * m * G))
     assert np.all(np.diff(err) > 0) and err[0] > 0
+
+
+# ---------------------------------------------------------------------------
+# the two-mode fit and the window, pinned on exact trajectories
+
+@pytest.mark.parametrize("slope", [1.0, 3.0])
+def test_two_mode_fit_from_rest_in_tilt(slope):
+    """An entry with a small tilt and no tilt rate starts on both modes,
+    theta_0-/theta_0+ = lambda+/|lambda-|; the two-mode fit from a grain past impact
+    gives the model's lambda+ within 10 %, where the straight line reads low."""
+    world = replace(World(), growing_mode=False)
+    it = triangle(slope)
+    tr = truth(world, it)
+    cols, meta = simulate(world, it, 6.0, seed=11)
+    fit = _fit(world, it, cols, meta)
+    exact = _fit(world, it, cols, meta, theta_key="theta_true")
+    assert fit.measured and fit.method == "two_mode"
+    assert fit.lambda_plus_per_m == pytest.approx(exact.lambda_plus_per_m, rel=0.02)
+    assert fit.lambda_plus_per_m == pytest.approx(tr["lambda_plus"], rel=0.10)
+    assert fit.line_lambda_per_m < 0.9 * fit.lambda_plus_per_m
+    assert fit.mode_ratio == pytest.approx(tr["lambda_plus"] / -tr["lambda_minus"], rel=0.15)
+    # the window is not held back to the nose's submersion (s = 3: 14.2 cm)
+    z0, z1 = fit.z_window_m
+    assert Z_START_M <= z0 < Z_START_M + 0.002 and z1 > tr["z_sub"]
+    # the fitted curve follows the true tilt over the window (2 % rms in |theta|)
+    zw = exact.z_m[exact.window]
+    resid = exact.curve(zw) - exact.ln_theta[exact.window]
+    assert np.sqrt(np.mean(resid ** 2)) < 0.02
+
+
+def test_window_ends_where_the_error_estimate_passes_the_cut():
+    """On a bed whose static force outgrows m g (k = 110 N/m) the window ends at the
+    first sample past the cut, and deeper for a looser cut."""
+    world = replace(World(), growing_mode=False, k_N_m=110.0)
+    it = triangle(2.0)
+    cols, meta = simulate(world, it, 6.0, seed=11)
+    ends = []
+    for cut in (0.2, 0.3, 0.5):
+        fit = _fit(world, it, cols, meta, params=RotationParams(max_lambda_error=cut))
+        assert fit.measured, fit.reason
+        assert np.all(np.abs(fit.error[fit.window]) <= cut)
+        assert abs(fit.error[fit.window.stop]) > cut      # the next sample is past it
+        ends.append(fit.z_window_m[1])
+    assert ends[0] < ends[1] < ends[2] < meta["z_stop_m"]
+
+
+def test_window_starts_at_z_min():
+    world = replace(World(), growing_mode=False)
+    it = triangle(2.0)
+    cols, meta = simulate(world, it, 6.0, seed=11)
+    z_min = 0.04
+    fit = _fit(world, it, cols, meta, z_min_m=z_min)
+    z0 = fit.z_window_m[0]
+    step = 6.0 / world.fps                               # depth between frames at most
+    assert z_min <= z0 < z_min + step
+
+
+def test_fit_modes_exact_robust_and_its_error():
+    z = np.linspace(0.01, 0.15, 600)
+    lam, c, ratio, ln_a = 12.0, 2.0, 1.3, -4.5
+    y = mode_curve(z - z[0], ln_a, lam, ratio, c)
+    exact = fit_modes(z, y, c_per_m=c)
+    assert exact.lambda_plus_per_m == pytest.approx(lam, rel=1e-6)
+    assert exact.ratio == pytest.approx(ratio, rel=1e-5)
+    # a few wild tilt readings do not pull the robust fit
+    rng = np.random.default_rng(4)
+    bad = y + rng.normal(0, 0.01, len(z))
+    idx = rng.choice(len(z), 18, replace=False)
+    bad[idx] += rng.choice([-0.5, 0.5], len(idx))
+    robust = fit_modes(z, bad, c_per_m=c, noise_ln=0.01)
+    assert robust.lambda_plus_per_m == pytest.approx(lam, rel=0.02)
+    # the standard error matches the scatter over noise draws (white noise: no inflation)
+    lams, errs = [], []
+    for seed in range(30):
+        noisy = y + np.random.default_rng(100 + seed).normal(0, 0.02, len(z))
+        f = fit_modes(z, noisy, c_per_m=c, noise_ln=0.02)
+        lams.append(f.lambda_plus_per_m)
+        errs.append(f.lambda_err_per_m)
+    assert np.std(lams, ddof=1) == pytest.approx(np.mean(errs), rel=0.35)
+    assert abs(np.mean(lams) - lam) < 3 * np.mean(errs) / math.sqrt(30) + 0.01
+
+
+def test_correlated_residuals_widen_the_error():
+    """Smooth (serially correlated) deviations carry less information than white ones."""
+    z = np.linspace(0.01, 0.15, 600)
+    y = mode_curve(z - z[0], -4.5, 12.0, 0.0, 2.0)
+    rng = np.random.default_rng(5)
+    white = rng.normal(0, 0.02, len(z))
+    smooth = np.convolve(rng.normal(0, 0.02, len(z) + 40), np.ones(41) / math.sqrt(41),
+                         mode="valid")
+    fw = fit_modes(z, y + white, c_per_m=None, noise_ln=0.02)
+    fs = fit_modes(z, y + smooth, c_per_m=None, noise_ln=0.02)
+    assert fs.residual_correlation > 0.9 > 0.2 > abs(fw.residual_correlation)
+    assert fs.lambda_err_per_m > 3 * fw.lambda_err_per_m
+
+
+def test_line_method_and_the_fallback_without_h0():
+    world = World()
+    it = triangle(2.0)
+    cols, meta = simulate(world, it, 5.0, seed=3)
+    line = _fit(world, it, cols, meta, params=RotationParams(method="line"))
+    assert line.measured and line.method == "line" and line.mode_ratio == 0.0
+    zw, lw = line.z_m[line.window], line.ln_theta[line.window]
+    # (robust: within 1 % of least squares on a tilt without outliers)
+    assert line.lambda_plus_per_m == pytest.approx(linear_fit(zw, lw)[1], rel=0.01)
+    # h0 unknown: no error cut and no lambda- to tie, so the straight line
+    t = cols["t_s"]
+    m = (t >= 0) & (t <= meta["t_stop_s"])
+    bare = fit_rotation(t[m], cols["z_m"][m], cols["theta_rad"][m], cols["vz_m_s"][m],
+                        v0_m_s=5.0, z_min_m=Z_START_M)
+    assert bare.measured and bare.method == "line" and len(bare.error) == 0
+    with pytest.raises(ValueError, match="rotation method"):
+        RotationParams(method="cubic")
+
+
+@pytest.mark.parametrize("fps", [10000.0, 40000.0])
+def test_tilted_duration_is_a_time_not_a_frame_count(fps):
+    """The same trajectory at two frame rates: kept or rejected by the same time above
+    the tilt threshold; the paper's pair is 75 ms above 10 deg."""
+    assert RotationParams.paper().min_tilted_duration_s == PAPER_MIN_TILTED_DURATION_S == 0.075
+    assert RotationParams.paper().min_tilt_rad == PAPER_MIN_TILT_RAD
+    world = replace(World(), fps=fps)
+    it = triangle(2.0)
+    cols, meta = simulate(world, it, 6.0, seed=8)
+    t = cols["t_s"]
+    m = (t >= 0) & (t <= meta["t_stop_s"])
+    tilt = math.radians(3.0)
+    above = np.abs(cols["theta_true"][m]) > tilt
+    tilted_s = float(np.count_nonzero(above)) / fps          # ~30-40 ms here
+    assert tilted_s > 0.02
+    keep = _fit(world, it, cols, meta, params=RotationParams(
+        min_tilt_rad=tilt, min_tilted_duration_s=round(tilted_s, 3) - 0.003))
+    drop = _fit(world, it, cols, meta, params=RotationParams(
+        min_tilt_rad=tilt, min_tilted_duration_s=round(tilted_s, 3) + 0.003))
+    assert keep.measured, keep.reason
+    assert not drop.measured and "ms with |theta| > 3 deg, need" in drop.reason

@@ -78,6 +78,35 @@ def test_study_measures_the_worlds_drag(tiny_study):
         assert float(rows[shape]["h0_kg_m"]) == pytest.approx(h0_model(geom), rel=0.15)
 
 
+def test_study_lambda_plus_against_the_truths_realised_rate(tiny_study):
+    """lambda+ of the s = 2 nose through the video path against its realised rate.
+
+    Realised: the same fit (window rules, measured h0, f(z) and Gamma) applied to
+    each measured trajectory's true tilt and depth in ``truth.csv``. The issue's
+    target is 10 % for the group; each trajectory is held to 5 % (the tracked tilt
+    is within ~0.1 deg of the truth on these frames).
+    """
+    _, out = tiny_study
+    from photoimpact.fit import load_runs, fit_runs
+    from photoimpact.study import truth_checks
+    runs, problems = load_runs([out / "runs"])
+    assert not problems
+    result = fit_runs(runs)
+    checks = {c.group: c for c in truth_checks(out, result)}
+    tri = checks["triangle s=2"]
+    assert tri.n_lambda >= 2                      # the 4.5 and 5.5 m/s runs (v0 > 3.5 m/s)
+    for name, measured, realised in tri.runs:
+        assert measured == pytest.approx(realised, rel=0.05), name
+    assert tri.lambda_measured_per_m == pytest.approx(tri.lambda_realised_per_m, rel=0.10)
+    # the circle barely turns: no lambda+, and the report says why
+    assert checks["ellipse L=48.2mm"].n_lambda == 0
+    log = (out / "fit" / "fit_log.txt").read_text()
+    assert "ellipse L=48.2mm: lambda+ not measured" in log
+    report = (out / "report.md").read_text()
+    assert "λ+ realised (truth, same fit)" in report
+    assert report.index("## The paper's two main results") < report.index("## Other figures")
+
+
 def test_rerun_reuses_everything(tiny_study, capsys):
     recipe, out = tiny_study
     stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/trajectory.csv")}
