@@ -2020,13 +2020,17 @@ def lowest_rows(track: PoseTrack, geom: IntruderGeometry, m_per_px: float,
                 frames: np.ndarray | None = None) -> np.ndarray:
     """Image row of the outline's lowest point in the given frames (NaN where not seen).
 
-    Uses :meth:`IntruderGeometry.lowest_depth_m` at each frame's tilt.
+    :meth:`IntruderGeometry.lowest_depth_m` at each frame's tilt, for all frames at once.
     """
     idx = np.arange(len(track)) if frames is None else np.asarray(frames, int)
     out = np.full(len(idx), np.nan)
-    for i, k in enumerate(idx):
-        if track.visible[k]:
-            out[i] = track.r_px[k] + geom.lowest_depth_m(float(track.theta_rad[k])) / m_per_px
+    seen = idx[track.visible[idx]]
+    if len(seen):
+        # lowest_depth_m for every frame at once: the largest depth z' = -x sin + z cos
+        # of the body outline's vertices (geometry.rotation_matrix's second row)
+        th = track.theta_rad[seen].astype(float)
+        depth = np.max(geom.outline_body @ np.stack([-np.sin(th), np.cos(th)]), axis=0)
+        out[track.visible[idx]] = track.r_px[seen] + depth / m_per_px
     return out
 
 
@@ -2262,16 +2266,21 @@ def find_stop(track: PoseTrack, impact_frame: float, fps: float, *,
     t = np.arange(lo, hi, dtype=float)
 
     def sse(ts):
-        x = np.minimum(t - ts, 0.0) ** 2
-        a_mat = np.stack([np.ones_like(x), x], axis=1)
-        coef, *_ = np.linalg.lstsq(a_mat, s, rcond=None)
-        return float(np.sum((a_mat @ coef - s) ** 2))
+        # least squares of s = c0 + c1 x for every grid point at once (closed form of
+        # the straight-line fit: the residual is what x leaves of s's variance)
+        x = np.minimum(t[None, :] - ts[:, None], 0.0) ** 2
+        xc = x - x.mean(axis=1, keepdims=True)
+        sc = s - s.mean()
+        sxx = np.einsum("ij,ij->i", xc, xc)
+        sxs = xc @ sc
+        explained = np.divide(sxs * sxs, sxx, out=np.zeros_like(sxx), where=sxx > 0)
+        return np.maximum(float(sc @ sc) - explained, 0.0)
 
     grid = np.arange(max(lo, f0 - 1.5 * w), min(hi - 1, f0 + w), 0.25)
     if len(grid) == 0:
         ts = float(f0)
     else:
-        costs = np.array([sse(g) for g in grid])
+        costs = sse(grid)
         j = int(np.argmin(costs))
         ts = float(grid[j])
         if 0 < j < len(grid) - 1:  # parabola through the three best grid points
