@@ -250,8 +250,10 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
              f"({n_failed} failed); {elapsed_s:.0f} s in all.", "",
              "## Drag and rotation per intruder", "",
              "| group | runs | I [mm] | h0 [kg/m] | h0 model [kg/m] | h_side photo [kg/m] | "
-             "h_tip photo [kg/m] | λ+ [1/m] | λ+ model [1/m] | Γ model [1/m²] | cluster size |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "h_tip photo [kg/m] | λ+ [1/m] | λ+ model [1/m] | λ+ model, no tip [1/m] | "
+             "Γ model [1/m²] | cluster size |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    no_tip = {g.name: g.lambda_model_no_tip_per_m for g in report.result.groups}
     for r in rows:
         h0 = f"{_num(r['h0_kg_m'], fmt='.4f')} ± {_num(r['h0_err_kg_m'], fmt='.4f')}"
         lam = f"{_num(r['lambda_plus_per_m'], fmt='.2f')} ± {_num(r['lambda_plus_err_per_m'], fmt='.2f')}"
@@ -259,6 +261,7 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
                      f"{_num(r['h0_model_kg_m'], fmt='.4f')} | {_num(r['h_side_photo_kg_m'], fmt='.4f')} | "
                      f"{_num(r['h_tip_photo_kg_m'], fmt='.4f')} | {lam} | "
                      f"{_num(r['lambda_plus_model_per_m'], fmt='.2f')} | "
+                     f"{_num(no_tip.get(r['group']), fmt='.2f')} | "
                      f"{_num(r['gamma_model_per_m2'], fmt='.1f')} | {_num(r['cluster_size_mean'], fmt='.2f')} |")
     b0 = model_fit.get("B0") or {}
     tip = model_fit.get("tip")

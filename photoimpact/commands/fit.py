@@ -13,6 +13,7 @@ import math
 import sys
 
 from ..fit import FitParams, RotationParams, run_fit, summary_text
+from ..fit import compare as cmp
 from ..fit import forcelaw as fl
 from ..fit import photodrag as pd_
 from ..fit import rotation as rot
@@ -59,6 +60,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="fewest samples in the fit window (default %(default)d)")
     g.add_argument("--min-growth", type=float, default=rot.DEFAULT_MIN_GROWTH,
                    help="smallest growth factor of |theta| in the window (default %(default).3g)")
+    g.add_argument("--rotation-method", choices=rot.METHODS, default="two_mode",
+                   help="two_mode: the paper's theta = A exp(lambda+ z) + B exp(lambda- z) "
+                        "with lambda- = h0/m - lambda+; line: a straight line in ln|theta| "
+                        "(default %(default)s)")
+    g.add_argument("--rotation-start-grains", type=float,
+                   default=cmp.DEFAULT_ROTATION_START_GRAINS,
+                   help="the rotation fit starts this many grain diameters below impact "
+                        "(default %(default)g)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -73,7 +82,8 @@ def params_from_args(args) -> FitParams:
             min_tilted_duration_s=1e-3 * args.min_tilted_ms,
             theta_floor_rad=math.radians(args.theta_floor_deg),
             max_lambda_error=args.max_lambda_error, min_points=args.min_points,
-            min_growth=args.min_growth))
+            min_growth=args.min_growth, method=args.rotation_method),
+        rotation_start_grains=args.rotation_start_grains)
 
 
 def _check(args) -> None:
@@ -86,6 +96,9 @@ def _check(args) -> None:
         raise InputError(f"--lowpass-hz: must be > 0, got {args.lowpass_hz:g}")
     if args.min_points < 3:
         raise InputError(f"--min-points: must be >= 3, got {args.min_points}")
+    if not args.rotation_start_grains >= 0:
+        raise InputError(f"--rotation-start-grains: must be >= 0, got "
+                         f"{args.rotation_start_grains:g}")
 
 
 def run(args) -> int:

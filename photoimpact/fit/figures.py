@@ -323,7 +323,7 @@ def fig_ln_theta(result, writer):
     cut = result.params.rotation.max_lambda_error
     a2.axhline(cut, color="0.4", ls=":", lw=1, label=f"window ends at |error| = {cut:g}")
     a2.axhline(-cut, color="0.4", ls=":", lw=1)
-    a2.set_ylim(-1.0, 1.0)
+    a2.set_ylim(-0.5, 1.0)
     a2.set_xlabel("normalised depth z / z_stop")
     a2.set_ylabel("error estimate λ'+/λ+ − 1")
     for a in (a1, a2):
