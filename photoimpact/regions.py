@@ -73,6 +73,13 @@ TIP_RADIUS_GRAINS = 1.0
 #: turned into a length: the first grains at the tip have their centres there, so a
 #: grain-sized patch along it spans one grain.
 TIP_ARC_RADIUS_FRACTION = 0.75
+#: Half-length of the tip's window along the nose band, in grain diameters: the patches
+#: (one per loaded grain, see :mod:`photoimpact.stages.g2`) whose centre lies within it
+#: of the apex are the tip's; the window is one grain long, the grain pressing on the
+#: tip. (A tip disk one grain in radius, measured apart from the side bands, took 10-24 %
+#: of each side's chains near a blunt tip and split the tip's own chains between three
+#: regions, each piece read through the curve on its own: +20-40 % for s = 0.5.)
+TIP_HALF_WINDOW_GRAINS = 0.5
 #: Width of the edge zone of the cluster-size estimate, in grain diameters (Sec. II A).
 EDGE_WIDTH_GRAINS = 1.0
 #: Depth of the cluster zone below the leading edge, in intruder half-widths
@@ -87,6 +94,9 @@ MAX_MITER_TURN_RAD = math.radians(5.0)
 STRIP_TOLERANCE_PX = 0.02
 
 FORCE_REGIONS = ("left", "right", "tip")
+#: The force regions' union: one band along the whole nose, measured as one profile
+#: and split into left, right and tip patch by patch (:func:`photoimpact.stages.g2.region_forces`).
+NOSE_REGION = "nose"
 
 
 def default_margin_px(appearance: str) -> float:
@@ -545,12 +555,17 @@ class Region:
     tip_uv : tuple or None
         Tip point (u, r) [px] and the arc scale [px/rad] for the tip's angle
         coordinate; ``None`` for the strips.
+    split : tuple or None
+        The nose band (:data:`NOSE_REGION`) only: arc coordinate of the apex [px],
+        1.0 when the arc runs from the left half to the right one (else 0.0), and
+        the tip window's half-length [px] (0 for a nose without a tip).
     """
 
     __slots__ = ("name", "spans", "rows", "cols", "full_px", "n_px", "_normals",
-                 "tip_uv", "_mask")
+                 "tip_uv", "_mask", "split")
 
-    def __init__(self, name, spans, full_px, box, n_px, arc_normals=None, tip_uv=None):
+    def __init__(self, name, spans, full_px, box, n_px, arc_normals=None, tip_uv=None,
+                 split=None):
         self.name = name
         self.spans = spans
         self.full_px = int(full_px)
@@ -558,6 +573,9 @@ class Region:
         self.rows, self.cols = slice(int(box[0]), int(box[1])), slice(int(box[2]), int(box[3]))
         self._normals = arc_normals      # (body normals, cos, sin), rotated on use
         self.tip_uv = tip_uv
+        #: the nose band only: (apex arc [px], left first (1.0) or right first (0.0),
+        #: tip window half-length [px], 0 without a tip)
+        self.split = split
         self._mask = None
 
     @property
@@ -665,6 +683,15 @@ class RegionTemplate:
         self.has_tip = geom.has_tip
         self.tip_px = geom.tip_body / self.m_per_px
         self._tip_xz = (float(self.tip_px[0]), float(self.tip_px[1]))
+        # the nose band's split: the arc where the outline crosses the symmetry axis
+        # (x = 0: the apex, the pole of a round nose, the middle of a flat bottom)
+        npts = self.nose.pts
+        k = int(np.flatnonzero(np.diff(np.sign(npts[:, 0])) != 0)[0])
+        x0, x1 = npts[k, 0], npts[k + 1, 0]
+        t = 0.0 if x1 == x0 else float(-x0 / (x1 - x0))
+        apex_arc = float(self.nose.arc[k] + t * (self.nose.arc[k + 1] - self.nose.arc[k]))
+        self.nose_split = (apex_arc, 1.0 if npts[0, 0] < 0 else 0.0,
+                           TIP_HALF_WINDOW_GRAINS * self.grain_px if self.has_tip else 0.0)
 
     def place(self, u_px: float, r_px: float, theta_rad: float, frame_shape, names=None,
               surface_row: float | None = None) -> dict:
@@ -678,7 +705,8 @@ class RegionTemplate:
             Tilt (SPEC sign).
         frame_shape : tuple (H, W)
         names : iterable of str, optional
-            Regions to build (default: left, right, tip (if any), edge, cluster).
+            Regions to build (default: left, right, tip (if any), edge, cluster); the
+            nose band ``nose`` comes with any of left, right or tip.
         surface_row : float, optional
             Bed surface row: only pixels whose centre lies at least half a pixel below
             it are kept (above the bed, the lit background and the falling intruder of
@@ -705,6 +733,9 @@ class RegionTemplate:
             bx, bz = self._tip_xz
             tu = cu + bx * cos_t + bz * sin_t
             tr = cr - bx * sin_t + bz * cos_t
+        names = list(names)
+        if NOSE_REGION not in names and any(n in FORCE_REGIONS for n in names):
+            names.append(NOSE_REGION)        # the force regions are measured on the nose band
         out = {}
         for name in names:
             if name in ("left", "right"):
@@ -722,13 +753,19 @@ class RegionTemplate:
                                       (tu, tr, self.tip_radius_px, CIRCLE_KEEP_INSIDE), clip)
                 out[name] = Region(name, *res, tip_uv=(tu, tr, TIP_ARC_RADIUS_FRACTION
                                                          * self.tip_radius_px))
+            elif name == NOSE_REGION:
+                res = self.nose.spans(*frame, m, m + self.band_px, (0.0, 0.0, 0.0, CIRCLE_NONE),
+                                      clip)
+                out[name] = Region(name, *res, arc_normals=(self.nose.bin_normals, cos_t, sin_t),
+                                   split=self.nose_split)
             elif name in ZONE_REGIONS:
                 depth = self.edge_px if name == "edge" else self.cluster_px
                 res = self.nose.spans(*frame, m, m + depth, (0.0, 0.0, 0.0, CIRCLE_NONE), clip,
                                       arc=False)
                 out[name] = Region(name, *res)
             else:
-                raise ValueError(f"unknown region {name!r} (expected one of {ALL_REGIONS})")
+                raise ValueError(f"unknown region {name!r} (expected one of "
+                                 f"{ALL_REGIONS + (NOSE_REGION,)})")
         return out
 
 
@@ -766,8 +803,8 @@ def regions_for_frame(geom: IntruderGeometry, u_px: float, r_px: float, theta: f
     margin_px : float
         Gap between the outline and the regions [px].
     names : iterable of str, optional
-        Subset of ``left, right, tip, edge, cluster`` (default all; ``tip`` is only
-        made for triangles with s > 0).
+        Subset of ``left, right, tip, nose, edge, cluster`` (default all; ``tip`` is only
+        made for triangles with s > 0; ``nose`` comes with any of the force regions).
     surface_row : float, optional
         Bed surface row; pixels above the bed are left out (see
         :meth:`RegionTemplate.place`).

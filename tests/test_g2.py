@@ -294,7 +294,7 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
     for j, k in enumerate(ks):
         regs = regions_for_frame(geom, u[j], r[j], th[j], M_PER_PX, GRAIN_M, frames.shape[1:],
                                  surface_row=scene.bed.surface_row)
-        force_regs = {n: regs[n] for n in ("left", "right", "tip")}
+        force_regs = {n: regs[n] for n in ("left", "right", "tip", "nose")}
         rows, cols = union_window(force_regs, frames.shape[1:])
         flat = flatten(frames[k], bg, rows, cols)
         res = region_forces(flat, force_regs, photo, origin=(rows.start, cols.start),

@@ -122,7 +122,7 @@ def test_tip_region_is_the_disk_outside_the_outline(paper_triangle):
 def test_ellipse_has_no_tip_and_curved_bands(paper_ellipse):
     geom = paper_ellipse(0.04825)
     regs = regions_for_frame(geom, 127.2, 150.0, 0.1, M_PER_PX, GRAIN_M, FRAME)
-    assert "tip" not in regs and set(regs) == {"left", "right", "edge", "cluster"}
+    assert "tip" not in regs and set(regs) == {"left", "right", "nose", "edge", "cluster"}
     # a band along a quarter circle of radius W/2: area = d * (pi/2) * (R + m + d/2)
     radius = geom.width_m / 2 / M_PER_PX
     area = D_PX * 0.5 * math.pi * (radius + DEFAULT_MARGIN_PX + 0.5 * D_PX)

@@ -61,7 +61,8 @@ import numpy as np
 from numba import njit, prange
 from scipy.interpolate import PchipInterpolator
 
-from ..regions import SPAN_FIELDS, Region, _check_covers, _spans_count, _strip_spans  # noqa: F401
+from ..regions import (NOSE_REGION, SPAN_FIELDS, Region, _check_covers,  # noqa: F401
+                       _spans_count, _strip_spans)
 # the flattening's own compiled kernels, reused by the fused chunk pass (one formula)
 from .flatten import _bright_c, _flatten_c
 
@@ -583,6 +584,90 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor
     out[5] = gmax
 
 
+@njit(cache=True, nogil=True)
+def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_floor2, method,
+                patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
+                top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
+    """Forces of the nose band, split into left, right and tip patch by patch, compiled.
+
+    The band's G^2 profile along the whole nose is cut into patches as in
+    :func:`_region_force`; each patch goes to the tip when its centre (G^2-weighted
+    arc coordinate) lies within ``tip_half`` of ``apex_arc``, else to the half of
+    the nose it lies on. Writes ``out[q]`` for q = left, right, tip: force, its upward
+    component (the inward normal's at the patch centre; the tip's force is taken as
+    vertical), raw G^2 of its patches, number of patches, out-of-range flag,
+    largest patch G^2 (NaN for a section without a patch).
+    """
+    prof = np.zeros(n_bins)
+    flo = np.zeros(n_bins)
+    flo2 = np.zeros(n_bins)
+    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, clip, floor, floor_scalar, prof, flo, flo2)
+    sig = prof - flo
+    bounds = np.empty(n_bins + 2, np.int64)
+    if method == 0:
+        nb = _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
+                      peak_sigmas, bounds)
+    elif method == 1:
+        k = max(1, int(round(n_bins / patch_len)))
+        nb = 0
+        for q in range(k + 1):
+            b = int(round(n_bins * q / k))
+            if nb == 0 or b > bounds[nb - 1]:
+                bounds[nb] = b
+                nb += 1
+    else:
+        bounds[0] = 0
+        bounds[1] = n_bins
+        nb = 2
+    for q in range(3):
+        out[q, 0] = 0.0
+        out[q, 1] = 0.0
+        out[q, 2] = 0.0
+        out[q, 3] = 0.0
+        out[q, 4] = 0.0
+        out[q, 5] = -np.inf
+    for q in range(nb - 1):
+        lo, hi = bounds[q], bounds[q + 1]
+        if hi <= lo:
+            continue
+        g = 0.0
+        v2 = 0.0
+        raw = 0.0
+        wsum = 0.0
+        xsum = 0.0
+        for b in range(lo, hi):
+            g += sig[b]
+            v2 += flo2[b]
+            raw += prof[b]
+            if sig[b] > 0:
+                wsum += sig[b]
+                xsum += sig[b] * (b + 0.5)
+        centre = xsum / wsum if wsum > 0 else 0.5 * (lo + hi)
+        if tip_half > 0 and abs(centre - apex_arc) < tip_half:
+            sec = 2
+        elif (centre < apex_arc) == (left_first > 0):
+            sec = 0
+        else:
+            sec = 1
+        out[sec, 2] += raw
+        out[sec, 3] += 1.0
+        out[sec, 5] = max(out[sec, 5], g)
+        if g > g2_high:
+            out[sec, 4] = 1.0
+        if abs(g) <= dead_zone * math.sqrt(var_per_floor2 * v2):
+            continue
+        f = _curve_force(g, knots, coeffs, top_slope, linear)
+        out[sec, 0] += f
+        if sec == 2:
+            out[sec, 1] += f
+        else:
+            c = min(max(int(centre), 0), normals.shape[0] - 1)
+            out[sec, 1] += f * normals[c, 1]
+    for q in range(3):
+        if out[q, 3] == 0:
+            out[q, 5] = np.nan
+
+
 def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0),
                   g2_floor=0.0, patch_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
@@ -641,8 +726,34 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         if fl_arr.shape != flat.shape:
             raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
     linear = float(conv.newton_per_g2) if conv.newton_per_g2 is not None else 0.0
-    res = np.zeros(6)
     out = {}
+    nose = regions.get(NOSE_REGION)
+    if nose is not None and nose.split is not None:
+        # the force regions measured as one band along the nose, split patch by patch
+        wanted = [n for n in names if n in ("left", "right", "tip")
+                  and (n != "tip" or nose.split[2] > 0)]
+        if nose.n_px == 0:
+            for name in wanted:
+                out[name] = RegionForce(float("nan"), float("nan"), 0.0, 0, nose.coverage, 0,
+                                        False, float("nan"))
+            return out
+        _check_covers(nose, flat.shape, origin, halo=1)
+        n_bins = nose.arc_normals.shape[0] + 1     # the whole nose's length, as measure_chunk
+        res3 = np.zeros((3, 6))
+        _nose_force(a, int(origin[0]), int(origin[1]), nose.spans, n_bins, bool(clip_negative),
+                    fl_arr, fl_scalar, float(var_per_floor2), code, plen,
+                    float(PATCH_SMOOTH_FRACTION * plen), float(PATCH_MIN_PEAK_SEPARATION * plen),
+                    float(PATCH_PEAK_LENGTH * plen), float(PATCH_PEAK_SIGMAS),
+                    float(dead_zone_sigmas), conv.knots, conv.coeffs, float(conv._top_slope),
+                    linear, float(conv.g2_high), np.ascontiguousarray(nose.arc_normals, float),
+                    float(nose.split[0]), float(nose.split[1]), float(nose.split[2]), res3)
+        for name in wanted:
+            q = ("left", "right", "tip").index(name)
+            r = res3[q]
+            out[name] = RegionForce(float(r[0]), float(r[1]), float(r[2]), nose.n_px,
+                                    nose.coverage, int(r[3]), bool(r[4]), float(r[5]))
+        return out
+    res = np.zeros(6)
     for name in names:
         region = regions.get(name)
         if region is None:
@@ -956,7 +1067,7 @@ def _box_union(box, acc):
 
 @njit(cache=True, nogil=True)
 def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
-                  lp, ln, la, lbn, rp, rn, ra, rbn, npts, nn, na,
+                  nbn, apex_arc, left_first, tip_half, npts, nn, na,
                   tip_body, has_tip, tip_radius, tip_scale, margin, band, edge_depth,
                   cluster_depth, clip, do_forces, do_clusters, clip_neg, var_per_floor2,
                   method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone,
@@ -964,8 +1075,9 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
     """Regions, flattening, forces and bright-pixel counts of a chunk of frames.
 
     One frame per parallel iteration; each frame's regions are scan-converted from
-    its pose, its force window is flattened with :mod:`photoimpact.stages.flatten`'s
-    compiled kernel and measured by :func:`_region_force`; the zones' bright pixels
+    its pose, its force window (the nose band) is flattened with
+    :mod:`photoimpact.stages.flatten`'s compiled kernel and measured by
+    :func:`_nose_force`; the zones' bright pixels
     are counted on a bright window made by the same module's kernel. ``out[k]``: F_left, F_right,
     F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage, bright pixels
     in the cluster and in the edge zone (NaN where not measured). With ``min_edge >=
@@ -979,69 +1091,40 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
         if not (math.isfinite(u[k]) and math.isfinite(r[k]) and math.isfinite(th[k])):
             continue
         c, s = math.cos(th[k]), math.sin(th[k])
-        tu = u[k] + tip_body[0] * c + tip_body[1] * s
-        tr = r[k] - tip_body[0] * s + tip_body[1] * c
         if do_forces:
-            mode = 2 if has_tip else 0
-            sl, fl_, bl, npl = _strip_spans(lp, ln, la, c, s, u[k], r[k], margin, margin + band,
-                                            tu, tr, tip_radius, mode, clip[0], clip[1], clip[2],
-                                            clip[3])
-            sr, fr_, br, npr = _strip_spans(rp, rn, ra, c, s, u[k], r[k], margin, margin + band,
-                                            tu, tr, tip_radius, mode, clip[0], clip[1], clip[2],
-                                            clip[3])
-            st, ft_, bt, npt = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
-                                            margin + 2.0 * tip_radius, tu, tr, tip_radius, 1,
-                                            clip[0], clip[1], clip[2], clip[3])
-            acc = np.zeros(4, np.int64)
-            _box_union(bl, acc)
-            _box_union(br, acc)
-            if has_tip:
-                _box_union(bt, acc)
-            if acc[1] > acc[0]:
-                r0, c0 = acc[0] - 1, acc[2] - 1
-                hh, ww = acc[1] - acc[0] + 2, acc[3] - acc[2] + 2
+            # the force regions: one band along the whole nose (photoimpact.regions'
+            # ``nose``), split into left, right and tip patch by patch
+            sb, fb_, bb, npb = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
+                                            margin + band, 0.0, 0.0, 0.0, 0, clip[0], clip[1],
+                                            clip[2], clip[3])
+            if npb > 0:
+                r0, c0 = bb[0] - 1, bb[2] - 1
+                hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
                 win = np.empty((1, hh, ww), np.float32)
                 _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, win)
                 if floor_scalar >= 0:
                     fwin = floor[0:1, 0:1]
                 else:
                     fwin = floor[r0:r0 + hh, c0:c0 + ww]
-                res = np.zeros(6)
+                res3 = np.zeros((3, 6))
+                _nose_force(win[0], r0, c0, sb, nbn.shape[0] + 1, clip_neg, fwin, floor_scalar,
+                            var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                            peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
+                            _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
                 fz = 0.0
-                cov = 1.0
                 oor = 0.0
                 for reg in range(3):
-                    if reg == 0:
-                        spans, full, npx, arc_max = sl, fl_, npl, la[-1]
-                    elif reg == 1:
-                        spans, full, npx, arc_max = sr, fr_, npr, ra[-1]
-                    else:
-                        if not has_tip:
-                            continue
-                        spans, full, npx, arc_max = st, ft_, npt, 0.0
-                    if full > 0:
-                        cov = min(cov, npx / full)
-                    if npx == 0:
+                    if reg == 2 and not has_tip:
                         continue
-                    if reg == 2:
-                        n_bins = int(math.ceil(2 * math.pi * tip_scale)) + 1
-                        nrm = np.zeros((0, 2))
-                        ttu, ttr, tsc = tu, tr, tip_scale
-                    else:
-                        n_bins = int(math.ceil(arc_max)) + 1
-                        nrm = _world_normals(lbn if reg == 0 else rbn, c, s)
-                        ttu, ttr, tsc = 0.0, 0.0, 0.0
-                    _region_force(win[0], r0, c0, spans, ttu, ttr, tsc, n_bins, clip_neg, fwin,
-                                  floor_scalar, var_per_floor2, method, patch_len, smooth_len,
-                                  min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
-                                  top_slope, linear, g2_high, nrm, res)
-                    out[k, reg] = res[0]
-                    out[k, 4 + reg] = res[2]
-                    fz += res[1]
-                    oor = max(oor, res[4])
+                    out[k, reg] = res3[reg, 0]
+                    out[k, 4 + reg] = res3[reg, 2]
+                    fz += res3[reg, 1]
+                    oor = max(oor, res3[reg, 4])
                 out[k, 3] = fz
                 out[k, 7] = oor
-                out[k, 8] = cov
+                out[k, 8] = npb / fb_ if fb_ > 0 else 1.0
+            elif fb_ > 0:
+                out[k, 8] = 0.0
         if do_clusters:
             se, fe, be, npe = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
                                            margin + edge_depth, 0.0, 0.0, 0.0, 0, clip[0],
@@ -1151,14 +1234,14 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         fl_scalar = -1.0
     top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
     clip = np.array([top, h - 2, 1, w - 2], np.int64)
-    lt, rt, nose = tpl.sides["left"], tpl.sides["right"], tpl.nose
+    nose = tpl.nose
     out = np.empty((n, 11))
     empty_c = np.zeros((4, 0))
     _chunk_kernel(
         frames, background.static, background.inv_illumination, background.illumination,
         fl_arr, fl_scalar, np.asarray(u_px, float), np.asarray(r_px, float),
-        np.asarray(theta_rad, float), lt.pts, lt.normals, lt.arc, lt.bin_normals,
-        rt.pts, rt.normals, rt.arc, rt.bin_normals, nose.pts, nose.normals, nose.arc,
+        np.asarray(theta_rad, float), nose.bin_normals, float(tpl.nose_split[0]),
+        float(tpl.nose_split[1]), float(tpl.nose_split[2]), nose.pts, nose.normals, nose.arc,
         np.asarray(tpl._tip_xz, float), bool(tpl.has_tip), float(tpl.tip_radius_px),
         float(_tip_arc_scale(tpl)), float(tpl.margin_px), float(tpl.band_px),
         float(tpl.edge_px), float(tpl.cluster_px), clip, do_forces, do_clusters,
