@@ -32,6 +32,19 @@ run on ``workers`` cores (:func:`photoimpact.parallel.map_local`, threads by
 default: the stages' compiled kernels release the GIL): the pieces depend on
 ``segments`` only, never on ``workers`` or the backend, so a run on one core
 writes byte for byte what a run on two writes.
+
+``run.json``
+------------
+The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s``,
+``z_stop_m``, ``stages``, ``timings_s``, ``scene``, ``version``) and, for the
+record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
+placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass),
+``partly_out_frames`` (frames showing the intruder partly out of the frame),
+``theta_held_frames`` and ``r_held_frames`` (frames whose tilt, or depth, the
+tracker held at its prediction instead of measuring it: a circular arc alone in
+view, a flat bottom on the bed surface line; the track's ``theta_held`` and
+``r_held`` flags), ``background`` (how the static scene was made), ``settings``,
+``workers``, ``notes``, ``warnings`` and ``wall_s``.
 """
 
 from __future__ import annotations
@@ -451,6 +464,8 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "cutoff_hz": kin_info.get("cutoff_hz"),
         "pose_noise_m": kin_info.get("noise"),
         "partly_out_frames": partly_out,
+        "theta_held_frames": int(np.count_nonzero(track.theta_held & track.visible)),
+        "r_held_frames": int(np.count_nonzero(track.r_held & track.visible)),
         "background": background.method,
         "settings": settings.describe(),
         "workers": workers,

@@ -75,6 +75,8 @@ def test_reports_follow_spec(triangle_run):
     assert all(v == "ran" for v in run["stages"].values())
     assert run["frames"] == len(traj)
     assert (traj.frame.values == np.arange(len(traj))).all()
+    # a pointed nose fixes its tilt and depth in every frame: none held
+    assert run["theta_held_frames"] == 0 and run["r_held_frames"] == 0
 
 
 def test_pose_and_kinematics_against_truth(triangle_run):
@@ -137,6 +139,8 @@ def test_round_nose_has_no_tip_region(stacks, tmp_path):
     assert "F_tip_N" not in traj.columns and "F_z_N" in traj.columns
     assert run["regions"] == ["left", "right"]
     assert any("no tip region" in n for n in run["notes"])
+    # where only the round nose's arc is in view, nothing fixes the tilt: it is held
+    assert 0 < run["theta_held_frames"] <= np.isfinite(traj.theta_rad).sum()
 
 
 def test_only_kinematics_skips_the_image_stages(stacks, tmp_path):
