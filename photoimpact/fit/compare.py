@@ -12,8 +12,11 @@
 4. per group, the model with those constants (:func:`photoimpact.model.predict`):
    h0, Gamma, and lambda+ from the *measured* h0 and the model's Gamma — no free
    parameter;
-5. per trajectory, lambda+ from ln|theta| against z (:mod:`.rotation`), with the
-   paper's error estimate computed from the measured h0, f(z) and the model's Gamma.
+5. per trajectory, lambda+ from ln|theta| against z (:mod:`.rotation`: the paper's
+   two-mode solution with lambda- = h0/m - lambda+, from a grain past impact to
+   where the paper's error estimate, computed from the measured h0, f(z) and the
+   model's Gamma, passes its cut); :func:`fit_run_rotation` is that fit for any
+   tilt series with the group's inputs (the study applies it to the truth).
 """
 
 from __future__ import annotations
