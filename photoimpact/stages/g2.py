@@ -34,6 +34,16 @@ longer stretches being cut into pieces about one grain long; so a loaded grain i
 not split between two patches, and two neighbouring loaded grains are not merged.
 Without a curve the linear ``newton_per_g2`` is used on the region's sum.
 
+The sections are measured on *one* band along the whole nose (region ``nose``,
+one grain wide) and split patch by patch (:func:`_nose_force`): a patch whose
+centre lies within half a grain of the apex is the tip's, the others belong to
+the half of the nose they lie on. Bands and a tip disk measured apart shared the
+chains near the tip: the disk (one grain in radius) took 10-24 % of each side's
+chains at a blunt tip, the bands took 10-25 % of the tip's, and a grain cut by a
+region boundary was read twice through the concave inverse curve, each piece on
+its own (s = 0.5 at 0.75 mm/px, true pose: tip 1.22, sides 1.15-1.17 of the truth
+on frames whose chains are all under 6 N; one band: 1.11, 1.02-1.07).
+
 Noise
 -----
 White noise of variance ``s^2(x)`` on the flattened frame adds to a pixel's G^2 on
@@ -89,8 +99,13 @@ G2_SUM_VAR_PER_FLOOR2_CLIPPED = 4.6
 #: Patches whose floor-subtracted G^2 is within this many noise standard deviations
 #: of zero count as unloaded. The summed G^2 of noise is skewed (a sum of squares):
 #: at 2 sigma, 5 % of noise-only patches lie above and 2.4 % below on the synthetic
-#: bed, a net positive force; at 3 sigma the excess is a tenth of that, and a grain
-#: under 0.4 N (G^2 ~ 10 sigma) is still far above it.
+#: bed, a net positive force (+0.08 N per frame on an unloaded 0.5 mm/px bed); at 3
+#: sigma the excess is a tenth of that. Without a dead zone the odd inverse curve,
+#: concave above zero, turns the skewed zero-mean noise into a net negative force.
+#: The price is the weakest chains: a grain under ~0.3 N gives a patch G^2 of ~3
+#: sigma at 0.75 mm/px, so the s = 3 sides (0.2-1 N per chain) read 0.85-0.91 of the
+#: truth at 3 sigma, 0.95-0.97 at 2 sigma (nose band, true pose, frames with every
+#: chain under 6 N; the s = 0.5 sides 1.02-1.07 and 1.03-1.08).
 DEFAULT_DEAD_ZONE_SIGMAS = 3.0
 #: Noise of a per-pixel median of N frames relative to one frame's, squared (pi / 2N).
 MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
