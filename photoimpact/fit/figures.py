@@ -247,8 +247,12 @@ def fig_gamma_lambda(result, writer, curves):
     if curves is not None and len(curves["s"]):
         a1.plot(curves["s"], curves["gamma"], "C3-", label="model with tip")
         a1.plot(curves["s"], curves["gamma_no_tip"], "C0--", label="model without tip")
-        a2.plot(curves["s"], curves["lam"], "k-", lw=1.4, label="model with tip")
-        a2.plot(curves["s"], curves["lam_no_tip"], "k--", lw=1.2, label="model without tip")
+        # lambda+ is a growth rate only where Gamma > 0 (unstable); elsewhere the tilt
+        # does not grow and the curve is left out
+        lam = np.where(curves["gamma"] > 0, curves["lam"], np.nan)
+        lam_nt = np.where(curves["gamma_no_tip"] > 0, curves["lam_no_tip"], np.nan)
+        a2.plot(curves["s"], lam, "k-", lw=1.4, label="model with tip (where Γ > 0)")
+        a2.plot(curves["s"], lam_nt, "k--", lw=1.2, label="model without tip (where Γ > 0)")
     for r in tri:
         if r.model:
             a1.plot([r.group.slope], [r.model["gamma_per_m2"]], "C3o", ms=4)
