@@ -402,6 +402,35 @@ def _short_piece(seg: np.ndarray, dt: float):
     return poly.polyval(x, c), poly.polyval(x, c1) * scale, d2
 
 
+class _Sos:
+    """A Butterworth low-pass as second-order sections, with its steady-state initial
+    conditions (``scipy.signal.sosfilt_zi``) and the odd padding ``sosfiltfilt`` uses."""
+
+    def __init__(self, order: int, cutoff_hz: float, fps: float):
+        self.sos = signal.butter(order, cutoff_hz, fs=fps, output="sos")
+        self.zi = signal.sosfilt_zi(self.sos)
+        n_sections = self.sos.shape[0]
+        ntaps = 2 * n_sections + 1 - min(int((self.sos[:, 2] == 0).sum()),
+                                         int((self.sos[:, 5] == 0).sum()))
+        self.edge = 3 * ntaps
+
+
+def _sosfiltfilt(f: "_Sos", x: np.ndarray) -> np.ndarray:
+    """``scipy.signal.sosfiltfilt(f.sos, x)`` (default odd padding), the same operations.
+
+    Written out so that the initial conditions are computed once per filter rather
+    than once per call, without scipy's argument checks: ~0.6 ms a call there, of
+    which the two passes are ~0.15 ms (63 calls per stack for the three series).
+    """
+    n = f.edge
+    if len(x) <= n:          # too short for the padding: scipy's own checks and message
+        return signal.sosfiltfilt(f.sos, x)
+    ext = np.concatenate((2 * x[0] - x[n:0:-1], x, 2 * x[-1] - x[-2:-(n + 2):-1]))
+    y, _ = signal.sosfilt(f.sos, ext, zi=f.zi * ext[0])
+    y, _ = signal.sosfilt(f.sos, y[::-1], zi=f.zi * y[-1])
+    return y[::-1][n:-n]
+
+
 def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, head, tail):
     """Filter and differentiate ``y[a:b]`` extended by the polynomials ``head``/``tail``."""
     poly = np.polynomial.polynomial
@@ -422,7 +451,7 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
     u = np.arange(len(padded)) / span
     trend = ((2 * u - 3) * u * u + 1) * padded[0] + (u - 1) ** 2 * u * (span * s0) \
         + (3 - 2 * u) * u * u * padded[-1] + (u - 1) * u * u * (span * s1)
-    smooth = signal.sosfiltfilt(sos, padded - trend) + trend
+    smooth = _sosfiltfilt(sos, padded - trend) + trend
     d1 = np.gradient(smooth, dt)
     d2 = np.gradient(d1, dt)
     sl = slice(n_pad, n_pad + n)
@@ -431,7 +460,7 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
 
 def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     """Filter every piece; returns the smoothed series, derivatives and the end window."""
-    sos = signal.butter(order, cutoff_hz, fs=fps, output="sos")
+    sos = _Sos(order, cutoff_hz, fps)
     period = fps / cutoff_hz
     n_fit = max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * period)))
     n_knot = max(MIN_END_SAMPLES, int(round(KNOT_WINDOW_PERIODS * period)))
