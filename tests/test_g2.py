@@ -249,6 +249,72 @@ def test_fz_from_g2_matches_the_truth(synth_stack):
     assert slope_lin < 0.8 and abs(slope_lin - 1) > 3 * abs(slope - 1)
 
 
+def test_each_section_follows_its_truth(synth_stack):
+    """Low-passed section forces against v^2 for v > 2.5 m/s: measured/true slopes.
+
+    The regions are placed from the true pose (a test of the force stage). Measured on
+    this stack (s = 1.5, 4 m/s, 0.5 mm/px): left 0.95, right 0.91, tip 0.97, F_z 0.95;
+    correlations 0.998, 0.989, 0.965, 0.957. With the former tip disk measured apart
+    from the side bands the tip's and F_z's correlations were 0.907 and 0.903 (the
+    disk took side chains near the tip, the bands the tip's).
+    """
+    scene, truth, ff = _measure(synth_stack, "curve")
+    v = truth.vz_m_s.to_numpy()
+    fast = v > 2.5
+    sos = signal.butter(4, 250.0, fs=scene.camera.fps, output="sos")
+    for name, corr_min in (("left", 0.97), ("right", 0.97), ("tip", 0.94), ("z", 0.94)):
+        meas = signal.sosfiltfilt(sos, getattr(ff, f"F_{name}_N"))
+        true = signal.sosfiltfilt(sos, truth[f"F_{name}_N"].to_numpy()
+                                  - (truth.F_z_unseen_N.to_numpy() if name == "z" else 0.0))
+        x = v[fast] ** 2
+        ratio = float((x * meas[fast]).sum() / (x * true[fast]).sum())
+        assert ratio == pytest.approx(1.0, abs=0.12), name
+        assert np.corrcoef(meas, true)[0, 1] > corr_min, name
+
+
+def test_nose_band_splits_chains_without_counting_them_twice(paper_triangle):
+    """One band along the nose: each grain's G^2 goes to one section, by where it lies.
+
+    Grain-sized blobs of G^2 outside a blunt nose (s = 0.5): under the tip, on the
+    left side two grains from the apex, on the right side 0.8 grain from it (where a
+    tip disk one grain in radius would cut it); each lands in its own section, and the
+    forces of all three together are those of each alone.
+    """
+    geom = paper_triangle(0.5)
+    shape = (300, 256)
+    u, r, th = 127.3, 120.4, 0.0
+    d_px = GRAIN_M / M_PER_PX
+    regs = regions_for_frame(geom, u, r, th, M_PER_PX, GRAIN_M, shape)
+    assert set(regs) >= {"left", "right", "tip", "nose"}
+    tip = geom.tip_point(th, (u * M_PER_PX, r * M_PER_PX)) / M_PER_PX
+    s = 0.5
+    side_dir = np.array([1.0, -s]) / math.hypot(1.0, s)         # along the right side, upwards
+    out_right = np.array([s, 1.0]) / math.hypot(1.0, s)         # its outward normal
+    mirror = np.array([-1.0, 1.0])
+    centres = {"tip": tip + np.array([0.0, 0.5 * d_px + 2.0]),
+               "left": tip + mirror * (2.0 * d_px * side_dir + 0.5 * d_px * out_right),
+               "right": tip + 0.8 * d_px * side_dir + 0.5 * d_px * out_right}
+    rr, cc = np.mgrid[0:shape[0], 0:shape[1]]
+    blob = {k: np.exp(-0.5 * ((cc - c[0]) ** 2 + (rr - c[1]) ** 2) / (0.22 * d_px) ** 2)
+            for k, c in centres.items()}
+    photo = Photoelastic(newton_per_g2=0.02, curve_g2=(0.05, 0.4, 2.3, 12.0, 50.0),
+                         curve_force_N=(0.3, 0.48, 0.75, 1.2, 1.9), g2_range=(0.05, 50.0),
+                         patch_px=d_px)
+
+    def forces(img):
+        res = region_forces(img.astype(np.float32), regs, photo)
+        return {k: res[k].force_N for k in ("left", "right", "tip")}
+
+    alone = {k: forces(b) for k, b in blob.items()}
+    for k, f in alone.items():
+        assert f[k] > 0.5
+        assert all(abs(f[o]) < 1e-6 for o in f if o != k), (k, f)
+    together = forces(sum(blob.values()))
+    for k in together:
+        # within 1 %: the patch boundaries between neighbouring grains move a little
+        assert together[k] == pytest.approx(alone[k][k], rel=0.01)
+
+
 def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
     """Pre-impact bed: noise only; the floor and the dead zone leave no force."""
     scene = load_scene(synth_stack / "scene.toml")
