@@ -755,7 +755,18 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
             use = False
             line = False
             near_line = False
-            if area and has_static:
+            # the static model can only be used in the bed (and a few rows above it) or
+            # where the surface line is within reach (the conditions on ``in_bed`` and
+            # ``line`` below): elsewhere it is not evaluated at all
+            r_min = np.inf
+            for j in range(half_width + 1, n_s):
+                r_min = min(r_min, pz + (j - half_width) * nz[i])
+            reach_line = False
+            if has_surface and abs(nz[i]) >= LINE_MODEL_MIN_NZ:
+                s0 = (surface_row - pz) / nz[i]
+                reach_line = -LINE_HIDDEN_REACH_PX <= s0 <= half_width + LINE_MODEL_REACH_PX
+            if area and has_static and (reach_line
+                                        or r_min >= surface_row - STATIC_ABOVE_SURFACE_PX):
                 px = rx[i] + pose[b, 0]
                 for j in range(n_s):
                     o = j - half_width
@@ -875,9 +886,6 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # only the bed and a few rows above it are free of the falling intruder
                     # (the surface line's model needs the lit background above it, which
                     # the tracker's record has where it is not NaN)
-                    r_min = np.inf
-                    for j in range(half_width + 1, n_s):
-                        r_min = min(r_min, pz + (j - half_width) * nz[i])
                     in_bed = line or r_min >= surface_row - STATIC_ABOVE_SURFACE_PX
                     # the model fits the profile to within its (photon) noise
                     # near the line the blur's shape matters across its strong step: the
