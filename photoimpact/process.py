@@ -415,10 +415,16 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         cols = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,
                 "theta_rad": track.theta_rad, "vx_m_s": vx, "vz_m_s": vz, "az_m_s2": az,
                 "omega_rad_s": omega}
-        return cols, info, z_stop, time.perf_counter() - ta
+        kin_s = time.perf_counter() - ta
+        if on_side:
+            # their text too, while the workers measure forces (less to write at the end)
+            text = {k: format_column(v) for k, v in cols.items()}
+            return cols, info, z_stop, kin_s, text
+        return cols, info, z_stop, kin_s, {}
 
+    on_side = side is not None and regions
     try:
-        kin = side.submit(kinematics) if side is not None and regions else None
+        kin = side.submit(kinematics) if on_side else None
         if kin is None:
             kin_result = kinematics()
         if regions:
@@ -434,7 +440,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     finally:
         if side is not None:
             side.shutdown(wait=True)
-    table, kin_info, z_stop, kin_s = kin_result
+    table, kin_info, z_stop, kin_s, kin_text = kin_result
     timer.seconds["kinematics"] = timer.seconds.get("kinematics", 0.0) + kin_s
     if regions:
         table.update(cols)
@@ -442,7 +448,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     # -- report ---------------------------------------------------------------------
     plan.mark_ran()
     columns = plan.columns()
-    df = {c: np.asarray(table[c]) for c in columns}
+    df = {c: kin_text[c] if c in kin_text else np.asarray(table[c]) for c in columns}
     partly_out = int(np.count_nonzero(track.partly_out))
     if partly_out:
         warn.append(f"{partly_out} frames show the intruder partly out of the frame "
@@ -795,6 +801,24 @@ CSV_FLOAT_FORMAT = "%.9g"
 CSV_BLOCK_ROWS = 4096
 
 
+class FormattedColumn(list):
+    """A ``trajectory.csv`` column already formatted (:func:`format_column`), one string a row.
+
+    The pose and kinematics columns are formatted on the side thread while the
+    force and cluster pass still runs, so that less text is left for the end.
+    """
+
+
+def format_column(values) -> FormattedColumn:
+    """One column as ``trajectory.csv`` writes it: integers as integers, floats in
+    :data:`CSV_FLOAT_FORMAT`, NaN as an empty field."""
+    arr = np.asarray(values)
+    if arr.dtype.kind in "iub":
+        return FormattedColumn(str(int(v)) for v in arr.tolist())
+    fmt = CSV_FLOAT_FORMAT
+    return FormattedColumn(fmt % v if v == v else "" for v in arr.astype(float).tolist())
+
+
 def csv_blocks(table: dict):
     """``trajectory.csv`` as text blocks: the header, then rows of :data:`CSV_BLOCK_ROWS` frames.
 
@@ -802,20 +826,14 @@ def csv_blocks(table: dict):
     as an empty field -- what ``pandas.DataFrame.to_csv(index=False,
     float_format=CSV_FLOAT_FORMAT)`` writes, done here because pandas spends
     ~40 us per row on it (a tenth of a fast run) and holds every row's text.
+    Columns given as :class:`FormattedColumn` are written as they are.
     """
-    arrays = [np.asarray(v) for v in table.values()]
-    ints = [a.dtype.kind in "iub" for a in arrays]
+    arrays = [v if isinstance(v, FormattedColumn) else np.asarray(v) for v in table.values()]
     n = len(arrays[0]) if arrays else 0
     yield ",".join(table) + "\n"
-    fmt = CSV_FLOAT_FORMAT
     for a in range(0, n, CSV_BLOCK_ROWS):
-        cols = []
-        for arr, is_int in zip(arrays, ints):
-            part = arr[a:a + CSV_BLOCK_ROWS]
-            if is_int:
-                cols.append([str(int(v)) for v in part.tolist()])
-            else:
-                cols.append([fmt % v if v == v else "" for v in part.astype(float).tolist()])
+        cols = [arr[a:a + CSV_BLOCK_ROWS] if isinstance(arr, FormattedColumn)
+                else format_column(arr[a:a + CSV_BLOCK_ROWS]) for arr in arrays]
         yield "".join(",".join(row) + "\n" for row in zip(*cols))
 
 
