@@ -370,9 +370,16 @@ def _check_step_regions(shape, regs, dtype, lo, hi, clip):
         full[1:-1, 1:-1] = exp
         res = g2_stage.region_forces(np.ascontiguousarray(img), regs, STRESS_CALIBRATION,
                                      method="region", clip_negative=clip)
+        # the sections are measured on the nose band and split at the tip window
+        nose = regs["nose"]
+        apex, left_first, half = nose.split
+        b1, b2 = int(round(apex - half)), int(round(apex + half))
+        bins = np.floor(nose.arc()[nose.mask])
+        g2_px = full[nose.rows, nose.cols][nose.mask]
+        first, last = ("left", "right") if left_first else ("right", "left")
+        parts = {first: bins < b1, "tip": (bins >= b1) & (bins < b2), last: bins >= b2}
         for name in ("left", "right", "tip"):
-            reg = regs[name]
-            want = float(full[reg.rows, reg.cols][reg.mask].sum())
+            want = float(g2_px[parts[name]].sum())
             got = res[name]
             assert got.g2_sum == pytest.approx(want, rel=8 * EPS64, abs=0)
             # one patch, far above the curve: the secant of its last two points

@@ -606,7 +606,8 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
     """Forces of the nose band, split into left, right and tip patch by patch, compiled.
 
     The band's G^2 profile along the whole nose is cut into patches as in
-    :func:`_region_force`; each patch goes to the tip when its centre (G^2-weighted
+    :func:`_region_force` (``method`` 2: one patch per section, the bins before the
+    tip window, in it and after it); each patch goes to the tip when its centre (G^2-weighted
     arc coordinate) lies within ``tip_half`` of ``apex_arc``, else to the half of
     the nose it lies on. Writes ``out[q]`` for q = left, right, tip: force, its upward
     component (the inward normal's at the patch centre; the tip's force is taken as
@@ -631,9 +632,19 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
                 bounds[nb] = b
                 nb += 1
     else:
-        bounds[0] = 0
-        bounds[1] = n_bins
-        nb = 2
+        # one patch per section: the halves and the tip window
+        nb = 0
+        bounds[nb] = 0
+        nb += 1
+        cuts = (apex_arc - tip_half, apex_arc + tip_half) if tip_half > 0 else (apex_arc, apex_arc)
+        for cut in cuts:
+            b = min(max(int(round(cut)), 0), n_bins)
+            if b > bounds[nb - 1]:
+                bounds[nb] = b
+                nb += 1
+        if n_bins > bounds[nb - 1]:
+            bounds[nb] = n_bins
+            nb += 1
     for q in range(3):
         out[q, 0] = 0.0
         out[q, 1] = 0.0
