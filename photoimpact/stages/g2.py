@@ -533,6 +533,37 @@ def _curve_force(g, knots, coeffs, top_slope, linear):
 
 
 @njit(cache=True, nogil=True)
+def _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  peak_sigmas, cuts, bounds):
+    """Patch boundaries of a profile (``method`` 0 peaks, 1 tiles, 2 one patch between
+    the ``cuts``); writes into ``bounds``, returns their count."""
+    n_bins = sig.shape[0]
+    if method == 0:
+        return _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
+                        peak_sigmas, bounds)
+    nb = 0
+    if method == 1:
+        k = max(1, int(round(n_bins / patch_len)))
+        for q in range(k + 1):
+            b = int(round(n_bins * q / k))
+            if nb == 0 or b > bounds[nb - 1]:
+                bounds[nb] = b
+                nb += 1
+        return nb
+    bounds[0] = 0
+    nb = 1
+    for cut in cuts:
+        b = min(max(int(round(cut)), 0), n_bins)
+        if b > bounds[nb - 1]:
+            bounds[nb] = b
+            nb += 1
+    if n_bins > bounds[nb - 1]:
+        bounds[nb] = n_bins
+        nb += 1
+    return nb
+
+
+@njit(cache=True, nogil=True)
 def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
                   var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
                   dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
@@ -549,21 +580,8 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor
                      floor_scalar, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
-    if method == 0:
-        nb = _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
-                      peak_sigmas, bounds)
-    elif method == 1:
-        k = max(1, int(round(n_bins / patch_len)))
-        nb = 0
-        for q in range(k + 1):
-            b = int(round(n_bins * q / k))
-            if nb == 0 or b > bounds[nb - 1]:
-                bounds[nb] = b
-                nb += 1
-    else:
-        bounds[0] = 0
-        bounds[1] = n_bins
-        nb = 2
+    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+                       peak_len, peak_sigmas, np.zeros(0), bounds)
     force = 0.0
     fz = 0.0
     gmax = -np.inf
@@ -620,31 +638,13 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
     _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, clip, floor, floor_scalar, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
-    if method == 0:
-        nb = _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
-                      peak_sigmas, bounds)
-    elif method == 1:
-        k = max(1, int(round(n_bins / patch_len)))
-        nb = 0
-        for q in range(k + 1):
-            b = int(round(n_bins * q / k))
-            if nb == 0 or b > bounds[nb - 1]:
-                bounds[nb] = b
-                nb += 1
-    else:
-        # one patch per section: the halves and the tip window
-        nb = 0
-        bounds[nb] = 0
-        nb += 1
-        cuts = (apex_arc - tip_half, apex_arc + tip_half) if tip_half > 0 else (apex_arc, apex_arc)
-        for cut in cuts:
-            b = min(max(int(round(cut)), 0), n_bins)
-            if b > bounds[nb - 1]:
-                bounds[nb] = b
-                nb += 1
-        if n_bins > bounds[nb - 1]:
-            bounds[nb] = n_bins
-            nb += 1
+    # the one-patch method: one patch per section (the bins before, in and after the tip
+    # window; a nose without a tip is cut at the apex)
+    cuts = np.empty(2)
+    cuts[0] = apex_arc - tip_half
+    cuts[1] = apex_arc + tip_half
+    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+                       peak_len, peak_sigmas, cuts, bounds)
     for q in range(3):
         out[q, 0] = 0.0
         out[q, 1] = 0.0
