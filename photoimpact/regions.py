@@ -13,6 +13,11 @@ Regions (Clark, Petersen & Behringer, Sec. II A and Sec. III, Fig. "photodrag")
     out. Each pixel carries an *arc coordinate* (distance along the side from the
     junction, px) so that G^2 can be summed per grain-sized patch along the side.
     Triangles with a tip leave the tip disk out of both bands.
+``nose``
+    The force regions' union: one band one grain wide along the whole nose, from
+    the margin outwards, with its arc coordinate; the forces of ``left``, ``right``
+    and ``tip`` are measured on it, patch by patch (:mod:`photoimpact.stages.g2`),
+    the tip's being the patches within :data:`TIP_HALF_WINDOW_GRAINS` of the apex.
 ``tip``
     Triangles with ``s > 0`` only: the pixels within one grain diameter of the
     lowest point of the nose and at least ``margin_px`` outside the outline; its

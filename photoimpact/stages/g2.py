@@ -707,7 +707,11 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         Window of the flattened frame (:func:`photoimpact.stages.flatten.flatten`)
         holding every region's box plus a one-pixel halo, top-left at ``origin``.
     regions : dict of str -> Region
-        From :func:`photoimpact.regions.regions_for_frame`.
+        From :func:`photoimpact.regions.regions_for_frame`. When it holds the nose
+        band (``nose``, which comes with the force regions), ``left``, ``right`` and
+        ``tip`` are measured on it and split patch by patch (:func:`_nose_force`;
+        their ``n_px`` and ``coverage`` are the band's); otherwise each region is
+        measured on its own.
     calibration : G2ToForce or photoimpact.scene.Photoelastic
         The calibration (curve and/or ``newton_per_g2``).
     origin : (int, int)
