@@ -354,35 +354,45 @@ def process_stack(frames_path: str | os.PathLike, scene: Scene, out_dir: str | o
 
 def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
          settings: ProcessSettings, timer: _Timer, say) -> tuple[dict, dict]:
-    cam, bed = scene.camera, scene.bed
-    m_per_px, fps = cam.m_per_px, cam.fps
-    n = len(stack)
     warn: list[str] = []
     workers = settings.n_workers()
-
-    # -- pass 1: a first background from the opening frames (the pose's coarse search) ----
-    t0 = time.perf_counter()
-    background = _background(stack, scene, np.arange(min(n, settings.background_frames)), warn)
-    t0 = timer.add("background", t0)
-
-    # -- pass 2: pose ----------------------------------------------------------------
-    # Side work in a thread, beside the workers' compiled kernels (not beside forked
-    # workers: a fork beside a running thread could inherit a held lock): the noise
-    # floor during the pose pass, the kinematics during the force and cluster pass.
+    # Side work in a thread, beside the main thread's and the workers' compiled or
+    # GIL-free work (not beside forked workers: a fork beside a running thread could
+    # inherit a held lock): the camera's noise model during the background (it needs
+    # only the frames) and its floor map during the pose pass, the kinematics during
+    # the force and cluster pass.
     regions = plan.runs("forces") or plan.runs("clusters")
     side = ThreadPoolExecutor(max_workers=1) if (workers > 1 and
                                                  settings.backend == "thread") else None
-    ahead = None
-    if side is not None and regions:
-        ahead = side.submit(_noise_floor, stack, scene, background,
-                            min(n, settings.background_frames), min(n, settings.noise_frames),
-                            quiet=True)
     try:
-        track = _pose_pass(stack, scene, geom, background, settings, workers)
-    except BaseException:
+        return _passes(stack, scene, geom, plan, settings, timer, side, regions, warn)
+    finally:
         if side is not None:
             side.shutdown(wait=True)
-        raise
+
+
+def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
+            settings: ProcessSettings, timer: _Timer, side, regions: bool,
+            warn: list) -> tuple[dict, dict]:
+    cam, bed = scene.camera, scene.bed
+    m_per_px, fps = cam.m_per_px, cam.fps
+    n = len(stack)
+    workers = settings.n_workers()
+    n_open, n_noise = min(n, settings.background_frames), min(n, settings.noise_frames)
+    noise_ahead = ahead = None
+    if side is not None and regions:
+        noise_ahead = side.submit(_noise_model, stack, scene, n_noise, quiet=True)
+
+    # -- pass 1: a first background from the opening frames (the pose's coarse search) ----
+    t0 = time.perf_counter()
+    background = _background(stack, scene, np.arange(n_open), warn)
+    t0 = timer.add("background", t0)
+    if noise_ahead is not None:
+        ahead = side.submit(lambda: _noise_floor(stack, scene, background, n_open, n_noise,
+                                                 quiet=True, noise=noise_ahead.result()))
+
+    # -- pass 2: pose ----------------------------------------------------------------
+    track = _pose_pass(stack, scene, geom, background, settings, workers)
     t0 = timer.add("pose", t0)
     if not np.any(track.visible):
         raise InputError(f"{stack.path}: the intruder ({scene.intruder.label()}) was not found "
@@ -423,23 +433,19 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         return cols, info, z_stop, kin_s, {}
 
     on_side = side is not None and regions
-    try:
-        kin = side.submit(kinematics) if on_side else None
-        if kin is None:
-            kin_result = kinematics()
-        if regions:
-            first = max(0, int(math.ceil(impact_frame)))
-            last = n if stop_frame is None or not np.isfinite(stop_frame) else \
-                min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
-            cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
-                                            impact_frame, first, last, settings, timer,
-                                            workers, ahead)
-            warn += extra_warn
-        if kin is not None:
-            kin_result = kin.result()
-    finally:
-        if side is not None:
-            side.shutdown(wait=True)
+    kin = side.submit(kinematics) if on_side else None
+    if kin is None:
+        kin_result = kinematics()
+    if regions:
+        first = max(0, int(math.ceil(impact_frame)))
+        last = n if stop_frame is None or not np.isfinite(stop_frame) else \
+            min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
+        cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
+                                        impact_frame, first, last, settings, timer,
+                                        workers, ahead)
+        warn += extra_warn
+    if kin is not None:
+        kin_result = kin.result()
     table, kin_info, z_stop, kin_s, kin_text = kin_result
     timer.seconds["kinematics"] = timer.seconds.get("kinematics", 0.0) + kin_s
     if regions:
@@ -591,9 +597,8 @@ def _pre_impact_background(stack: FrameStack, scene: Scene, background, impact_f
                                     min(n_pre, settings.noise_frames))
 
 
-def _noise_floor(stack: FrameStack, scene: Scene, background, n_background: int,
-                 n_noise: int, quiet: bool = False):
-    """G2 noise floor map from the first ``n_noise`` frames' noise model (None below 2).
+def _noise_model(stack: FrameStack, scene: Scene, n_noise: int, quiet: bool = False):
+    """The camera's noise model from the first ``n_noise`` frames' bed rows (None below 2).
 
     ``quiet``: no floating-point warnings (work done in advance, for a stack that may
     yet turn out to have no impact).
@@ -603,7 +608,21 @@ def _noise_floor(stack: FrameStack, scene: Scene, background, n_background: int,
         return None
     bed = slice(int(math.ceil(scene.bed.surface_row)) + 2, None)
     with np.errstate(**({"all": "ignore"} if quiet else {})):
-        noise = g2_stage.fit_noise_model(stack[:n_noise][:, bed, ::NOISE_MODEL_COLUMN_STEP])
+        return g2_stage.fit_noise_model(stack[:n_noise][:, bed, ::NOISE_MODEL_COLUMN_STEP])
+
+
+def _noise_floor(stack: FrameStack, scene: Scene, background, n_background: int,
+                 n_noise: int, quiet: bool = False, noise=None):
+    """G2 noise floor map from the first ``n_noise`` frames' noise model (None below 2).
+
+    ``noise``: that model when it is already fitted (:func:`_noise_model`, which
+    ``quiet`` is passed to otherwise).
+    """
+    from .stages import g2 as g2_stage
+    if noise is None:
+        noise = _noise_model(stack, scene, n_noise, quiet)
+    if noise is None:
+        return None
     return g2_stage.g2_floor_map(background.static, background.illumination, noise,
                                  static_variance_factor=g2_stage.MEDIAN_VARIANCE_FACTOR
                                  / n_background)
