@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy import signal
 
 #: Order N of the Butterworth low-pass; ``sosfiltfilt`` applies it twice, so the
@@ -272,11 +273,10 @@ class _KnotMoments:
     def __init__(self, y, left, right, knot, n_max, scale, degree):
         self.degree = degree
         self.sides = []
-        powers = np.arange(2 * degree + 1)
         for idx in (np.arange(left[1] - 1, max(left[0], left[1] - n_max) - 1, -1),
                     np.arange(right[0], min(right[1], right[0] + n_max))):
             x = (idx - knot) / scale
-            xp = x[:, None] ** powers
+            xp = np.vander(x, 2 * degree + 1, increasing=True)   # x^0 .. x^(2 degree)
             self.sides.append((np.cumsum(xp, axis=0),
                                np.cumsum(xp[:, :degree + 1] * y[idx][:, None], axis=0)))
 
@@ -285,37 +285,61 @@ class _KnotMoments:
 
         ``None`` when the window has no more samples than the model has coefficients.
         """
-        powers = [0, 1]
-        on = [[True, True], [True, True]]         # [side][column]: the column lives there
-        sums = []
-        n_rows = 0
-        for side, n_want in enumerate((n_left, n_right)):
-            sxx, sxy = self.sides[side]
-            m = min(int(n_want), len(sxx))
-            n_rows += m
-            sums.append((sxx[m - 1], sxy[m - 1]) if m > 0 else
-                        (np.zeros(sxx.shape[1]), np.zeros(sxy.shape[1])))
-            for k in range(2, min(self.degree, m - 1) + 1):
-                powers.append(k)
-                on[side].append(True)
-                on[1 - side].append(False)
-        if n_rows <= len(powers):
+        (sxx0, sxy0), (sxx1, sxy1) = self.sides
+        m0, m1 = min(int(n_left), len(sxx0)), min(int(n_right), len(sxx1))
+        n_cols = 2 + max(0, min(self.degree, m0 - 1) - 1) + max(0, min(self.degree, m1 - 1) - 1)
+        if m0 + m1 <= n_cols:
             return None
-        pw = np.array(powers)
-        mat = np.zeros((len(pw), len(pw)))
-        vec = np.zeros(len(pw))
-        for side in (0, 1):
-            mask = np.array(on[side])
-            mat += np.where(mask[:, None] & mask[None, :], sums[side][0][pw[:, None] + pw], 0.0)
-            vec += np.where(mask, sums[side][1][pw], 0.0)
-        cov = np.linalg.inv(mat)
-        coef = cov @ vec
+        coef, cov11, powers, sides = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, self.degree)
         se = 0.0
         if np.isfinite(noise) and noise > 0:
-            se = noise * math.sqrt(max(cov[1, 1], 0.0))
-        basis = list(zip(powers, [None, None] + [0 if o else 1 for o in on[0][2:]]))
-        slots = [(0, 0), (0, 1)] + [(side, k) for k, side in basis[2:]]
+            se = noise * math.sqrt(max(cov11, 0.0))
+        slots = [(0, 0), (0, 1)] + [(int(sd), int(pw)) for pw, sd in zip(powers[2:], sides[2:])]
         return coef, slots, coef[1], se
+
+
+@njit(cache=True, nogil=True)
+def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
+    """Normal equations of the C1-knot model over the ``m0`` / ``m1`` samples nearest the
+    break (running sums of :class:`_KnotMoments`), solved.
+
+    Columns: ``x^0`` and ``x^1`` on both sides, then ``x^k`` (k >= 2) left, then right.
+    Compiled: as numpy calls on 6 x 6 arrays the eleven solves of a knot cost ~0.6 ms.
+
+    Returns
+    -------
+    coef : ndarray, cov11 : float (the slope's entry of the inverse),
+    powers, sides : ndarray of int (side -1: both)
+    """
+    nb_max = 2 + 2 * max(degree - 1, 0)
+    pw = np.empty(nb_max, np.int64)
+    sd = np.empty(nb_max, np.int64)
+    pw[0], sd[0], pw[1], sd[1] = 0, -1, 1, -1
+    nb = 2
+    for k in range(2, min(degree, m0 - 1) + 1):
+        pw[nb], sd[nb] = k, 0
+        nb += 1
+    for k in range(2, min(degree, m1 - 1) + 1):
+        pw[nb], sd[nb] = k, 1
+        nb += 1
+    mat = np.zeros((nb, nb))
+    vec = np.zeros(nb)
+    for side in range(2):
+        m = m0 if side == 0 else m1
+        if m <= 0:
+            continue
+        sxx = sxx0 if side == 0 else sxx1
+        sxy = sxy0 if side == 0 else sxy1
+        for a in range(nb):
+            if sd[a] != -1 and sd[a] != side:
+                continue
+            vec[a] += sxy[m - 1, pw[a]]
+            for b in range(nb):
+                if sd[b] == -1 or sd[b] == side:
+                    mat[a, b] += sxx[m - 1, pw[a] + pw[b]]
+    cov = np.linalg.inv(mat)
+    coef = cov @ vec
+    return coef, cov[1, 1], pw[:nb].copy(), sd[:nb].copy()
 
 
 def _lepski(fits):
