@@ -26,8 +26,10 @@ Method
 4. **Curve.** At each load the mean per-grain summed G^2 ``g(F)``, with its
    grain-to-grain scatter. G^2 saturates and even falls at high load, once the
    fringes are finer than a pixel; the curve keeps the loads up to the largest
-   ``g`` and is made strictly increasing (pooled adjacent violators), which gives
-   ``curve_g2``, ``curve_force_N`` and the calibrated range ``g2_range``.
+   ``g`` and is made strictly increasing (pooled adjacent violators); end steps where
+   G^2 hardly grows (``d ln g / d ln F`` below :data:`MIN_CURVE_LOG_SLOPE`: the
+   saturated top, the noise-level bottom) are left out. This gives ``curve_g2``,
+   ``curve_force_N`` and the calibrated range ``g2_range``.
 5. **Linear factor.** ``newton_per_g2``: least squares through the origin of ``F``
    on ``g`` over the calibrated range, with its standard error, the R^2 of that
    line and the ratio of the curve's local slopes ``dG2/dF`` at the high and low
@@ -64,6 +66,10 @@ PATCH_HALO_PX = 2.5
 #: Background pixels for the noise floor are at least this many patch radii from
 #: every grain.
 FLOOR_CLEARANCE_PATCHES = 1.5
+#: The curve keeps only the loads where G2 still tells them apart: a step between
+#: calibrated loads whose log-log slope d ln G2 / d ln F is below this ends it (at 0.5 a
+#: 10 % error of a patch's G2 is a 20 % error of its force).
+MIN_CURVE_LOG_SLOPE = 0.5
 #: Fewest loaded frames for a curve.
 MIN_LOADS = 3
 #: Loads within this fraction of the curve's low and high ends set the local slopes
@@ -169,6 +175,27 @@ def _pav_increasing(y: np.ndarray, w: np.ndarray) -> np.ndarray:
             wts[-2] += wts[-1]; sizes[-2] += sizes[-1]; vals[-2] = v
             vals.pop(); wts.pop(); sizes.pop()
     return np.repeat(vals, sizes)
+
+
+def _trim_flat_ends(curve_g: np.ndarray, curve_f: np.ndarray):
+    """Drop the curve's end steps whose log-log slope d ln G2 / d ln F is below
+    :data:`MIN_CURVE_LOG_SLOPE` (at least two points are kept).
+
+    Returns
+    -------
+    curve_g, curve_f : ndarray
+    n_top, n_bottom : int
+        Points dropped at each end.
+    """
+    def log_slope(i):
+        return math.log(curve_g[i + 1] / curve_g[i]) / math.log(curve_f[i + 1] / curve_f[i])
+
+    lo, hi = 0, len(curve_g) - 1
+    while hi - lo > 1 and log_slope(hi - 1) < MIN_CURVE_LOG_SLOPE:
+        hi -= 1
+    while hi - lo > 1 and log_slope(lo) < MIN_CURVE_LOG_SLOPE:
+        lo += 1
+    return curve_g[lo:hi + 1], curve_f[lo:hi + 1], len(curve_g) - 1 - hi, lo
 
 
 def find_loaded_grains(flat_loaded: np.ndarray, grain_px: float, noise_sigma: float,
@@ -354,6 +381,19 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
         notes.append(f"{len(use) - len(curve_g)} loads pooled to keep the curve increasing")
     if len(use) < k_top + 1:
         notes.append(f"{k_top + 1 - len(use)} lowest loads left out: G2 not above the noise")
+    # the ends where G2 hardly changes with the load carry no force information: near the
+    # top the grain saturates (a step from 7.5 to 19 N per grain that adds 1.4 % of G2
+    # made the inverse read 1 N per unit of G2 above it), near the bottom G2 is the
+    # noise's residual
+    curve_g, curve_f, n_top, n_bottom = _trim_flat_ends(curve_g, curve_f)
+    if n_top:
+        notes.append(f"{n_top} highest loads left out: G2 rises as F^"
+                     f"<{MIN_CURVE_LOG_SLOPE:g} there (saturated)")
+        saturation = float(curve_f[-1])
+    if n_bottom:
+        notes.append(f"{n_bottom} lowest loads left out: G2 rises as F^<{MIN_CURVE_LOG_SLOPE:g} "
+                     "there (the noise's residual)")
+    use = use[(f_grain[use] >= curve_f[0]) & (f_grain[use] <= curve_f[-1])]
 
     # linear factor through the origin, over the calibrated range
     g_c, f_c = g_mean[use], f_grain[use]

@@ -10,7 +10,7 @@ import tifffile
 from photoimpact.calibration import calibrate_files, fit_calibration
 from photoimpact.cli import main
 from photoimpact.errors import InputError
-from photoimpact.scene import load_calibration, load_scene
+from photoimpact.scene import Photoelastic, load_calibration, load_scene
 from photoimpact.stages.flatten import estimate_background
 from photoimpact.stages.g2 import G2ToForce, g2_image
 from photoimpact.synth.bed import make_packing
@@ -166,3 +166,24 @@ def test_bad_input_is_one_line(calibration_set, tmp_path, capsys):
     with pytest.raises(InputError, match="unloaded"):
         fit_calibration(c["frames"][2:], c["forces"][2:], grain_diameter_m=GRAIN_M,
                         m_per_px=M_PER_PX, surface_row=SURFACE_ROW)
+
+
+def test_curve_stops_where_g2_stops_rising():
+    """A saturated top step (7.5 -> 19 N adding 1.4 % of G2, from a synthetic stack at
+    0.5 mm/px) and a noise-level bottom step are left out of the curve; the inverse then
+    reads a patch just above the top along the last informative secant (~7.7 N, not the
+    ~19 N per 11 units of G2 the saturated step gave)."""
+    from photoimpact.calibration import MIN_CURVE_LOG_SLOPE, _trim_flat_ends
+    g = np.array([0.0102, 0.0103, 0.0387, 0.146, 0.712, 4.19, 21.4, 88.3, 250.6, 535.4, 756.5,
+                  767.2])
+    f = np.array([0.03, 0.0754, 0.119, 0.189, 0.3, 0.4755, 0.7536, 1.194, 1.893, 3.0, 4.755,
+                  7.536, 18.93])[1:]
+    cg, cf, n_top, n_bottom = _trim_flat_ends(g, f)
+    assert (n_top, n_bottom) == (1, 1) and cf[-1] == 7.536 and cf[0] == 0.119
+    slopes = np.diff(np.log(cg)) / np.diff(np.log(cf))
+    assert slopes.min() >= MIN_CURVE_LOG_SLOPE
+    conv = G2ToForce(Photoelastic(newton_per_g2=0.01, curve_g2=tuple(cg), curve_force_N=tuple(cf),
+                                  g2_range=(cg[0], cg[-1]), patch_px=10.0))
+    assert 7.536 < conv.force(767.2) < 8.0
+    # a curve rising everywhere is kept whole
+    assert _trim_flat_ends(cg, cf)[2:] == (0, 0)
