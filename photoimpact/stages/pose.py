@@ -1301,6 +1301,64 @@ class _Fitter:
 # coarse detection
 
 
+@njit(cache=True, nogil=True)
+def _icp_place(body, body_nrm, pose, h, w, pts, nrm, rel):
+    """The dense outline at ``pose`` (as :func:`_rotate`); returns the in-frame mask."""
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    inside = np.empty(body.shape[0], np.bool_)
+    for i in range(body.shape[0]):
+        x, z = body[i, 0], body[i, 1]
+        rel[i, 0] = x * c + z * s
+        rel[i, 1] = -x * s + z * c
+        x, z = body_nrm[i, 0], body_nrm[i, 1]
+        nrm[i, 0] = x * c + z * s
+        nrm[i, 1] = -x * s + z * c
+        pts[i, 0] = rel[i, 0] + pose[0]
+        pts[i, 1] = rel[i, 1] + pose[1]
+        inside[i] = (pts[i, 0] >= 1) and (pts[i, 0] <= w - 2) and (pts[i, 1] >= 1) \
+            and (pts[i, 1] <= h - 2)
+    return inside
+
+
+@njit(cache=True, nogil=True)
+def _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta):
+    """One point-to-line step from the matches within ``reach``: the 3 x 3 normal
+    equations of the rigid motion, solved into ``delta``; returns the matches and the
+    RMS residual after the step (NaN, and ``delta`` not to be used, when the equations
+    are singular or there are fewer than 10 matches)."""
+    a = np.zeros((3, 3))
+    g = np.zeros(3)
+    n_m = 0
+    for q in range(sel.shape[0]):
+        if dist[q] > reach:
+            continue
+        i = sel[q]
+        e = (contour[idx[q], 0] - pts[i, 0]) * nrm[i, 0] + (contour[idx[q], 1] - pts[i, 1]) * nrm[i, 1]
+        j = (nrm[i, 0], nrm[i, 1], nrm[i, 0] * rel[i, 1] - nrm[i, 1] * rel[i, 0])
+        for u in range(3):
+            g[u] += j[u] * e
+            for v in range(3):
+                a[u, v] += j[u] * j[v]
+        n_m += 1
+    if n_m < 10:
+        return n_m, np.nan
+    scale = a[0, 0] + a[1, 1] + a[2, 2]
+    det = _solve3(a, g, delta)
+    if not abs(det) > 1e-12 * scale ** 3:
+        return n_m, np.nan
+    rr = 0.0
+    for q in range(sel.shape[0]):
+        if dist[q] > reach:
+            continue
+        i = sel[q]
+        e = (contour[idx[q], 0] - pts[i, 0]) * nrm[i, 0] + (contour[idx[q], 1] - pts[i, 1]) * nrm[i, 1]
+        f = (nrm[i, 0] * delta[0] + nrm[i, 1] * delta[1]
+             + (nrm[i, 0] * rel[i, 1] - nrm[i, 1] * rel[i, 0]) * delta[2])
+        rr += (e - f) ** 2
+    return n_m, math.sqrt(rr / n_m)
+
+
 def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tuple[int, int],
          max_dist0: float) -> tuple[np.ndarray, float, float]:
     """Point-to-line ICP of the dense outline onto blob contour points (u, r).
@@ -1309,35 +1367,44 @@ def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tu
     fraction of matches: in-frame outline points that found a contour point within
     reach, times contour points that found an outline point (both must be explained:
     a blob that merged with something else, or a pose that explains only part of the
-    blob, scores low).
+    blob, scores low). The placing and the normal equations of each step are
+    compiled (``_icp_place``, ``_icp_solve``); numpy's dozen small array operations
+    per step made the search ~100 us a step.
     """
     tree = cKDTree(contour)
     h, w = shape
     pose = pose.astype(float).copy()
     rms, frac = np.inf, 0.0
+    body, body_nrm = probes.dense_points, probes.dense_normals
+    pts, nrm, rel = np.empty_like(body), np.empty_like(body), np.empty_like(body)
+    delta = np.zeros(3)
+    contour = np.ascontiguousarray(contour, dtype=np.float64)
     for it in range(ICP_ITERATIONS):
-        rel = _rotate(probes.dense_points, pose[2:3])[0]
-        nrm = _rotate(probes.dense_normals, pose[2:3])[0]
-        pts = rel + pose[:2]
-        inside = (pts[:, 0] >= 1) & (pts[:, 0] <= w - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= h - 2)
-        if inside.sum() < 10:
+        inside = _icp_place(body, body_nrm, pose, h, w, pts, nrm, rel)
+        sel = np.flatnonzero(inside)
+        if len(sel) < 10:
             return pose, np.inf, 0.0
-        dist, idx = tree.query(pts[inside])
+        dist, idx = tree.query(pts[sel])
         reach = max(max_dist0 * (1.0 - it / ICP_ITERATIONS), 3.0)
-        m = dist <= reach
-        frac = float(m.mean())
-        if m.sum() < 10:
+        n_m, step_rms = _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta)
+        frac = n_m / len(sel)
+        if n_m < 10:
             return pose, np.inf, frac
-        p, n, r_ = pts[inside][m], nrm[inside][m], rel[inside][m]
-        e = np.einsum("ij,ij->i", contour[idx[m]] - p, n)
-        jac = np.stack([n[:, 0], n[:, 1], n[:, 0] * r_[:, 1] - n[:, 1] * r_[:, 0]], axis=1)
-        delta, *_ = np.linalg.lstsq(jac, e, rcond=None)
+        if not np.isfinite(step_rms):
+            # a direction the matches leave open (a straight edge alone): least squares'
+            # minimum-norm step, as numpy gives it
+            m = dist <= reach
+            i = sel[m]
+            p, n, r_ = pts[i], nrm[i], rel[i]
+            e = np.einsum("ij,ij->i", contour[idx[m]] - p, n)
+            jac = np.stack([n[:, 0], n[:, 1], n[:, 0] * r_[:, 1] - n[:, 1] * r_[:, 0]], axis=1)
+            delta, *_ = np.linalg.lstsq(jac, e, rcond=None)
+            step_rms = float(np.sqrt(np.mean((e - jac @ delta) ** 2)))
         pose += delta
-        rms = float(np.sqrt(np.mean((e - jac @ delta) ** 2)))
+        rms = float(step_rms)
         if np.abs(delta[:2]).max() < 0.05 and abs(delta[2]) * probes.half_width_px < 0.05:
             break
-    pts = _rotate(probes.dense_points, pose[2:3])[0] + pose[:2]
-    inside = (pts[:, 0] >= 1) & (pts[:, 0] <= w - 2) & (pts[:, 1] >= 1) & (pts[:, 1] <= h - 2)
+    inside = _icp_place(body, body_nrm, pose, h, w, pts, nrm, rel)
     if inside.sum() < 10:
         return pose, np.inf, 0.0
     back, _ = cKDTree(pts[inside]).query(contour)
