@@ -1,7 +1,9 @@
 """Photoelastic forces, calibration and low-pass kinematics on realistic synthetic stacks.
 
-For each synthetic impact (584 x 256 px at 40 kHz, noise and uneven light on; made with
-``photoimpact synth`` unless ``--stack DIR`` gives existing ones) this prints:
+For each synthetic impact (noise and uneven light on; made with ``photoimpact synth``
+unless ``--stack DIR`` gives existing ones: six intruders, s = 0, 0.5, 1, 2, 3 and a
+circle, at the default study's camera, 0.75 mm/px, and at the paper's, 0.5 mm/px, both
+at 20 kHz) this prints:
 
 * the calibration fitted from the stack's ``calibration.tif``: the curve's shape
   (G^2 ~ F^p at low load, slope ratio, saturation), the linear factor's errors;
@@ -9,6 +11,9 @@ For each synthetic impact (584 x 256 px at 40 kHz, noise and uneven light on; ma
   slope through the origin and the correlation, with the calibration curve applied
   per grain-sized patch (``peaks``: patches on the G^2 peaks; ``tiles``: fixed tiles
   one grain long) and with a single ``newton_per_g2``; the mean of each section;
+* each section's low-passed force (left, right, tip, F_z) against v^2 for v > 2.5 m/s,
+  slope through the origin, measured over true (the photoelastic drag's input; the
+  truth's F_z less the part whose chains cannot be seen, ``F_z_unseen_N``);
 * the mean cluster size against the truth's mean chain length;
 * the low-pass kinematics on the true trajectory plus 0.05 and 0.1 px of pose noise
   (v0, vz and az errors, the issue's targets);
@@ -20,7 +25,7 @@ stage alone (the tracked pose adds its own error; see the process benchmark).
 
 Usage::
 
-    python benchmarks/bench_g2.py                      # synthesize 3 stacks into a temp dir
+    python benchmarks/bench_g2.py                      # synthesize 12 stacks into a temp dir
     python benchmarks/bench_g2.py --stack DIR [DIR ...]
 """
 
@@ -46,16 +51,19 @@ from photoimpact.stages.flatten import estimate_background
 from photoimpact.stages.g2 import (MEDIAN_VARIANCE_FACTOR, G2ToForce, fit_noise_model,
                                    frame_forces, g2_floor_map)
 
-#: The stacks made when none is given: scene, impact speed, seed.
-DEFAULT_RUNS = (("triangle_s1.5", 3.5, 1), ("triangle_s1", 5.0, 2), ("circle", 4.0, 2),
-                ("triangle_s3", 3.5, 3), ("triangle_s0", 4.0, 4))
+#: The stacks made when none is given: scene, impact speed, seed ...
+DEFAULT_RUNS = (("triangle_s0", 4.5, 4), ("triangle_s0.5", 4.5, 5), ("triangle_s1", 4.5, 2),
+                ("triangle_s2", 4.5, 6), ("triangle_s3", 4.5, 3), ("circle", 4.5, 7))
+#: ... at these cameras: m_per_px, frame height and width [px], surface row, fps (the
+#: default study's and the paper's scale; 20 kHz keeps the run short).
+CAMERAS = ((7.5e-4, 420, 176, 100.0, 20000.0), (5.0e-4, 630, 264, 150.0, 20000.0))
 #: Low-pass of F_z before the comparison [Hz] (the paper low-passes the "strongly
 #: fluctuating" photoelastic force, Fig. photodrag).
 FZ_LOWPASS_HZ = 250.0
 #: Only frames faster than this enter the F_z slope (the paper's v > 2.5 m/s).
 FAST_M_S = 2.5
 #: Frames after impact in a made stack [s].
-DURATION_S = 0.04
+DURATION_S = 0.06
 
 
 def _slope(fps, measured, true, fast):
@@ -64,6 +72,15 @@ def _slope(fps, measured, true, fast):
     lt = signal.sosfiltfilt(sos, true)
     return (float((lm[fast] * lt[fast]).sum() / (lt[fast] ** 2).sum()),
             float(np.corrcoef(lm[fast], lt[fast])[0, 1]))
+
+
+def _v2_slope_ratio(fps, measured, true, v2, fast):
+    """Slope of the low-passed measured force against v^2 over the truth's (v > 2.5 m/s)."""
+    sos = signal.butter(4, FZ_LOWPASS_HZ, fs=fps, output="sos")
+    lm = signal.sosfiltfilt(sos, np.nan_to_num(measured))
+    lt = signal.sosfiltfilt(sos, true)
+    x = v2[fast]
+    return float((x * lm[fast]).sum() / (x * lt[fast]).sum())
 
 
 def kinematics_errors(truth, fps, m_per_px):
@@ -138,16 +155,26 @@ def bench_stack(d: Path) -> dict:
     t_cl = (time.perf_counter() - t0) / len(u)
     tr = truth.iloc[sel]
     fast = tr.vz_m_s.to_numpy() > FAST_M_S
-    out = dict(name=d.name, label=scene.intruder.label(), frames=len(u), fast=int(fast.sum()),
+    out = dict(name=d.name, label=scene.intruder.label(), m_per_px=mpp, frames=len(u),
+               fast=int(fast.sum()),
                rep=rep, t_cal=t_cal, forces={}, t_cluster_ms=1e3 * t_cl,
                cluster=(mean_cluster_size(sizes), float(np.nanmean(tr.cluster_size))),
                kin=kinematics_errors(truth, fps, mpp))
+    v2 = tr.vz_m_s.to_numpy() ** 2
+    true_fz = tr.F_z_N.to_numpy() - tr.F_z_unseen_N.to_numpy()
     for name, (ff, dt) in res.items():
-        slope, corr = _slope(fps, ff.F_z_N, tr.F_z_N.to_numpy(), fast)
+        slope, corr = _slope(fps, ff.F_z_N, true_fz, fast)
+        ratios = {}
+        for s in ("left", "right", "tip", "z"):
+            if s == "tip" and not geom.has_tip:
+                continue
+            true = true_fz if s == "z" else tr[f"F_{s}_N"].to_numpy()
+            ratios[s] = _v2_slope_ratio(fps, getattr(ff, f"F_{s}_N"), true, v2, fast)
         sections = {s: (float(np.nanmean(getattr(ff, f"F_{s}_N")[fast])),
                         float(tr[f"F_{s}_N"].to_numpy()[fast].mean()))
                     for s in ("left", "right", "tip") if geom.has_tip or s != "tip"}
         out["forces"][name] = dict(slope=slope, corr=corr, ms=1e3 * dt, sections=sections,
+                                   ratios=ratios,
                                    oor=float(ff.out_of_range[fast].mean()))
     return out
 
@@ -185,16 +212,19 @@ def main(argv=None) -> int:
     stacks = list(args.stack or [])
     tmp = None
     if not stacks:
-        from photoimpact.synth.driver import synthesize
+        from photoimpact.synth.driver import scene_with_overrides, synthesize
 
         tmp = tempfile.TemporaryDirectory(prefix="bench_g2.")
         root = Path(__file__).resolve().parents[1]
-        for scene_name, v0, seed in DEFAULT_RUNS:
-            out = Path(tmp.name) / f"{scene_name}_v{v0}"
-            print(f"synthesizing {out.name} ...", flush=True)
-            synthesize(load_scene(root / "pipelines" / f"{scene_name}.toml"), v0, seed, out,
-                       duration_s=DURATION_S, progress=False)
-            stacks.append(out)
+        for mpp, height, width, surface, fps in CAMERAS:
+            for scene_name, v0, seed in DEFAULT_RUNS:
+                out = Path(tmp.name) / f"{scene_name}_v{v0}_{1e3 * mpp:.2f}mm"
+                print(f"synthesizing {out.name} ...", flush=True)
+                scene = scene_with_overrides(load_scene(root / "pipelines" / f"{scene_name}.toml"),
+                                             fps=fps, m_per_px=mpp, surface_row=surface)
+                synthesize(scene, v0, seed, out, duration_s=DURATION_S, height_px=height,
+                           width_px=width, progress=False)
+                stacks.append(out)
     results = [bench_stack(d) for d in stacks]
     for r in results:
         report(r)
@@ -204,6 +234,14 @@ def main(argv=None) -> int:
     for name, s in slopes.items():
         print(f"  {name:14s} " + "  ".join(f"{v:.3f}" for v in s)
               + f"   mean {np.mean(s):.3f}")
+    print("\nsection force against v^2 (v > 2.5 m/s, low-passed), measured / true, default "
+          "calibration (curve, peaks):")
+    print(f"  {'stack':34s} {'mm/px':>5s} {'left':>6s} {'right':>6s} {'tip':>6s} {'F_z':>6s}")
+    for r in results:
+        q = r["forces"]["curve, peaks"]["ratios"]
+        cells = " ".join(f"{q[s]:6.3f}" if s in q else f"{'-':>6s}"
+                         for s in ("left", "right", "tip", "z"))
+        print(f"  {r['label'][:34]:34s} {1e3 * r['m_per_px']:5.2f} {cells}")
     if tmp is not None:
         tmp.cleanup()
     return 0
