@@ -323,6 +323,11 @@ class TruthCheck:
     n_lambda : int
     runs : list of tuple
         ``(run, measured, realised)`` per measured trajectory.
+    h_side_photo_kg_m, h_tip_photo_kg_m : float
+        The group's photoelastic drag from the video (sides, tip).
+    h_side_truth_kg_m, h_tip_truth_kg_m : float
+        The same fit (same window, low-pass and averaging) applied to the true
+        chain forces of ``truth.csv``: what a perfect force reading would give.
     """
 
     group: str
@@ -334,6 +339,10 @@ class TruthCheck:
     lambda_model_world_per_m: float = float("nan")
     n_lambda: int = 0
     runs: list = field(default_factory=list)
+    h_side_photo_kg_m: float = float("nan")
+    h_tip_photo_kg_m: float = float("nan")
+    h_side_truth_kg_m: float = float("nan")
+    h_tip_truth_kg_m: float = float("nan")
 
 
 def _truth_moving(path: Path):
@@ -351,6 +360,46 @@ def _truth_moving(path: Path):
     if "at_rest" in tab.columns:
         m &= tab["at_rest"].to_numpy() == 0
     return tuple(np.asarray(tab[c].to_numpy(dtype=float)[m]) for c in need)
+
+
+def _truth_columns(path: Path, n_rows: int) -> dict | None:
+    """The columns of a ``truth.csv`` as float arrays, ``None`` if unreadable or its
+    rows are not the run's frames; the force columns less what no chain shows."""
+    import numpy as np
+    import pandas as pd
+    try:
+        tab = pd.read_csv(path)
+    except (OSError, ValueError):
+        return None
+    if len(tab) != n_rows:
+        return None
+    cols = {c: tab[c].to_numpy(dtype=float) for c in tab.columns
+            if tab[c].dtype.kind in "fiub"}
+    if "F_z_N" in cols and "F_z_unseen_N" in cols:     # collisions whose chain is not drawn
+        cols["F_z_N"] = cols["F_z_N"] - np.nan_to_num(cols["F_z_unseen_N"])
+    return cols
+
+
+def _photo_drag_of_truth(out: Path, res, params) -> tuple[float, float]:
+    """Sides' and tip's photoelastic drag of a group fitted to its true chain forces."""
+    from dataclasses import replace
+
+    from .fit.compare import group_photo_drag
+    from .fit.photodrag import photo_drag_group
+
+    runs = []
+    for run in res.group.runs:
+        n = len(next(iter(run.columns.values()))) if run.columns else 0
+        cols = _truth_columns(out / "stacks" / Path(run.path).name / "truth.csv", n)
+        if cols is None:
+            continue
+        # the run's own frames and stop, the truth's forces and motion
+        runs.append(replace(run, columns={**run.columns, **cols}))
+    if not runs:
+        return float("nan"), float("nan")
+    photo = photo_drag_group(list(group_photo_drag(replace(res.group, runs=runs), params,
+                                                   res.force_law).values()))
+    return photo.h_side_kg_m, photo.h_tip_kg_m
 
 
 def truth_checks(out: Path, result) -> list[TruthCheck]:
@@ -404,6 +453,10 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
         except (KeyError, TypeError, ValueError):
             pass
         check.lambda_model_per_m = res.lambda_model_per_m
+        check.h_side_photo_kg_m = res.photo.h_side_kg_m
+        check.h_tip_photo_kg_m = res.photo.h_tip_kg_m
+        check.h_side_truth_kg_m, check.h_tip_truth_kg_m = _photo_drag_of_truth(
+            out, res, result.params)
         for run in res.group.runs:
             fit = res.rotation.get(run.name)
             if fit is None or not fit.measured:
@@ -442,6 +495,19 @@ def truth_table(checks: list[TruthCheck]) -> str:
                      f"{pct(c.lambda_measured_per_m, c.lambda_realised_per_m)} | "
                      f"{num(c.lambda_model_per_m, '.2f')} | "
                      f"{num(c.lambda_model_world_per_m, '.2f')} |")
+    lines += ["", "| group | h_side photo [kg/m] | h_side truth (same fit) [kg/m] | error | "
+              "h_tip photo [kg/m] | h_tip truth (same fit) [kg/m] | error |",
+              "|---|---|---|---|---|---|---|"]
+    for c in checks:
+        lines.append(f"| {c.group} | {num(c.h_side_photo_kg_m, '.4f')} | "
+                     f"{num(c.h_side_truth_kg_m, '.4f')} | "
+                     f"{pct(c.h_side_photo_kg_m, c.h_side_truth_kg_m)} | "
+                     + (f"{num(c.h_tip_photo_kg_m, '.4f')} | {num(c.h_tip_truth_kg_m, '.4f')} | "
+                        f"{pct(c.h_tip_photo_kg_m, c.h_tip_truth_kg_m)} |"
+                        if c.h_tip_truth_kg_m else "— | — | — |"))
+    lines += ["", "Photoelastic drag against the truth: the same fit applied to the true chain "
+              "forces (`truth.csv`, less the collisions whose chain is not drawn). G² saturates "
+              "above ~7.5 N per grain, so fast blunt noses read low (README, *Why a curve*)."]
     lines += ["", "λ+ realised: the same fit applied to each measured trajectory's true tilt "
               "and depth (`truth.csv`), averaged like the measured one (number of trajectories "
               "in brackets). The world's static force grows to several m g late in a run, the "

@@ -135,3 +135,25 @@ def test_shipped_recipes_load(repo_root):
     paper = load_recipe(repo_root / "pipelines" / "study_paper.toml")
     assert len(default.trajectories) >= 20 and len(paper.trajectories) >= 90
     assert {t.scene.camera.fps for t in paper.trajectories} == {40000.0}
+
+
+def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
+    """The photoelastic drag through the video against the same fit on the true chain
+    forces (``truth.csv``): the report's check of the force stage at fit level.
+
+    At 1 mm/px (5 px per grain, the coarsest the stage supports) and 3.5–5.5 m/s the
+    measured side drag of these two noses is held to 25 % of the truth's (the
+    benchmark at the paper's 0.5 mm/px is the accuracy reference, README).
+    """
+    _, out = tiny_study
+    from photoimpact.fit import fit_runs, load_runs
+    from photoimpact.study import truth_checks
+    runs, _ = load_runs([out / "runs"])
+    checks = {c.group: c for c in truth_checks(out, fit_runs(runs))}
+    tri, circ = checks["triangle s=2"], checks["ellipse L=48.2mm"]
+    for c in (tri, circ):
+        assert c.h_side_truth_kg_m > 0
+        assert c.h_side_photo_kg_m == pytest.approx(c.h_side_truth_kg_m, rel=0.25), c.group
+    assert tri.h_tip_truth_kg_m > 0 and circ.h_tip_truth_kg_m == 0
+    assert tri.h_tip_photo_kg_m == pytest.approx(tri.h_tip_truth_kg_m, rel=0.25)
+    assert "h_side truth (same fit)" in (out / "report.md").read_text()
