@@ -71,10 +71,7 @@ import numpy as np
 from numba import njit, prange
 from scipy.interpolate import PchipInterpolator
 
-from ..regions import (NOSE_REGION, SPAN_FIELDS, Region, _check_covers,  # noqa: F401
-                       _spans_count, _strip_spans)
-# the flattening's own compiled kernels, reused by the fused chunk pass (one formula)
-from .flatten import _bright_c, _flatten_c
+from ..regions import NOSE_REGION, Region, _check_covers, _strip_spans  # noqa: F401
 
 #: Weights of the horizontal, vertical and two diagonal squared central differences.
 G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
@@ -564,88 +561,23 @@ def _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_
 
 
 @njit(cache=True, nogil=True)
-def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
-                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
-                  dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
-    """The whole of :func:`region_forces` for one region, compiled.
+def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
+                  top_slope, linear, g2_high, normals, nose, apex_arc, left_first, tip_half,
+                  out):
+    """Convert the patches ``[bounds[q], bounds[q+1])`` of a profile into forces, compiled.
 
-    ``method``: 0 peaks, 1 tiles, 2 one patch. ``normals`` (n, 2): outward normal per
-    arc bin, or shape (0, 2) for a vertical force. Writes into ``out``: force, its
-    upward component, raw G^2, number of patches, out-of-range flag, largest patch G^2.
+    The per-patch loop of :func:`_region_force` (``nose`` False: every patch is the
+    region's, row 0 of ``out``; its upward component is taken with the normal at the
+    patch's middle bin, or the force itself when ``normals`` has no rows) and of
+    :func:`_nose_force` (``nose`` True: each patch goes to the tip, row 2, when its
+    G^2-weighted centre lies within ``tip_half`` of ``apex_arc``, else to the half of
+    the nose it lies on, rows 0 and 1; the normal is taken at that centre, the tip's
+    force as vertical). A patch within ``dead_zone`` noise standard deviations of zero
+    gives no force. Writes ``out[q]``: force, upward component, raw G^2 of the
+    patches, number of patches, out-of-range flag, largest patch G^2 (-inf without a
+    patch).
     """
-    prof = np.zeros(n_bins)
-    flo = np.zeros(n_bins)
-    flo2 = np.zeros(n_bins)
-    total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor,
-                     floor_scalar, prof, flo, flo2)
-    sig = prof - flo
-    bounds = np.empty(n_bins + 2, np.int64)
-    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
-                       peak_len, peak_sigmas, np.zeros(0), bounds)
-    force = 0.0
-    fz = 0.0
-    gmax = -np.inf
-    oor = 0.0
-    n_patch = 0
-    for q in range(nb - 1):
-        lo, hi = bounds[q], bounds[q + 1]
-        if hi <= lo:
-            continue
-        g = 0.0
-        v2 = 0.0
-        for b in range(lo, hi):
-            g += sig[b]
-            v2 += flo2[b]
-        n_patch += 1
-        gmax = max(gmax, g)
-        if g > g2_high:
-            oor = 1.0
-        if abs(g) <= dead_zone * math.sqrt(var_per_floor2 * v2):
-            continue
-        f = _curve_force(g, knots, coeffs, top_slope, linear)
-        force += f
-        if normals.shape[0] == 0:
-            fz += f
-        else:
-            c = min(max((lo + hi) // 2, 0), normals.shape[0] - 1)
-            fz += f * normals[c, 1]
-    out[0] = force
-    out[1] = fz
-    out[2] = total
-    out[3] = n_patch
-    out[4] = oor
-    out[5] = gmax
-
-
-@njit(cache=True, nogil=True)
-def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_floor2, method,
-                patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
-                top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
-    """Forces of the nose band, split into left, right and tip patch by patch, compiled.
-
-    The band's G^2 profile along the whole nose is cut into patches as in
-    :func:`_region_force` (``method`` 2: one patch per section, the bins before the
-    tip window, in it and after it); each patch goes to the tip when its centre (G^2-weighted
-    arc coordinate) lies within ``tip_half`` of ``apex_arc``, else to the half of
-    the nose it lies on. Writes ``out[q]`` for q = left, right, tip: force, its upward
-    component (the inward normal's at the patch centre; the tip's force is taken as
-    vertical), raw G^2 of its patches, number of patches, out-of-range flag,
-    largest patch G^2 (NaN for a section without a patch).
-    """
-    prof = np.zeros(n_bins)
-    flo = np.zeros(n_bins)
-    flo2 = np.zeros(n_bins)
-    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, clip, floor, floor_scalar, prof, flo, flo2)
-    sig = prof - flo
-    bounds = np.empty(n_bins + 2, np.int64)
-    # the one-patch method: one patch per section (the bins before, in and after the tip
-    # window; a nose without a tip is cut at the apex)
-    cuts = np.empty(2)
-    cuts[0] = apex_arc - tip_half
-    cuts[1] = apex_arc + tip_half
-    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
-                       peak_len, peak_sigmas, cuts, bounds)
-    for q in range(3):
+    for q in range(out.shape[0]):
         out[q, 0] = 0.0
         out[q, 1] = 0.0
         out[q, 2] = 0.0
@@ -668,13 +600,18 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
             if sig[b] > 0:
                 wsum += sig[b]
                 xsum += sig[b] * (b + 0.5)
-        centre = xsum / wsum if wsum > 0 else 0.5 * (lo + hi)
-        if tip_half > 0 and abs(centre - apex_arc) < tip_half:
-            sec = 2
-        elif (centre < apex_arc) == (left_first > 0):
-            sec = 0
+        sec = 0
+        if nose:
+            centre = xsum / wsum if wsum > 0 else 0.5 * (lo + hi)
+            if tip_half > 0 and abs(centre - apex_arc) < tip_half:
+                sec = 2
+            elif (centre < apex_arc) == (left_first > 0):
+                sec = 0
+            else:
+                sec = 1
+            c = int(centre)
         else:
-            sec = 1
+            c = (lo + hi) // 2
         out[sec, 2] += raw
         out[sec, 3] += 1.0
         out[sec, 5] = max(out[sec, 5], g)
@@ -684,11 +621,71 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
             continue
         f = _curve_force(g, knots, coeffs, top_slope, linear)
         out[sec, 0] += f
-        if sec == 2:
+        if sec == 2 or normals.shape[0] == 0:
             out[sec, 1] += f
         else:
-            c = min(max(int(centre), 0), normals.shape[0] - 1)
-            out[sec, 1] += f * normals[c, 1]
+            out[sec, 1] += f * normals[min(max(c, 0), normals.shape[0] - 1), 1]
+
+
+@njit(cache=True, nogil=True)
+def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
+                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
+                  dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
+    """The whole of :func:`region_forces` for one region, compiled.
+
+    ``method``: 0 peaks, 1 tiles, 2 one patch. ``normals`` (n, 2): outward normal per
+    arc bin, or shape (0, 2) for a vertical force. Writes into ``out``: force, its
+    upward component, raw G^2, number of patches, out-of-range flag, largest patch G^2.
+    """
+    prof = np.zeros(n_bins)
+    flo = np.zeros(n_bins)
+    flo2 = np.zeros(n_bins)
+    total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor,
+                     floor_scalar, prof, flo, flo2)
+    sig = prof - flo
+    bounds = np.empty(n_bins + 2, np.int64)
+    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+                       peak_len, peak_sigmas, np.zeros(0), bounds)
+    res = np.empty((1, 6))
+    _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
+                  top_slope, linear, g2_high, normals, False, 0.0, 0.0, 0.0, res)
+    for q in range(6):
+        out[q] = res[0, q]
+    out[2] = total
+
+
+@njit(cache=True, nogil=True)
+def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_floor2, method,
+                patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
+                top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
+    """Forces of the nose band, split into left, right and tip patch by patch, compiled.
+
+    The band's G^2 profile along the whole nose is cut into patches as in
+    :func:`_region_force` (``method`` 2: one patch per section, the bins before the
+    tip window, in it and after it) and converted by :func:`_patch_forces`: each patch
+    goes to the tip when its centre (G^2-weighted arc coordinate) lies within
+    ``tip_half`` of ``apex_arc``, else to the half of the nose it lies on. Writes
+    ``out[q]`` for q = left, right, tip: force, its upward component (the inward
+    normal's at the patch centre; the tip's force is taken as vertical), raw G^2 of
+    its patches, number of patches, out-of-range flag, largest patch G^2 (NaN for a
+    section without a patch).
+    """
+    prof = np.zeros(n_bins)
+    flo = np.zeros(n_bins)
+    flo2 = np.zeros(n_bins)
+    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, clip, floor, floor_scalar, prof, flo, flo2)
+    sig = prof - flo
+    bounds = np.empty(n_bins + 2, np.int64)
+    # the one-patch method: one patch per section (the bins before, in and after the tip
+    # window; a nose without a tip is cut at the apex)
+    cuts = np.empty(2)
+    cuts[0] = apex_arc - tip_half
+    cuts[1] = apex_arc + tip_half
+    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+                       peak_len, peak_sigmas, cuts, bounds)
+    _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
+                  top_slope, linear, g2_high, normals, True, apex_arc, left_first, tip_half,
+                  out)
     for q in range(3):
         if out[q, 3] == 0:
             out[q, 5] = np.nan
@@ -1084,35 +1081,75 @@ def _world_normals(body, cos_t, sin_t):
 
 
 @njit(cache=True, nogil=True)
-def _box_union(box, acc):
-    if box[1] > box[0] and box[3] > box[2]:
-        if acc[1] <= acc[0]:
-            acc[:] = box
-        else:
-            acc[0] = min(acc[0], box[0])
-            acc[1] = max(acc[1], box[1])
-            acc[2] = min(acc[2], box[2])
-            acc[3] = max(acc[3], box[3])
+def _flatten_spans(frame, static, inv, spans, r0, c0, win):
+    """Flatten the spans' pixels and their stencil's one-pixel halo into ``win``.
+
+    ``win`` is the spans' window (origin ``r0, c0``, the box plus the halo); only the
+    pixels the G^2 stencil reads are written, each once: per window row, the union
+    of the spans of that row and the rows above and below, each widened by one
+    column (the nose band holds ~1/9 of its box). The values are
+    :func:`photoimpact.stages.flatten._flatten_c`'s, the same float32 operations.
+    """
+    hh, ww = win.shape
+    n = spans.shape[0]
+    # spans by window row (counting sort), then each row's intervals by their start
+    start = np.zeros(hh + 1, np.int64)
+    for k in range(n):
+        start[int(spans[k, 0]) - r0 + 1] += 1
+    for i in range(hh):
+        start[i + 1] += start[i]
+    fill = start[:hh].copy()
+    ja = np.empty(max(n, 1), np.int64)
+    jb = np.empty(max(n, 1), np.int64)
+    for k in range(n):
+        i = int(spans[k, 0]) - r0
+        ja[fill[i]] = int(spans[k, 1]) - c0 - 1
+        jb[fill[i]] = int(spans[k, 2]) - c0 + 1
+        fill[i] += 1
+    ia = np.empty(max(3 * n, 1), np.int64)
+    ib = np.empty(max(3 * n, 1), np.int64)
+    for i in range(hh):
+        m = 0
+        for src in range(max(i - 1, 0), min(i + 2, hh)):
+            for p in range(start[src], start[src + 1]):
+                a, b = ja[p], jb[p]
+                t = m - 1                       # insertion sort: a few intervals a row
+                while t >= 0 and ia[t] > a:
+                    ia[t + 1] = ia[t]
+                    ib[t + 1] = ib[t]
+                    t -= 1
+                ia[t + 1] = a
+                ib[t + 1] = b
+                m += 1
+        if m == 0:
+            continue
+        f = frame[r0 + i, c0:c0 + ww]
+        s = static[r0 + i, c0:c0 + ww]
+        v = inv[r0 + i, c0:c0 + ww]
+        o = win[i]
+        p = 0
+        while p < m:
+            a, b = ia[p], ib[p]
+            p += 1
+            while p < m and ia[p] <= b + 1:
+                b = max(b, ib[p])
+                p += 1
+            for j in range(a, b + 1):
+                o[j] = (np.float32(f[j]) - s[j]) * v[j]
 
 
 @njit(cache=True, nogil=True)
-def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
-                  nbn, apex_arc, left_first, tip_half, npts, nn, na,
-                  tip_body, has_tip, tip_radius, tip_scale, margin, band, edge_depth,
-                  cluster_depth, clip, do_forces, do_clusters, clip_neg, var_per_floor2,
-                  method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone,
-                  knots, coeffs, top_slope, linear, g2_high, thr, min_edge, out):
-    """Regions, flattening, forces and bright-pixel counts of a chunk of frames.
+def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_arc,
+                  left_first, tip_half, npts, nn, na, has_tip, margin, band, clip, clip_neg,
+                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
+                  dead_zone, knots, coeffs, top_slope, linear, g2_high, out):
+    """Regions, flattening and forces of a chunk of frames.
 
-    One frame per parallel iteration; each frame's regions are scan-converted from
-    its pose, its force window (the nose band) is flattened with
-    :mod:`photoimpact.stages.flatten`'s compiled kernel and measured by
-    :func:`_nose_force`; the zones' bright pixels
-    are counted on a bright window made by the same module's kernel. ``out[k]``: F_left, F_right,
-    F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage, bright pixels
-    in the cluster and in the edge zone (NaN where not measured). With ``min_edge >=
-    0`` the cluster zone is only built and counted on frames whose edge zone has at
-    least ``min_edge`` (and at least one) bright pixels.
+    Each frame's nose band (:mod:`photoimpact.regions`' ``nose``) is scan-converted
+    from its pose, only its pixels and their one-pixel halo are flattened
+    (:func:`_flatten_spans`), and it is measured by :func:`_nose_force`. ``out[k]``:
+    F_left, F_right, F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage
+    (NaN where not measured).
     """
     n = u.shape[0]
     for k in range(n):
@@ -1121,55 +1158,39 @@ def _chunk_kernel(frames, static, inv, illum, floor, floor_scalar, u, r, th,
         if not (math.isfinite(u[k]) and math.isfinite(r[k]) and math.isfinite(th[k])):
             continue
         c, s = math.cos(th[k]), math.sin(th[k])
-        if do_forces:
-            # the force regions: one band along the whole nose (photoimpact.regions'
-            # ``nose``), split into left, right and tip patch by patch
-            sb, fb_, bb, npb = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
-                                            margin + band, 0.0, 0.0, 0.0, 0, clip[0], clip[1],
-                                            clip[2], clip[3])
-            if npb > 0:
-                r0, c0 = bb[0] - 1, bb[2] - 1
-                hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
-                win = np.empty((1, hh, ww), np.float32)
-                _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, win)
-                if floor_scalar >= 0:
-                    fwin = floor[0:1, 0:1]
-                else:
-                    fwin = floor[r0:r0 + hh, c0:c0 + ww]
-                res3 = np.zeros((3, 6))
-                _nose_force(win[0], r0, c0, sb, nbn.shape[0] + 1, clip_neg, fwin, floor_scalar,
-                            var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
-                            peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
-                            _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
-                fz = 0.0
-                oor = 0.0
-                for reg in range(3):
-                    if reg == 2 and not has_tip:
-                        continue
-                    out[k, reg] = res3[reg, 0]
-                    out[k, 4 + reg] = res3[reg, 2]
-                    fz += res3[reg, 1]
-                    oor = max(oor, res3[reg, 4])
-                out[k, 3] = fz
-                out[k, 7] = oor
-                out[k, 8] = npb / fb_ if fb_ > 0 else 1.0
-            elif fb_ > 0:
-                out[k, 8] = 0.0
-        if do_clusters:
-            se, fe, be, npe = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
-                                           margin + edge_depth, 0.0, 0.0, 0.0, 0, clip[0],
-                                           clip[1], clip[2], clip[3])
-            n_edge = _bright_on_spans(frames, k, se, static, illum, thr) if npe else 0
-            if min_edge >= 0 and (n_edge < min_edge or n_edge == 0):
-                out[k, 10] = n_edge       # does not qualify: the cluster zone is not needed
-                continue
-            sc_, fc, bc, npc = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
-                                            margin + cluster_depth, 0.0, 0.0, 0.0, 0, clip[0],
-                                            clip[1], clip[2], clip[3])
-            if npe or npc:
-                out[k, 9] = _bright_on_spans(frames, k, sc_, static, illum, thr) \
-                    if npc else 0.0
-                out[k, 10] = n_edge
+        # the force regions: one band along the whole nose, split into left, right and
+        # tip patch by patch
+        sb, fb_, bb, npb = _strip_spans(npts, nn, na, c, s, u[k], r[k], margin,
+                                        margin + band, 0.0, 0.0, 0.0, 0, clip[0], clip[1],
+                                        clip[2], clip[3])
+        if npb > 0:
+            r0, c0 = bb[0] - 1, bb[2] - 1
+            hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
+            win = np.empty((hh, ww), np.float32)
+            _flatten_spans(frames[k], static, inv, sb, r0, c0, win)
+            if floor_scalar >= 0:
+                fwin = floor[0:1, 0:1]
+            else:
+                fwin = floor[r0:r0 + hh, c0:c0 + ww]
+            res3 = np.zeros((3, 6))
+            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, clip_neg, fwin, floor_scalar,
+                        var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                        peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
+                        _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
+            fz = 0.0
+            oor = 0.0
+            for reg in range(3):
+                if reg == 2 and not has_tip:
+                    continue
+                out[k, reg] = res3[reg, 0]
+                out[k, 4 + reg] = res3[reg, 2]
+                fz += res3[reg, 1]
+                oor = max(oor, res3[reg, 4])
+            out[k, 3] = fz
+            out[k, 7] = oor
+            out[k, 8] = npb / fb_ if fb_ > 0 else 1.0
+        elif fb_ > 0:
+            out[k, 8] = 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -1178,19 +1199,37 @@ def _bright_on_spans(frames, k, spans, static, illum, thr):
 
     The test is :func:`photoimpact.stages.flatten.bright_mask`'s (``_bright_c``),
     written out here so that only the spans' pixels are read, with no window to
-    fill and count (``test_fused_chunk_pass_equals_the_per_frame_stages`` checks
-    the counts against ``bright_mask``).
+    fill and count (``tests/test_clusters.py`` checks the counts against
+    ``bright_mask``). Each span is read as contiguous row slices, which the
+    compiler vectorises.
     """
     n = 0
     for q in range(spans.shape[0]):
         i = int(spans[q, 0])
-        f = frames[k, i]
-        st = static[i]
-        il = illum[i]
-        for j in range(int(spans[q, 1]), int(spans[q, 2]) + 1):
+        j0, j1 = int(spans[q, 1]), int(spans[q, 2]) + 1
+        f = frames[k, i, j0:j1]
+        st = static[i, j0:j1]
+        il = illum[i, j0:j1]
+        for j in range(j1 - j0):
             if np.float32(f[j]) > st[j] + thr * il[j]:
                 n += 1
     return n
+
+
+def _kernel_frames(frames) -> np.ndarray:
+    """Frames as the compiled kernels take them: a C-contiguous read-only view.
+
+    One array type whether the chunk is a read-only memory map or a writable
+    array, so each kernel is compiled once per frame dtype.
+    """
+    v = np.ascontiguousarray(frames).view(np.ndarray)
+    v.flags.writeable = False
+    return v
+
+
+def _f64(a) -> np.ndarray:
+    """A float64 C-contiguous array (the kernels' one layout)."""
+    return np.ascontiguousarray(a, np.float64)
 
 
 def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
@@ -1200,12 +1239,12 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
                   clip_negative: bool = CLIP_NEGATIVE,
                   min_edge_px: float | None = None) -> dict:
-    """Forces and bright-pixel counts of a chunk of frames in one compiled pass.
+    """Forces and bright-pixel counts of a chunk of frames in compiled passes.
 
     The same measurement as :func:`frame_forces` (regions placed from each pose,
     the force window flattened, :func:`region_forces`) and as the cluster zones'
-    bright-pixel counts of :mod:`photoimpact.stages.clusters`, without per-frame
-    Python: the frames run in parallel on every core.
+    bright-pixel counts (:func:`photoimpact.stages.clusters.count_zones`, called
+    when ``bright_threshold`` is given), without per-frame Python.
 
     Parameters
     ----------
@@ -1227,10 +1266,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     margin_px, method, dead_zone_sigmas, clip_negative
         As in :func:`frame_forces`.
     min_edge_px : float, optional
-        Only frames with at least this many bright edge pixels (those that qualify
-        for a cluster size, :func:`photoimpact.stages.clusters.sizes_from_counts`)
-        get the cluster zone, by far the largest region; the others get
-        ``n_bright_cluster`` NaN. Default: every frame.
+        As in :func:`photoimpact.stages.clusters.count_zones`.
 
     Returns
     -------
@@ -1241,62 +1277,57 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     """
     from ..regions import default_margin_px, region_template
 
-    frames = np.ascontiguousarray(frames)
+    frames = _kernel_frames(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
     n, h, w = frames.shape
     if margin_px is None:
         margin_px = default_margin_px(geom.intruder.appearance)
-    tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
-    do_forces = calibration is not None
-    do_clusters = bright_threshold is not None
-    conv = (calibration if isinstance(calibration, G2ToForce) or calibration is None
-            else G2ToForce(calibration))
-    if method not in PATCH_METHODS:
-        raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
-    code = PATCH_METHODS.index(method) if (conv is not None and conv.has_curve) else 2
-    plen = float(conv.patch_px) if (conv is not None and conv.patch_px) else 1.0
-    if g2_floor is None or np.ndim(g2_floor) == 0:
-        fl_arr = _NO_FLOOR
-        fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
-    else:
-        fl_arr = np.ascontiguousarray(g2_floor, np.float32)
-        fl_scalar = -1.0
-    top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
-    clip = np.array([top, h - 2, 1, w - 2], np.int64)
-    nose = tpl.nose
-    out = np.empty((n, 11))
-    empty_c = np.zeros((4, 0))
-    _chunk_kernel(
-        frames, background.static, background.inv_illumination, background.illumination,
-        fl_arr, fl_scalar, np.asarray(u_px, float), np.asarray(r_px, float),
-        np.asarray(theta_rad, float), nose.bin_normals, float(tpl.nose_split[0]),
-        float(tpl.nose_split[1]), float(tpl.nose_split[2]), nose.pts, nose.normals, nose.arc,
-        np.asarray(tpl._tip_xz, float), bool(tpl.has_tip), float(tpl.tip_radius_px),
-        float(_tip_arc_scale(tpl)), float(tpl.margin_px), float(tpl.band_px),
-        float(tpl.edge_px), float(tpl.cluster_px), clip, do_forces, do_clusters,
-        bool(clip_negative),
-        float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
-        code, plen, float(PATCH_SMOOTH_FRACTION * plen),
-        float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
-        float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas),
-        conv.knots if conv is not None else np.zeros(1),
-        conv.coeffs if conv is not None else empty_c,
-        float(conv._top_slope) if conv is not None else 0.0,
-        float(conv.newton_per_g2 or 0.0) if conv is not None else 0.0,
-        float(conv.g2_high) if conv is not None else math.inf,
-        np.float32(bright_threshold if do_clusters else 0.0),
-        -1.0 if min_edge_px is None else float(min_edge_px), out)
     keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
-            "out_of_range", "coverage", "n_bright_cluster", "n_bright_edge")
-    res = {key: out[:, j].copy() for j, key in enumerate(keys)}
+            "out_of_range", "coverage")
+    res = {key: np.full(n, np.nan) for key in keys}
+    if calibration is not None:
+        tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
+        conv = calibration if isinstance(calibration, G2ToForce) else G2ToForce(calibration)
+        if method not in PATCH_METHODS:
+            raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
+        code = PATCH_METHODS.index(method) if conv.has_curve else 2
+        plen = float(conv.patch_px) if conv.patch_px else 1.0
+        if g2_floor is None or np.ndim(g2_floor) == 0:
+            fl_arr = _NO_FLOOR
+            fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
+        else:
+            fl_arr = np.ascontiguousarray(g2_floor, np.float32)
+            fl_scalar = -1.0
+        top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
+        clip = np.array([top, h - 2, 1, w - 2], np.int64)
+        nose = tpl.nose
+        out = np.empty((n, len(keys)))
+        _chunk_kernel(
+            frames, np.ascontiguousarray(background.static, np.float32),
+            np.ascontiguousarray(background.inv_illumination, np.float32), fl_arr,
+            float(fl_scalar), _f64(u_px), _f64(r_px), _f64(theta_rad), _f64(nose.bin_normals),
+            float(tpl.nose_split[0]), float(tpl.nose_split[1]), float(tpl.nose_split[2]),
+            _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), bool(tpl.has_tip),
+            float(tpl.margin_px), float(tpl.band_px), clip, bool(clip_negative),
+            float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
+            int(code), plen, float(PATCH_SMOOTH_FRACTION * plen),
+            float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
+            float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), _f64(conv.knots),
+            _f64(conv.coeffs), float(conv._top_slope), float(conv.newton_per_g2 or 0.0),
+            float(conv.g2_high), out)
+        res = {key: out[:, j].copy() for j, key in enumerate(keys)}
+        if not tpl.has_tip:
+            res["F_tip_N"][:] = np.nan
+            res["g2_tip"][:] = np.nan
     res["out_of_range"] = np.nan_to_num(res["out_of_range"]) > 0
-    if not tpl.has_tip:
-        res["F_tip_N"][:] = np.nan
-        res["g2_tip"][:] = np.nan
+    res["n_bright_cluster"] = np.full(n, np.nan)
+    res["n_bright_edge"] = np.full(n, np.nan)
+    if bright_threshold is not None:
+        from .clusters import count_zones      # clusters imports this module
+        res["n_bright_cluster"], res["n_bright_edge"] = count_zones(
+            frames, u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
+            grain_diameter_m=grain_diameter_m, background=background,
+            bright_threshold=bright_threshold, surface_row=surface_row, margin_px=margin_px,
+            min_edge_px=min_edge_px)
     return res
-
-
-def _tip_arc_scale(tpl) -> float:
-    from ..regions import TIP_ARC_RADIUS_FRACTION
-    return TIP_ARC_RADIUS_FRACTION * tpl.tip_radius_px
