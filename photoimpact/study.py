@@ -323,6 +323,17 @@ class TruthCheck:
     n_lambda : int
     runs : list of tuple
         ``(run, measured, realised)`` per measured trajectory.
+    f_err_max_pct, f_err_median_pct : float
+        Largest and median relative error of the measured f(z) against the world's
+        static force (``truth.csv`` ``f_N`` at the bin's depth), over the bins with at
+        least ``F_CHECK_MIN_TRAJECTORIES`` trajectories and a true f above
+        ``F_CHECK_MIN_N``.
+    f_bins : int
+        Number of those bins.
+    f_bins_within, f_bins_within_err : int
+        Of those, the bins within ``F_CHECK_REL`` of the truth, and those within it or
+        within ``F_CHECK_SIGMA`` of their standard error (shallow bins of a few
+        trajectories are noise-limited: the collisions' fluctuations).
     h_side_photo_kg_m, h_tip_photo_kg_m : float
         The group's photoelastic drag from the video (sides, tip).
     h_side_truth_kg_m, h_tip_truth_kg_m : float
@@ -339,6 +350,11 @@ class TruthCheck:
     lambda_model_world_per_m: float = float("nan")
     n_lambda: int = 0
     runs: list = field(default_factory=list)
+    f_err_max_pct: float = float("nan")
+    f_err_median_pct: float = float("nan")
+    f_bins: int = 0
+    f_bins_within: int = 0
+    f_bins_within_err: int = 0
     h_side_photo_kg_m: float = float("nan")
     h_tip_photo_kg_m: float = float("nan")
     h_side_truth_kg_m: float = float("nan")
@@ -360,6 +376,50 @@ def _truth_moving(path: Path):
     if "at_rest" in tab.columns:
         m &= tab["at_rest"].to_numpy() == 0
     return tuple(np.asarray(tab[c].to_numpy(dtype=float)[m]) for c in need)
+
+
+#: f(z) is checked where at least this many trajectories reach the bin (issue 5's target)
+F_CHECK_MIN_TRAJECTORIES = 4
+#: issue 5's target for f(z): 10 % of the truth
+F_CHECK_REL = 0.10
+#: a bin off by more than that but within this many standard errors is noise-limited
+F_CHECK_SIGMA = 2.0
+#: ... and where the world's static force is above this [N] (a relative error of a force
+#: still ramping in from 0 at the surface says little)
+F_CHECK_MIN_N = 0.5
+
+
+def _f_check(out: Path, res) -> tuple[float, float, int, int, int]:
+    """Largest and median relative error of the measured f(z) against the truth's, the
+    number of bins checked, within 10 %, and within 10 % or 2 standard errors."""
+    import numpy as np
+
+    law = res.force_law
+    keep = np.asarray(law.n) >= F_CHECK_MIN_TRAJECTORIES
+    if not keep.any():
+        return float("nan"), float("nan"), 0, 0, 0
+    best = None
+    for run in res.group.runs:           # the deepest run's truth covers every bin
+        n = len(next(iter(run.columns.values()))) if run.columns else 0
+        cols = _truth_columns(out / "stacks" / Path(run.path).name / "truth.csv", n)
+        if cols is None or "f_N" not in cols:
+            continue
+        m = cols["t_s"] >= 0
+        if best is None or np.nanmax(cols["z_m"][m]) > np.nanmax(best[0]):
+            best = (cols["z_m"][m], cols["f_N"][m])
+    if best is None:
+        return float("nan"), float("nan"), 0, 0, 0
+    order = np.argsort(best[0])
+    f_true = np.interp(np.asarray(law.z_m)[keep], best[0][order], best[1][order])
+    f_meas = np.asarray(law.f_N)[keep]
+    sel = f_true > F_CHECK_MIN_N
+    if not sel.any():
+        return float("nan"), float("nan"), 0, 0, 0
+    rel = np.abs(f_meas[sel] / f_true[sel] - 1.0)
+    sigma = np.abs(f_meas[sel] - f_true[sel]) / np.asarray(law.f_err_N)[keep][sel]
+    within = rel <= F_CHECK_REL
+    return (float(100 * rel.max()), float(100 * np.median(rel)), int(sel.sum()),
+            int(within.sum()), int((within | (sigma <= F_CHECK_SIGMA)).sum()))
 
 
 def _truth_columns(path: Path, n_rows: int) -> dict | None:
@@ -453,6 +513,8 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
         except (KeyError, TypeError, ValueError):
             pass
         check.lambda_model_per_m = res.lambda_model_per_m
+        (check.f_err_max_pct, check.f_err_median_pct, check.f_bins, check.f_bins_within,
+         check.f_bins_within_err) = _f_check(out, res)
         check.h_side_photo_kg_m = res.photo.h_side_kg_m
         check.h_tip_photo_kg_m = res.photo.h_tip_kg_m
         check.h_side_truth_kg_m, check.h_tip_truth_kg_m = _photo_drag_of_truth(
@@ -495,6 +557,15 @@ def truth_table(checks: list[TruthCheck]) -> str:
                      f"{pct(c.lambda_measured_per_m, c.lambda_realised_per_m)} | "
                      f"{num(c.lambda_model_per_m, '.2f')} | "
                      f"{num(c.lambda_model_world_per_m, '.2f')} |")
+    lines += ["", f"| group | f(z) bins (n ≥ {F_CHECK_MIN_TRAJECTORIES}, f > {F_CHECK_MIN_N:g} N) | "
+              f"within {100 * F_CHECK_REL:g} % | within it or {F_CHECK_SIGMA:g} σ | "
+              "error, median | error, largest |", "|---|---|---|---|---|---|"]
+    for c in checks:
+        lines.append(f"| {c.group} | {c.f_bins} | {c.f_bins_within} | {c.f_bins_within_err} | "
+                     f"{num(c.f_err_median_pct, '.1f')} % | {num(c.f_err_max_pct, '.1f')} % |")
+    lines += ["", "f(z) against the world's static force at each bin's depth (`truth.csv`); "
+              "σ: the bin's standard error. The shallow bins, where the nose enters and few "
+              "trajectories differ in v², are limited by the collisions' fluctuations."]
     lines += ["", "| group | h_side photo [kg/m] | h_side truth (same fit) [kg/m] | error | "
               "h_tip photo [kg/m] | h_tip truth (same fit) [kg/m] | error |",
               "|---|---|---|---|---|---|---|"]
