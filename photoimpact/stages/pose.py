@@ -1088,6 +1088,27 @@ class _Step:
     step_px: np.ndarray | None = None   # (B,) size of the last step [px] (refine)
 
 
+#: Frame dtypes the compiled kernels take as they are (others are converted to float32).
+_KERNEL_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
+
+
+def _kernel_frames(frames: np.ndarray) -> np.ndarray:
+    """The frames as the compiled kernels take them: a C-contiguous read-only view.
+
+    One array type per dtype, whatever the caller holds (a writable array, a read-only
+    memory map, a strided window: those are copied), so that each kernel is compiled
+    for one signature per frame dtype rather than one per layout and flag (each
+    specialisation of ``_step_kernel`` costs ~12 s to compile on a fresh install).
+    """
+    frames = np.asarray(frames)
+    if frames.dtype not in _KERNEL_DTYPES:
+        frames = frames.astype(np.float32)
+    frames = np.ascontiguousarray(frames)
+    view = frames.view()
+    view.flags.writeable = False
+    return view
+
+
 class _Fitter:
     """Outline-to-edge fit of a batch of frames (numpy, vectorised over frames)."""
 
@@ -1112,6 +1133,8 @@ class _Fitter:
         self._tmpl = 0.5 * (1.0 + erf(j / (math.sqrt(2.0) * sig)))
         self._dtmpl = np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)
         self._static_arr = self.static if self.static is not None else np.zeros((2, 2), np.float32)
+        self._pts = np.ascontiguousarray(probes.points, dtype=np.float64)
+        self._nrm = np.ascontiguousarray(probes.normals, dtype=np.float64)
 
     def set_static(self, static: np.ndarray) -> None:
         """Replace the static scene (NaN where unknown)."""
@@ -1149,9 +1172,8 @@ class _Fitter:
         likewise the depth r where it has ``HOLD_DEPTH``.
         """
         bsz = len(pose)
-        idx = np.arange(bsz) if idx is None else np.asarray(idx, np.int64)
-        if frames.dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
-            frames = frames.astype(np.float32)
+        idx = np.ascontiguousarray(np.arange(bsz) if idx is None else idx, dtype=np.int64)
+        frames = _kernel_frames(frames)
         delta = np.zeros((bsz, 3))
         sigma = np.zeros((bsz, 3))
         free = np.zeros((bsz, 2))
@@ -1166,7 +1188,7 @@ class _Fitter:
         _step_kernel(frames, idx, self._static_arr, self.static is not None,
                      np.ascontiguousarray(pose, dtype=np.float64),
                      np.ascontiguousarray(prior if has_prior else pose, dtype=np.float64),
-                     has_prior, hold, self.probes.points, self.probes.normals, float(self.lever),
+                     has_prior, hold, self._pts, self._nrm, float(self.lever),
                      int(half_width), bool(area), float(self.polarity),
                      float(self.surface_row if self.surface_row is not None else 0.0),
                      self.surface_row is not None, self.black_level, self._tmpl, self._dtmpl,
