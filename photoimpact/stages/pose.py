@@ -102,7 +102,10 @@ from typing import Iterator
 
 import cv2
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from scipy.spatial import cKDTree
 from scipy.special import erf
 
@@ -517,6 +520,54 @@ def _rotate(body: np.ndarray, theta: np.ndarray) -> np.ndarray:
 # ~100 probes x 7 samples, so numpy's per-call overhead (~100 array operations per
 # step) dominated; compiled, a frame costs a few microseconds.
 
+@intrinsic
+def _prefetch(typingctx, arr, k, r, c):
+    """Hint the CPU to fetch ``arr[k, r, c]`` into its caches (LLVM's prefetch; no
+    effect on results).
+
+    Written out because numba has no prefetch: the kernel's samples of a frame are
+    scattered along the outline, and a frame not yet in the caches costs it a memory
+    round trip every few samples; fetched while the previous frame is worked on,
+    they are there when needed."""
+    sig = types.void(arr, k, r, c)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        idx = [context.cast(builder, v, t, types.intp)
+               for v, t in zip(args[1:], signature.args[1:])]
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, idx, wraparound=False)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        # read, highest locality, data cache
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3),
+                          ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True)
+def _prefetch_profiles(frames, k, pose, pts, nrm, half_width):
+    """Prefetch the pixels the fine profiles of frame ``frames[k]`` at ``pose`` (3,)
+    will read (see :func:`_prefetch`)."""
+    h, w = frames.shape[1], frames.shape[2]
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    for i in range(pts.shape[0]):
+        px = pts[i, 0] * c + pts[i, 1] * s + pose[0]
+        pz = pts[i, 1] * c - pts[i, 0] * s + pose[1]
+        nx = nrm[i, 0] * c + nrm[i, 1] * s
+        nz = nrm[i, 1] * c - nrm[i, 0] * s
+        for j in range(-half_width, half_width + 1, 2):
+            u = px + j * nx
+            r = pz + j * nz
+            if u >= 0.0 and r >= 0.0 and u <= w - 1 and r <= h - 2:
+                _prefetch(frames, k, int(r), int(u))
+                _prefetch(frames, k, int(r) + 1, int(u))
+
+
 @njit(cache=True, nogil=True)
 def _bilinear(img, u, r):
     """Bilinear interpolation of ``img`` at (u, r) inside [0, W-1] x [0, H-1]."""
@@ -659,6 +710,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
     probe_out = out_probe.shape[0] == nb and out_probe.shape[1] == n
     for b in range(nb):
         img = frames[frame_idx[b]]
+        if b + 1 < nb:
+            _prefetch_profiles(frames, frame_idx[b + 1], pose[b + 1], pts, nrm, half_width)
         c = math.cos(pose[b, 2])
         s = math.sin(pose[b, 2])
         n_vis = 0
