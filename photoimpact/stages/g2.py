@@ -72,6 +72,8 @@ from numba import njit, prange
 from scipy.interpolate import PchipInterpolator
 
 from ..regions import NOSE_REGION, Region, _check_covers, _strip_spans  # noqa: F401
+# the flattening's own compiled kernel, reused by the fused chunk pass (one formula)
+from .flatten import _flatten_c
 
 #: Weights of the horizontal, vertical and two diagonal squared central differences.
 G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
@@ -158,26 +160,6 @@ def _pos(v):
     return v if v > 0.0 else 0.0
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _g2_at(a, i, j, clip):
-    """G^2 of pixel (i, j) of ``a`` (float64 arithmetic); ``clip``: of max(a, 0)."""
-    if clip:
-        l, rr = _pos(float(a[i, j - 1])), _pos(float(a[i, j + 1]))
-        u, d = _pos(float(a[i - 1, j])), _pos(float(a[i + 1, j]))
-        ul, dr = _pos(float(a[i - 1, j - 1])), _pos(float(a[i + 1, j + 1]))
-        ur, dl = _pos(float(a[i - 1, j + 1])), _pos(float(a[i + 1, j - 1]))
-    else:
-        l, rr = float(a[i, j - 1]), float(a[i, j + 1])
-        u, d = float(a[i - 1, j]), float(a[i + 1, j])
-        ul, dr = float(a[i - 1, j - 1]), float(a[i + 1, j + 1])
-        ur, dl = float(a[i - 1, j + 1]), float(a[i + 1, j - 1])
-    dh = rr - l
-    dv = d - u
-    e1 = dr - ul
-    e2 = dl - ur
-    return 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
-
-
 @njit(cache=True, nogil=True)
 def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
              prof, flo, flo2):
@@ -185,32 +167,69 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, flo
 
     ``floor`` is a window aligned with ``a`` (or unused when ``floor_scalar`` >= 0,
     a uniform floor). Returns the total G^2.
+
+    Each span is done in three loops: its pixels' G^2 and their bins (loops over a
+    row's contiguous slices, which the compiler vectorises), then the sums into the
+    bins, pixel by pixel in the spans' order (the same sums, in the same order, as
+    one loop doing all three).
     """
     total = 0.0
+    gbuf = np.empty(a.shape[1])
+    bbuf = np.empty(a.shape[1], np.int64)
     for k in range(spans.shape[0]):
         row = spans[k, 0]
         i = int(row) - r0
-        t0, dt, s0, s1 = spans[k, 3], spans[k, 4], spans[k, 5], spans[k, 6]
-        for j in range(int(spans[k, 1]), int(spans[k, 2]) + 1):
-            g = _g2_at(a, i, j - c0, clip)
-            total += g
-            if tip_scale > 0:
-                ang = math.atan2(row - tip_r, j - tip_u) + 0.5 * math.pi
+        ja = int(spans[k, 1])
+        m = int(spans[k, 2]) + 1 - ja
+        x0 = ja - c0
+        # the three rows' pixels x0 - 1 .. x0 + m: pixel q of the span is column q + 1
+        up = a[i - 1, x0 - 1:x0 + m + 1]
+        mid = a[i, x0 - 1:x0 + m + 1]
+        dn = a[i + 1, x0 - 1:x0 + m + 1]
+        if clip:
+            for q in range(m):
+                dh = _pos(float(mid[q + 2])) - _pos(float(mid[q]))
+                dv = _pos(float(dn[q + 1])) - _pos(float(up[q + 1]))
+                e1 = _pos(float(dn[q + 2])) - _pos(float(up[q]))
+                e2 = _pos(float(dn[q])) - _pos(float(up[q + 2]))
+                gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
+        else:
+            for q in range(m):
+                dh = float(mid[q + 2]) - float(mid[q])
+                dv = float(dn[q + 1]) - float(up[q + 1])
+                e1 = float(dn[q + 2]) - float(up[q])
+                e2 = float(dn[q]) - float(up[q + 2])
+                gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
+        if tip_scale > 0:
+            for q in range(m):
+                ang = math.atan2(row - tip_r, (ja + q) - tip_u) + 0.5 * math.pi
                 if ang < 0:
                     ang += 2 * math.pi
-                s = ang * tip_scale
-            else:
-                t = min(max(t0 + j * dt, 0.0), 1.0)
-                s = s0 + t * (s1 - s0)
-            b = int(s)
-            if b < 0:
-                b = 0
-            elif b >= n_bins:
-                b = n_bins - 1
-            f = floor_scalar if floor_scalar >= 0 else float(floor[i, j - c0])
-            prof[b] += g
-            flo[b] += f
-            flo2[b] += f * f
+                bbuf[q] = min(max(int(ang * tip_scale), 0), n_bins - 1)
+        else:
+            t0, dt, s0, s1 = spans[k, 3], spans[k, 4], spans[k, 5], spans[k, 6]
+            for q in range(m):
+                t = min(max(t0 + (ja + q) * dt, 0.0), 1.0)
+                bbuf[q] = min(max(int(s0 + t * (s1 - s0)), 0), n_bins - 1)
+        if floor_scalar >= 0:
+            f = floor_scalar
+            for q in range(m):
+                b = bbuf[q]
+                g = gbuf[q]
+                total += g
+                prof[b] += g
+                flo[b] += f
+                flo2[b] += f * f
+        else:
+            fr = floor[i]
+            for q in range(m):
+                b = bbuf[q]
+                g = gbuf[q]
+                f = float(fr[x0 + q])
+                total += g
+                prof[b] += g
+                flo[b] += f
+                flo2[b] += f * f
     return total
 
 
@@ -445,7 +464,9 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
-    a = flat if flat.dtype in (np.float32, np.float64) else flat.astype(np.float64)
+    # float64 (exact for every input): the stencil's vectorised loop narrows the
+    # differences of widened float32 values to float32 (see _chunk_kernel)
+    a = np.ascontiguousarray(flat, np.float64)
     if np.ndim(g2_floor) == 0:
         fl_arr, fl_scalar = np.zeros((1, 1), np.float32), float(g2_floor)
         if fl_scalar < 0:
@@ -743,7 +764,9 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
     code = PATCH_METHODS.index(method) if conv.has_curve else 2
     plen = float(patch_px) if patch_px else 1.0
-    a = flat if flat.dtype in (np.float32, np.float64) else flat.astype(np.float64)
+    # float64 (exact for every input): the stencil's vectorised loop narrows the
+    # differences of widened float32 values to float32 (see _chunk_kernel)
+    a = np.ascontiguousarray(flat, np.float64)
     if np.ndim(g2_floor) == 0:
         fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
         if fl_scalar < 0:
@@ -1081,64 +1104,6 @@ def _world_normals(body, cos_t, sin_t):
 
 
 @njit(cache=True, nogil=True)
-def _flatten_spans(frame, static, inv, spans, r0, c0, win):
-    """Flatten the spans' pixels and their stencil's one-pixel halo into ``win``.
-
-    ``win`` is the spans' window (origin ``r0, c0``, the box plus the halo); only the
-    pixels the G^2 stencil reads are written, each once: per window row, the union
-    of the spans of that row and the rows above and below, each widened by one
-    column (the nose band holds ~1/9 of its box). The values are
-    :func:`photoimpact.stages.flatten._flatten_c`'s, the same float32 operations.
-    """
-    hh, ww = win.shape
-    n = spans.shape[0]
-    # spans by window row (counting sort), then each row's intervals by their start
-    start = np.zeros(hh + 1, np.int64)
-    for k in range(n):
-        start[int(spans[k, 0]) - r0 + 1] += 1
-    for i in range(hh):
-        start[i + 1] += start[i]
-    fill = start[:hh].copy()
-    ja = np.empty(max(n, 1), np.int64)
-    jb = np.empty(max(n, 1), np.int64)
-    for k in range(n):
-        i = int(spans[k, 0]) - r0
-        ja[fill[i]] = int(spans[k, 1]) - c0 - 1
-        jb[fill[i]] = int(spans[k, 2]) - c0 + 1
-        fill[i] += 1
-    ia = np.empty(max(3 * n, 1), np.int64)
-    ib = np.empty(max(3 * n, 1), np.int64)
-    for i in range(hh):
-        m = 0
-        for src in range(max(i - 1, 0), min(i + 2, hh)):
-            for p in range(start[src], start[src + 1]):
-                a, b = ja[p], jb[p]
-                t = m - 1                       # insertion sort: a few intervals a row
-                while t >= 0 and ia[t] > a:
-                    ia[t + 1] = ia[t]
-                    ib[t + 1] = ib[t]
-                    t -= 1
-                ia[t + 1] = a
-                ib[t + 1] = b
-                m += 1
-        if m == 0:
-            continue
-        f = frame[r0 + i, c0:c0 + ww]
-        s = static[r0 + i, c0:c0 + ww]
-        v = inv[r0 + i, c0:c0 + ww]
-        o = win[i]
-        p = 0
-        while p < m:
-            a, b = ia[p], ib[p]
-            p += 1
-            while p < m and ia[p] <= b + 1:
-                b = max(b, ib[p])
-                p += 1
-            for j in range(a, b + 1):
-                o[j] = (np.float32(f[j]) - s[j]) * v[j]
-
-
-@njit(cache=True, nogil=True)
 def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_arc,
                   left_first, tip_half, npts, nn, na, has_tip, margin, band, clip, clip_neg,
                   var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
@@ -1146,10 +1111,10 @@ def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_
     """Regions, flattening and forces of a chunk of frames.
 
     Each frame's nose band (:mod:`photoimpact.regions`' ``nose``) is scan-converted
-    from its pose, only its pixels and their one-pixel halo are flattened
-    (:func:`_flatten_spans`), and it is measured by :func:`_nose_force`. ``out[k]``:
-    F_left, F_right, F_tip, F_z, G2 left, right, tip, out-of-range, smallest coverage
-    (NaN where not measured).
+    from its pose, its box (plus the stencil's one-pixel halo) is flattened with
+    :mod:`photoimpact.stages.flatten`'s kernel, and it is measured by
+    :func:`_nose_force`. ``out[k]``: F_left, F_right, F_tip, F_z, G2 left, right, tip,
+    out-of-range, smallest coverage (NaN where not measured).
     """
     n = u.shape[0]
     for k in range(n):
@@ -1166,14 +1131,29 @@ def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_
         if npb > 0:
             r0, c0 = bb[0] - 1, bb[2] - 1
             hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
-            win = np.empty((hh, ww), np.float32)
-            _flatten_spans(frames[k], static, inv, sb, r0, c0, win)
+            w3 = np.empty((1, hh, ww), np.float32)
+            _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, w3)
+            # in float64, with the positive part taken once per pixel rather than by
+            # each of the stencil's eight reads (the same values: both are exact). The
+            # stencil's vectorised loop must read float64: on float32 input the
+            # compiler narrows the differences of widened values to float32.
+            win = np.empty((hh, ww))
+            for i in range(hh):
+                src = w3[0, i]
+                dst = win[i]
+                if clip_neg:
+                    for j in range(ww):
+                        v = src[j]
+                        dst[j] = v if v > 0 else 0.0
+                else:
+                    for j in range(ww):
+                        dst[j] = src[j]
             if floor_scalar >= 0:
                 fwin = floor[0:1, 0:1]
             else:
                 fwin = floor[r0:r0 + hh, c0:c0 + ww]
             res3 = np.zeros((3, 6))
-            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, clip_neg, fwin, floor_scalar,
+            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, False, fwin, floor_scalar,
                         var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                         peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
                         _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
