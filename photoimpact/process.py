@@ -21,7 +21,9 @@ Passes over the stack
 Both cores on one stack
 -----------------------
 The pose pass cuts the stack into ``segments`` consecutive pieces (fewer when a
-piece would be shorter than :data:`MIN_SEGMENT_FRAMES`). Each piece is tracked
+piece would be shorter than :data:`MIN_SEGMENT_FRAMES`) of equal estimated cost
+(:func:`pose_costs`: a frame costs more the more of the intruder is in view, and a
+piece after the first pays for its detection and warm-up). Each piece is tracked
 by its own tracker, which finds the intruder afresh
 :data:`POSE_WARMUP_FRAMES` before the piece starts, so that the tracker's
 history is settled when the piece's first frame comes, and tracks it
@@ -30,7 +32,7 @@ with it (else the two pieces are tracked again as one). The force and cluster
 pass measures every frame on its own, so its chunks can go anywhere. Both passes
 run on ``workers`` cores (:func:`photoimpact.parallel.map_local`, threads by
 default: the stages' compiled kernels release the GIL): the pieces depend on
-``segments`` only, never on ``workers`` or the backend, so a run on one core
+the frames and ``segments`` only, never on ``workers`` or the backend, so a run on one core
 writes byte for byte what a run on two writes.
 
 ``run.json``
@@ -100,6 +102,21 @@ MIN_SEGMENT_FRAMES = 1024
 POSE_WARMUP_FRAMES = 32
 #: Frames a pose piece is tracked past its end, to check the seam with the next piece.
 POSE_OVERLAP_FRAMES = 16
+#: The pose pass's pieces are cut at equal estimated cost (:func:`pose_costs`): a
+#: frame with the whole intruder in view costs ``1 + POSE_COST_PER_VISIBLE`` frames
+#: without it (~100 against ~50 us on the benchmark's 584 x 256 frames: the probes'
+#: work against the per-frame bookkeeping, ``benchmarks/bench_pose.py``) ...
+POSE_COST_PER_VISIBLE = 1.0
+#: ... and a piece's fresh detection about this many frames (the coarse search and
+#: its refinement, ~1-2 ms).
+POSE_DETECT_COST_FRAMES = 16
+#: The part of the intruder in view is estimated on this many evenly spaced frames ...
+POSE_COST_SAMPLES = 32
+#: ... on every this-many-th row and column [px] ...
+POSE_COST_GRID_PX = 8
+#: ... as the pixels that differ from the static scene by more than this fraction of
+#: its median level in the intruder's sense.
+POSE_COST_LEVEL_FRACTION = 0.3
 #: Two trackers agree at a seam when their poses differ by at most the pose targets of
 #: the process issue (0.1 px, 0.05 deg) on every frame of the overlap.
 SEAM_MAX_DIFF_PX = 0.1
@@ -272,15 +289,98 @@ def _evenly_spaced(start: int, stop: int, k: int) -> np.ndarray:
     return start + np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(np.int64))
 
 
-def pose_segments(n_frames: int, segments: int = DEFAULT_SEGMENTS) -> list[tuple[int, int]]:
+def pose_segments(n_frames: int, segments: int = DEFAULT_SEGMENTS,
+                  costs: np.ndarray | None = None) -> list[tuple[int, int]]:
     """The consecutive pieces ``[a, b)`` the pose pass cuts a stack of ``n_frames`` into.
 
-    ``segments`` pieces of equal length, fewer when a piece would be shorter than
-    :data:`MIN_SEGMENT_FRAMES`; a function of the stack length only.
+    ``segments`` pieces, fewer when a piece would be shorter than
+    :data:`MIN_SEGMENT_FRAMES`. Without ``costs`` they have equal lengths (a function of
+    the stack length only); with ``costs`` (n_frames,), each frame's estimated tracking
+    cost (:func:`pose_costs`), the cuts make the pieces' costs equal, each piece
+    counted with its warm-up and overlap frames and, after the first, a detection
+    (:data:`POSE_DETECT_COST_FRAMES`), so that the cores finish together.
     """
     k = max(1, min(int(segments), n_frames // MIN_SEGMENT_FRAMES))
-    bounds = np.linspace(0, n_frames, k + 1).round().astype(int)
+    if costs is None or k == 1:
+        bounds = np.linspace(0, n_frames, k + 1).round().astype(int)
+    else:
+        bounds = _balanced_bounds(np.asarray(costs, np.float64), k)
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def _balanced_bounds(costs: np.ndarray, k: int) -> np.ndarray:
+    """Bounds of ``k`` pieces whose costs (:func:`pose_segments`) are as equal as the
+    pieces' least length allows: the smallest largest piece cost, found by bisection
+    over greedy cuts (each piece takes frames while it stays within the bound)."""
+    n = len(costs)
+    cum = np.concatenate([[0.0], np.cumsum(costs)])
+    mean = cum[-1] / n if n else 1.0
+    detect = POSE_DETECT_COST_FRAMES * mean
+
+    def cost(a, b):
+        w, e = max(0, a - POSE_WARMUP_FRAMES), min(n, b + POSE_OVERLAP_FRAMES)
+        return cum[e] - cum[w] + (detect if a > 0 else 0.0)
+
+    def cuts(limit):
+        bounds = [0]
+        for j in range(k - 1):
+            a = bounds[-1]
+            lo = a + MIN_SEGMENT_FRAMES
+            hi = n - (k - 1 - j) * MIN_SEGMENT_FRAMES
+            if lo > hi:
+                break
+            # the last end b in [lo, hi] with cost(a, b) <= limit (cost grows with b)
+            b = lo
+            step = 1 << max(0, (hi - lo).bit_length())
+            while step:
+                if b + step <= hi and cost(a, b + step) <= limit:
+                    b += step
+                step >>= 1
+            bounds.append(b)
+        bounds.append(n)
+        return bounds
+
+    lo, hi = 0.0, cost(0, n) + detect
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        b = cuts(mid)
+        if cost(b[-2], n) <= mid:
+            hi = mid
+        else:
+            lo = mid
+    return np.array(cuts(hi))
+
+
+def pose_costs(stack: FrameStack, background, appearance: str, area_px: float) -> np.ndarray | None:
+    """Estimated cost of tracking each frame, in units of a frame without the intruder.
+
+    The tracker's work per frame grows with the part of the outline in view (its
+    probes), so the cost is ``1 + POSE_COST_PER_VISIBLE * v``, ``v`` the fraction of
+    the intruder's area in view: the pixels of ``POSE_COST_SAMPLES`` evenly spaced
+    frames, on a grid of every ``POSE_COST_GRID_PX``-th row and column, that differ
+    from the static scene by more than ``POSE_COST_LEVEL_FRACTION`` of its median
+    level in the intruder's sense (darker for a dark intruder), interpolated between
+    the sampled frames. A function of the frames only (None without a static scene).
+    """
+    static = getattr(background, "static", None)
+    n = len(stack)
+    if static is None or n == 0 or not area_px > 0:
+        return None
+    g = POSE_COST_GRID_PX
+    ref = np.asarray(static, np.float32)[::g, ::g]
+    black = float(getattr(background, "black_level", 0.0))
+    level = float(np.nanmedian(ref)) - black
+    if not (np.isfinite(level) and level > 0):
+        return None
+    sign = 1.0 if appearance == "dark" else -1.0
+    idx = _evenly_spaced(0, n, POSE_COST_SAMPLES)
+    vis = np.empty(len(idx))
+    for q, i in enumerate(idx):
+        frame = np.asarray(stack[int(i)])[::g, ::g].astype(np.float32)
+        differ = sign * (ref - frame) > POSE_COST_LEVEL_FRACTION * level
+        vis[q] = min(1.0, float(np.count_nonzero(differ)) * g * g / area_px)
+    v = np.interp(np.arange(n), idx, vis)
+    return 1.0 + POSE_COST_PER_VISIBLE * v
 
 
 class _Reader:
@@ -533,7 +633,11 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
                 tick(max(0, min(b, s + len(arr)) - max(a, s)))
         return pose_stage.PoseTrack.concatenate(parts)
 
-    segs = pose_segments(n, settings.segments)
+    costs = None
+    if settings.segments > 1 and n >= 2 * MIN_SEGMENT_FRAMES:
+        costs = pose_costs(stack, background, scene.intruder.appearance,
+                           geom.area_m2 / scene.camera.m_per_px ** 2)
+    segs = pose_segments(n, settings.segments, costs)
     if workers > 1 and len(segs) > 1 and settings.backend == "fork":
         # load the tracker's compiled kernels here, once, rather than in every worker
         w0 = span(segs[-1])[0]

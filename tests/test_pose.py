@@ -441,3 +441,44 @@ def test_stack_where_the_intruder_never_appears(paper_triangle):
     assert not track.visible.any() and np.isnan(track.r_px).all()
     with pytest.raises(InputError, match="not found"):
         find_impact(track, geom, M_PER_PX, SURFACE_ROW, FPS, source="empty.tif")
+
+
+def test_the_step_kernel_compiles_once_whatever_the_frames_layout(dark_run):
+    # a writable array, a read-only one and a strided window are handed to the compiled
+    # kernel as the same array type: a fresh install compiles it once per frame dtype
+    from photoimpact.stages import pose as pose_mod
+    sc = dark_run["scene"]
+    frames = np.array(dark_run["frames"][:60])
+    read_only = frames.view()
+    read_only.flags.writeable = False
+    tracks = [track_pose(f, dark_run["geom"], sc.camera.m_per_px, sc.intruder.appearance,
+                         background=dark_run["background"], fps=sc.camera.fps)
+              for f in (frames, read_only, frames[::2], np.asfortranarray(frames))]
+    np.testing.assert_array_equal(tracks[0].u_px, tracks[1].u_px)
+    np.testing.assert_array_equal(tracks[0].u_px, tracks[3].u_px)
+    assert tracks[2].visible.sum() >= 25
+    from numba import from_dtype
+    mine = [sig[0] for sig in pose_mod._step_kernel.signatures
+            if sig[0].dtype == from_dtype(frames.dtype)]
+    assert len(mine) == 1 and mine[0].layout == "C" and not mine[0].mutable, mine
+
+
+def test_pose_pieces_cut_at_equal_estimated_cost():
+    # the pose pass's pieces (photoimpact.process): a stack whose second half costs
+    # twice the first is cut so that both pieces, warm-up, overlap and detection
+    # included, cost the same to within a frame
+    from photoimpact import process as proc
+    n = 6000
+    costs = np.where(np.arange(n) < n // 2, 1.0, 2.0)
+    (a0, b0), (a1, b1) = proc.pose_segments(n, 2, costs)
+    assert a0 == 0 and b0 == a1 and b1 == n and b0 > n // 2
+    c0 = costs[:b0 + proc.POSE_OVERLAP_FRAMES].sum()
+    c1 = costs[a1 - proc.POSE_WARMUP_FRAMES:].sum() + proc.POSE_DETECT_COST_FRAMES * costs.mean()
+    assert abs(c0 - c1) <= 2.0, (c0, c1)
+    # four pieces of a uniform cost: equal lengths but for the first one's missing
+    # warm-up and detection and the last one's missing overlap
+    segs = proc.pose_segments(20000, 4, np.ones(20000))
+    lengths = np.diff([s[0] for s in segs] + [20000])
+    assert lengths[0] > lengths[1] and np.ptp(lengths[1:-1]) <= 1 and lengths[-1] > lengths[1]
+    # without costs, equal lengths (a function of the length only)
+    assert proc.pose_segments(5000, 2) == [(0, 2500), (2500, 5000)]
