@@ -641,17 +641,25 @@ def _prepare(frames, background: Background, rows, cols, out, out_dtype):
     return f3, f_off, (r0, c0), o3, out
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """A read-only plain view: the compiled kernels' one array type for the frames
+    (a writable array and a read-only memory map would each compile them anew)."""
+    v = a.view(np.ndarray)
+    v.flags.writeable = False
+    return v
+
+
 def _blocks(f3):
-    """C-contiguous pieces of an (n, H, W) array: itself, its frames, or copies."""
+    """C-contiguous read-only pieces of an (n, H, W) array: itself, its frames, or copies."""
     if f3.flags.c_contiguous:
-        yield slice(None), f3
+        yield slice(None), _read_only(f3)
         return
     for k in range(f3.shape[0]):
         frame = f3[k]
         if frame.flags.c_contiguous:
-            yield slice(k, k + 1), frame[None]
+            yield slice(k, k + 1), _read_only(frame[None])
         else:                             # a strided window: copy its rows
-            yield slice(k, k + 1), np.ascontiguousarray(frame)[None]
+            yield slice(k, k + 1), _read_only(np.ascontiguousarray(frame)[None])
 
 
 def flatten(frames, background: Background, rows=slice(None), cols=slice(None), *,
@@ -681,7 +689,8 @@ def flatten(frames, background: Background, rows=slice(None), cols=slice(None), 
                                                    np.float32)
     if o3.size:
         for part, block in _blocks(f3):
-            _flatten_c(block, fr0, fc0, background.static, background.inv_illumination,
+            _flatten_c(block, fr0, fc0, np.ascontiguousarray(background.static, np.float32),
+                       np.ascontiguousarray(background.inv_illumination, np.float32),
                        sr0, sc0, o3[part])
     return res
 
@@ -716,6 +725,7 @@ def bright_mask(frames, background: Background, threshold: float, rows=slice(Non
                                                    np.bool_)
     if o3.size:
         for part, block in _blocks(f3):
-            _bright_c(block, fr0, fc0, background.static, background.illumination, sr0, sc0,
+            _bright_c(block, fr0, fc0, np.ascontiguousarray(background.static, np.float32),
+                      np.ascontiguousarray(background.illumination, np.float32), sr0, sc0,
                       np.float32(threshold), o3[part])
     return res

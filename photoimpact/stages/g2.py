@@ -155,18 +155,17 @@ def g2_image(img: np.ndarray) -> np.ndarray:
     return wh * dh * dh + wv * dv * dv + w1 * d1 * d1 + w2 * d2 * d2
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _pos(v):
-    return v if v > 0.0 else 0.0
-
-
 @njit(cache=True, nogil=True)
-def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
-             prof, flo, flo2):
+def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
+             floor_scalar, prof, flo, flo2):
     """Sum G^2 of the spans' pixels into 1-px arc bins, with the noise floor per bin.
 
-    ``floor`` is a window aligned with ``a`` (or unused when ``floor_scalar`` >= 0,
-    a uniform floor). Returns the total G^2.
+    ``a`` is a window of the frame whose top-left pixel is frame pixel ``(r0, c0)``;
+    ``floor`` one whose top-left pixel is ``(fo_r, fo_c)`` (unused when
+    ``floor_scalar`` >= 0, a uniform floor). Returns the total G^2. The callers take
+    the positive part of ``a`` first when G^2 is of ``max(flat, 0)``
+    (:func:`_kernel_window`): once per pixel rather than at each of the stencil's
+    eight reads (the same values).
 
     Each span is done in three loops: its pixels' G^2 and their bins (loops over a
     row's contiguous slices, which the compiler vectorises), then the sums into the
@@ -186,20 +185,12 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, flo
         up = a[i - 1, x0 - 1:x0 + m + 1]
         mid = a[i, x0 - 1:x0 + m + 1]
         dn = a[i + 1, x0 - 1:x0 + m + 1]
-        if clip:
-            for q in range(m):
-                dh = _pos(float(mid[q + 2])) - _pos(float(mid[q]))
-                dv = _pos(float(dn[q + 1])) - _pos(float(up[q + 1]))
-                e1 = _pos(float(dn[q + 2])) - _pos(float(up[q]))
-                e2 = _pos(float(dn[q])) - _pos(float(up[q + 2]))
-                gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
-        else:
-            for q in range(m):
-                dh = float(mid[q + 2]) - float(mid[q])
-                dv = float(dn[q + 1]) - float(up[q + 1])
-                e1 = float(dn[q + 2]) - float(up[q])
-                e2 = float(dn[q]) - float(up[q + 2])
-                gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
+        for q in range(m):
+            dh = mid[q + 2] - mid[q]
+            dv = dn[q + 1] - up[q + 1]
+            e1 = dn[q + 2] - up[q]
+            e2 = dn[q] - up[q + 2]
+            gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
         if tip_scale > 0:
             for q in range(m):
                 ang = math.atan2(row - tip_r, (ja + q) - tip_u) + 0.5 * math.pi
@@ -221,11 +212,12 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, flo
                 flo[b] += f
                 flo2[b] += f * f
         else:
-            fr = floor[i]
+            fr = floor[int(row) - fo_r]
+            fx0 = ja - fo_c
             for q in range(m):
                 b = bbuf[q]
                 g = gbuf[q]
-                f = float(fr[x0 + q])
+                f = float(fr[fx0 + q])
                 total += g
                 prof[b] += g
                 flo[b] += f
@@ -466,18 +458,10 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
     flo2 = np.zeros(n_bins)
     # float64 (exact for every input): the stencil's vectorised loop narrows the
     # differences of widened float32 values to float32 (see _chunk_kernel)
-    a = np.ascontiguousarray(flat, np.float64)
-    if np.ndim(g2_floor) == 0:
-        fl_arr, fl_scalar = np.zeros((1, 1), np.float32), float(g2_floor)
-        if fl_scalar < 0:
-            raise ValueError(f"g2_floor must be >= 0, got {fl_scalar}")
-    else:
-        fl_arr, fl_scalar = np.asarray(g2_floor), -1.0
-        if fl_arr.shape != flat.shape:
-            raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
-    total = _profile(a, int(origin[0]), int(origin[1]), region.spans, float(tu), float(tr),
-                     float(scale), n_bins, bool(clip_negative), fl_arr, fl_scalar,
-                     prof, flo, flo2)
+    a, fl_arr, fl_scalar = _kernel_window(flat, g2_floor, clip_negative)
+    total = _profile(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
+                     float(tr), float(scale), n_bins, fl_arr,
+                     int(origin[0]), int(origin[1]), fl_scalar, prof, flo, flo2)
     return prof, flo, flo2, float(total)
 
 
@@ -649,8 +633,8 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
 
 
 @njit(cache=True, nogil=True)
-def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor, floor_scalar,
-                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
+def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
+                  floor_scalar, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
                   dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
     """The whole of :func:`region_forces` for one region, compiled.
 
@@ -661,7 +645,7 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
-    total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor,
+    total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
                      floor_scalar, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
@@ -676,8 +660,8 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, clip, floor
 
 
 @njit(cache=True, nogil=True)
-def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_floor2, method,
-                patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
+def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_per_floor2,
+                method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
                 top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
     """Forces of the nose band, split into left, right and tip patch by patch, compiled.
 
@@ -694,7 +678,8 @@ def _nose_force(a, r0, c0, spans, n_bins, clip, floor, floor_scalar, var_per_flo
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
-    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, clip, floor, floor_scalar, prof, flo, flo2)
+    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, floor, fo_r, fo_c, floor_scalar, prof,
+             flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
     # the one-patch method: one patch per section (the bins before, in and after the tip
@@ -764,17 +749,7 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
     code = PATCH_METHODS.index(method) if conv.has_curve else 2
     plen = float(patch_px) if patch_px else 1.0
-    # float64 (exact for every input): the stencil's vectorised loop narrows the
-    # differences of widened float32 values to float32 (see _chunk_kernel)
-    a = np.ascontiguousarray(flat, np.float64)
-    if np.ndim(g2_floor) == 0:
-        fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
-        if fl_scalar < 0:
-            raise ValueError(f"g2_floor must be >= 0, got {fl_scalar}")
-    else:
-        fl_arr, fl_scalar = np.asarray(g2_floor), -1.0
-        if fl_arr.shape != flat.shape:
-            raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
+    a, fl_arr, fl_scalar = _kernel_window(flat, g2_floor, clip_negative)
     linear = float(conv.newton_per_g2) if conv.newton_per_g2 is not None else 0.0
     out = {}
     nose = regions.get(NOSE_REGION)
@@ -790,12 +765,13 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         _check_covers(nose, flat.shape, origin, halo=1)
         n_bins = nose.arc_normals.shape[0] + 1     # the whole nose's length, as measure_chunk
         res3 = np.zeros((3, 6))
-        _nose_force(a, int(origin[0]), int(origin[1]), nose.spans, n_bins, bool(clip_negative),
-                    fl_arr, fl_scalar, float(var_per_floor2), code, plen,
+        _nose_force(a, int(origin[0]), int(origin[1]), _f64(nose.spans), n_bins, fl_arr,
+                    int(origin[0]), int(origin[1]), fl_scalar,
+                    float(var_per_floor2), code, plen,
                     float(PATCH_SMOOTH_FRACTION * plen), float(PATCH_MIN_PEAK_SEPARATION * plen),
                     float(PATCH_PEAK_LENGTH * plen), float(PATCH_PEAK_SIGMAS),
-                    float(dead_zone_sigmas), conv.knots, conv.coeffs, float(conv._top_slope),
-                    linear, float(conv.g2_high), np.ascontiguousarray(nose.arc_normals, float),
+                    float(dead_zone_sigmas), _f64(conv.knots), _f64(conv.coeffs),
+                    float(conv._top_slope), linear, float(conv.g2_high), _f64(nose.arc_normals),
                     float(nose.split[0]), float(nose.split[1]), float(nose.split[2]), res3)
         for name in wanted:
             q = ("left", "right", "tip").index(name)
@@ -815,20 +791,62 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         _check_covers(region, flat.shape, origin, halo=1)
         tu, tr, scale, n_bins = _profile_bins(region)
         normals = region.arc_normals
-        normals = _NO_NORMALS if normals is None else np.ascontiguousarray(normals, float)
-        _region_force(a, int(origin[0]), int(origin[1]), region.spans, float(tu), float(tr),
-                      float(scale), n_bins, bool(clip_negative), fl_arr, fl_scalar,
+        normals = _NO_NORMALS if normals is None else _f64(normals)
+        _region_force(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
+                      float(tr), float(scale), n_bins, fl_arr, int(origin[0]), int(origin[1]),
+                      fl_scalar,
                       float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
                       float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
-                      float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), conv.knots,
-                      conv.coeffs, float(conv._top_slope), linear, float(conv.g2_high),
+                      float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), _f64(conv.knots),
+                      _f64(conv.coeffs), float(conv._top_slope), linear, float(conv.g2_high),
                       normals, res)
         out[name] = RegionForce(float(res[0]), float(res[1]), float(res[2]), region.n_px,
                                 region.coverage, int(res[3]), bool(res[4]), float(res[5]))
     return out
 
 
-_NO_FLOOR = np.zeros((1, 1), np.float32)
+def _read_only(a, dtype=None) -> np.ndarray:
+    """A C-contiguous read-only plain view (a copy if the layout or dtype differ).
+
+    The compiled kernels are specialised on each argument's dtype, layout and
+    writability; the callers pass every input this way (and every float array as
+    float64 but the frames, the background and the floor) so that a fresh install
+    compiles each kernel once per frame dtype.
+    """
+    v = np.ascontiguousarray(a, dtype).view(np.ndarray)
+    v.flags.writeable = False
+    return v
+
+
+def _f64(a) -> np.ndarray:
+    """A float64 C-contiguous writable array, the kernels' type for small inputs."""
+    a = np.ascontiguousarray(a, np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+def _kernel_window(flat, g2_floor, clip_negative):
+    """The flattened window, floor array and uniform floor for the kernels.
+
+    The window as a float64 copy, its positive part with ``clip_negative``: float64
+    is exact for every input, and the stencil's vectorised loop, given float32,
+    narrows the differences of the widened values to float32. The floor map is
+    taken as float32 (:func:`g2_floor_map`'s dtype).
+    """
+    a = np.array(flat, np.float64, order="C")
+    if clip_negative:
+        a = np.where(a > 0, a, 0.0)       # NaN -> 0 as well, as max(v, 0) in the stencil
+    if np.ndim(g2_floor) == 0:
+        fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
+        if fl_scalar < 0:
+            raise ValueError(f"g2_floor must be >= 0, got {fl_scalar}")
+    else:
+        fl_arr, fl_scalar = _read_only(g2_floor, np.float32), -1.0
+        if fl_arr.shape != flat.shape:
+            raise ValueError(f"g2_floor window {fl_arr.shape} must match flat {flat.shape}")
+    return a, fl_arr, fl_scalar
+
+
+_NO_FLOOR = _read_only(np.zeros((1, 1), np.float32))
 _NO_NORMALS = np.zeros((0, 2))
 
 
@@ -1148,12 +1166,8 @@ def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_
                 else:
                     for j in range(ww):
                         dst[j] = src[j]
-            if floor_scalar >= 0:
-                fwin = floor[0:1, 0:1]
-            else:
-                fwin = floor[r0:r0 + hh, c0:c0 + ww]
             res3 = np.zeros((3, 6))
-            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, False, fwin, floor_scalar,
+            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, 0, 0, floor_scalar,
                         var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                         peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
                         _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
@@ -1194,22 +1208,6 @@ def _bright_on_spans(frames, k, spans, static, illum, thr):
             if np.float32(f[j]) > st[j] + thr * il[j]:
                 n += 1
     return n
-
-
-def _kernel_frames(frames) -> np.ndarray:
-    """Frames as the compiled kernels take them: a C-contiguous read-only view.
-
-    One array type whether the chunk is a read-only memory map or a writable
-    array, so each kernel is compiled once per frame dtype.
-    """
-    v = np.ascontiguousarray(frames).view(np.ndarray)
-    v.flags.writeable = False
-    return v
-
-
-def _f64(a) -> np.ndarray:
-    """A float64 C-contiguous array (the kernels' one layout)."""
-    return np.ascontiguousarray(a, np.float64)
 
 
 def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
@@ -1257,7 +1255,8 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     """
     from ..regions import default_margin_px, region_template
 
-    frames = _kernel_frames(frames)
+    # one array type whether the chunk is a read-only memory map or a writable array
+    frames = _read_only(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
     n, h, w = frames.shape
@@ -1277,7 +1276,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             fl_arr = _NO_FLOOR
             fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
         else:
-            fl_arr = np.ascontiguousarray(g2_floor, np.float32)
+            fl_arr = _read_only(g2_floor, np.float32)
             fl_scalar = -1.0
         top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
         clip = np.array([top, h - 2, 1, w - 2], np.int64)
