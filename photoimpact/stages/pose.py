@@ -242,7 +242,13 @@ CONVERGED_STEP_PX = 0.05
 #: fit from settling; such a frame is not reported, see ``converged_step_px``).
 TRACK_STEP_PX = 0.5
 #: Frames whose last step exceeds this [px] get up to ``EXTRA_ITERATIONS`` more fine
-#: iterations (alone), so that the result hardly depends on where the fit started.
+#: iterations (alone), so that the result hardly depends on where the fit started. A
+#: fine step leaves 4-10 % of the error it corrects (the estimates' gain within the
+#: fine window; <= 10 % in 90 % of the frames on ``benchmarks/bench_pose.py``'s stacks),
+#: and what it leaves is a lag in a deceleration, the same from frame to frame: 0.03 px
+#: (1.22 fine steps per frame instead of 1.42) hardly moves the poses' RMS error
+#: (+1 %) but reads the deceleration further off (``photoimpact bench``: az 1.7 ->
+#: 2.3 %, vz 0.03 -> 0.05 %); so does a bound relative to the pose's standard error.
 SETTLED_STEP_PX = 0.02
 EXTRA_ITERATIONS = 4
 #: Weight of the prediction as a prior of the fit, in units of one median probe:
@@ -1187,6 +1193,9 @@ class _Fitter:
         self._dtmpl = np.exp(-0.5 * (j / sig) ** 2) / (math.sqrt(2 * math.pi) * sig)
         self._static_arr = self.static if self.static is not None else np.zeros((2, 2), np.float32)
         self._pts = np.ascontiguousarray(probes.points, dtype=np.float64)
+        # the outline's extremes in any orientation are those of its convex hull
+        hull = cv2.convexHull(np.asarray(probes.vertices, np.float32), returnPoints=False)
+        self._hull = np.asarray(probes.vertices, np.float64)[np.sort(hull.ravel())]
         self._nrm = np.ascontiguousarray(probes.normals, dtype=np.float64)
 
     def set_static(self, static: np.ndarray) -> None:
@@ -1367,7 +1376,7 @@ class _Fitter:
 
     def partly_out(self, pose: np.ndarray) -> np.ndarray:
         """True where part of the outline polygon lies outside the frame."""
-        v = _rotate(self.probes.vertices, pose[:, 2]) + pose[:, None, :2]
+        v = _rotate(self._hull, pose[:, 2]) + pose[:, None, :2]
         return ((v[..., 0].min(-1) < -0.5) | (v[..., 0].max(-1) > self.w - 0.5)
                 | (v[..., 1].min(-1) < -0.5) | (v[..., 1].max(-1) > self.h - 0.5))
 
@@ -1845,9 +1854,13 @@ class PoseTracker:
         p = np.asarray(self._hist_p)
         if len(f) < 3:
             return np.repeat(p[-1:], len(frames_idx), axis=0)
-        coef = np.polyfit(f - f[-1], p, 1)
+        # the least-squares line, written out (numpy's polyfit goes through an SVD)
+        x = f - f[-1]
+        xm = x.mean()
+        pm = p.mean(axis=0)
+        slope = ((x - xm) @ (p - pm)) / np.sum((x - xm) ** 2)
         t = frames_idx - f[-1]
-        return coef[0][None, :] * t[:, None] + coef[1][None, :]
+        return slope[None, :] * (t - xm)[:, None] + pm[None, :]
 
     def _batch_plan(self, remaining: int) -> tuple[int, bool]:
         """Frames in the next batch, and whether its prediction needs a capture step.
