@@ -634,8 +634,8 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
 
 @njit(cache=True, nogil=True)
 def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-                  floor_scalar, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
-                  dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
+                  floor_scalar, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
     """The whole of :func:`region_forces` for one region, compiled.
 
     ``method``: 0 peaks, 1 tiles, 2 one patch. ``normals`` (n, 2): outward normal per
@@ -661,8 +661,8 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
 
 @njit(cache=True, nogil=True)
 def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_per_floor2,
-                method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots, coeffs,
-                top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
+                method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots,
+                coeffs, top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
     """Forces of the nose band, split into left, right and tip patch by patch, compiled.
 
     The band's G^2 profile along the whole nose is cut into patches as in
@@ -1122,16 +1122,17 @@ def _world_normals(body, cos_t, sin_t):
 
 
 @njit(cache=True, nogil=True)
-def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_arc,
-                  left_first, tip_half, npts, nn, na, has_tip, margin, band, clip, clip_neg,
-                  var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas,
-                  dead_zone, knots, coeffs, top_slope, linear, g2_high, out):
+def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th, nbn,
+                  apex_arc, left_first, tip_half, npts, nn, na, has_tip, margin, band, clip,
+                  clip_neg, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, out):
     """Regions, flattening and forces of a chunk of frames.
 
     Each frame's nose band (:mod:`photoimpact.regions`' ``nose``) is scan-converted
     from its pose, its box (plus the stencil's one-pixel halo) is flattened with
     :mod:`photoimpact.stages.flatten`'s kernel, and it is measured by
-    :func:`_nose_force`. ``out[k]``: F_left, F_right, F_tip, F_z, G2 left, right, tip,
+    :func:`_nose_force`. ``floor`` is the floor map, its top-left pixel frame pixel
+    ``(fo_r, fo_c)``. ``out[k]``: F_left, F_right, F_tip, F_z, G2 left, right, tip,
     out-of-range, smallest coverage (NaN where not measured).
     """
     n = u.shape[0]
@@ -1167,7 +1168,7 @@ def _chunk_kernel(frames, static, inv, floor, floor_scalar, u, r, th, nbn, apex_
                     for j in range(ww):
                         dst[j] = src[j]
             res3 = np.zeros((3, 6))
-            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, 0, 0, floor_scalar,
+            _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, fo_r, fo_c, floor_scalar,
                         var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                         peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
                         _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
@@ -1284,7 +1285,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         out = np.empty((n, len(keys)))
         _chunk_kernel(
             frames, np.ascontiguousarray(background.static, np.float32),
-            np.ascontiguousarray(background.inv_illumination, np.float32), fl_arr,
+            np.ascontiguousarray(background.inv_illumination, np.float32), fl_arr, 0, 0,
             float(fl_scalar), _f64(u_px), _f64(r_px), _f64(theta_rad), _f64(nose.bin_normals),
             float(tpl.nose_split[0]), float(tpl.nose_split[1]), float(tpl.nose_split[2]),
             _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), bool(tpl.has_tip),
