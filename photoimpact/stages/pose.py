@@ -251,6 +251,12 @@ TRACK_STEP_PX = 0.5
 #: 2.3 %, vz 0.03 -> 0.05 %); so does a bound relative to the pose's standard error.
 SETTLED_STEP_PX = 0.02
 EXTRA_ITERATIONS = 4
+#: Frames of a batch start from the prediction plus the mean correction the last this
+#: many frames before them needed: the linear extrapolation's error is smooth in time
+#: (its noise, ~0.02 px half a batch ahead of 8 frames of ~0.008 px, and the
+#: acceleration), so the fine step starts closer and fewer frames need another one. The
+#: mean of 4 has half a frame's noise and lags the error's drift by 2.5 frames.
+CARRY_FRAMES = 4
 #: Weight of the prediction as a prior of the fit, in units of one median probe:
 #: (0.1 px / 1 px)^2, a probe of ~0.1 px error against a prediction good to ~1 px.
 PRIOR_WEIGHT = 0.01
@@ -672,14 +678,17 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                  lever, half_width, area, polarity, surface_row, has_surface, black_level,
                  tmpl, dtmpl, min_contrast_sigmas, min_probes, min_inlier_fraction,
                  out_delta, out_sigma, out_free, out_sens, out_rms, out_nin, out_nvis, out_ok,
-                 out_probe):
+                 out_probe, carry, out_carry):
     """One sampling of each frame at its trial pose and the robust solve; see
     :meth:`_Fitter.step` for the method. Entry ``b`` is frame ``frames[frame_idx[b]]``
     at ``pose[b]``; the parameters flagged in ``hold[b]`` (``HOLD_THETA``,
     ``HOLD_DEPTH``) are held and only the others solved for. Results go to the
     ``out_*`` arrays; ``out_probe`` (B, N, 3), when it has that shape, receives each
     probe's offset, weight and kind (0 unused, 1 two-level, 2 static model, 3 static
-    model with the surface line) for diagnosis."""
+    model with the surface line) for diagnosis. With ``carry`` (consecutive frames
+    from one prediction) each frame starts from its pose plus the mean correction of
+    the last ``CARRY_FRAMES`` solved frames before it (written to ``out_carry``;
+    ``pose`` is changed in place), ``out_delta`` the step from there."""
     nb = pose.shape[0]
     n = pts.shape[0]
     ns = LEVEL_SAMPLES
@@ -714,8 +723,20 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
     gvec = np.zeros(3)
     sol = np.zeros(3)
     probe_out = out_probe.shape[0] == nb and out_probe.shape[1] == n
+    # corrections of the last solved frames (the prediction's error, smooth in time)
+    corr = np.zeros((CARRY_FRAMES, 3))
+    n_corr = 0
     for b in range(nb):
         img = frames[frame_idx[b]]
+        k_corr = min(n_corr, CARRY_FRAMES)
+        for q in range(3):
+            cq = 0.0
+            if carry and k_corr > 0:
+                for t in range(k_corr):
+                    cq += corr[t, q]
+                cq /= k_corr
+            out_carry[b, q] = cq
+            pose[b, q] += cq
         if b + 1 < nb:
             _prefetch_profiles(frames, frame_idx[b + 1], pose[b + 1], pts, nrm, half_width)
         c = math.cos(pose[b, 2])
@@ -1130,6 +1151,11 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         out_delta[b, 0] = d0 if good else 0.0
         out_delta[b, 1] = d1 if good else 0.0
         out_delta[b, 2] = d2 / lever if good else 0.0
+        if carry and good:
+            slot = n_corr % CARRY_FRAMES
+            for q in range(3):
+                corr[slot, q] = out_carry[b, q] + out_delta[b, q]
+            n_corr += 1
 
 
 @dataclass
@@ -1144,6 +1170,8 @@ class _Step:
                              # probes alone (the other parameters free)
     sens: np.ndarray         # (B, 2) du, dr that follow a tilt at fixed edges [px/rad]
     held: np.ndarray         # (B,) flags of the held parameters (HOLD_THETA, HOLD_DEPTH)
+    carry: np.ndarray        # (B, 3) what the step started from beyond the given pose
+                             # (``delta`` includes it; the step itself is delta - carry)
     step_px: np.ndarray | None = None   # (B,) size of the last step [px] (refine)
 
 
@@ -1207,7 +1235,8 @@ class _Fitter:
 
     def step(self, frames: np.ndarray, pose: np.ndarray, half_width: int, area: bool,
              prior: np.ndarray | None = None, idx: np.ndarray | None = None,
-             hold: np.ndarray | None = None, probe_out: np.ndarray | None = None) -> _Step:
+             hold: np.ndarray | None = None, probe_out: np.ndarray | None = None,
+             carry: bool = False) -> _Step:
         """One sampling of the frames at ``pose`` (B, 3) and the robust solve.
 
         Per probe: the profile along its normal (bilinear samples at whole-pixel
@@ -1231,7 +1260,10 @@ class _Fitter:
         of ``frames`` that the poses belong to (default: all, in order). Where
         ``hold`` (B,) is true the tilt stays at ``pose[:, 2]`` and only u, r are
         fitted (a circular arc alone does not fix the rotation about its centre);
-        likewise the depth r where it has ``HOLD_DEPTH``.
+        likewise the depth r where it has ``HOLD_DEPTH``. With ``carry`` the frames are
+        consecutive frames predicted together, and each starts from its pose plus the
+        mean correction the last ``CARRY_FRAMES`` frames before it needed
+        (``_Step.carry``).
         """
         bsz = len(pose)
         idx = np.ascontiguousarray(np.arange(bsz) if idx is None else idx, dtype=np.int64)
@@ -1244,11 +1276,12 @@ class _Fitter:
         n_in = np.zeros(bsz, np.int64)
         n_vis = np.zeros(bsz, np.int64)
         ok = np.zeros(bsz, bool)
+        out_carry = np.zeros((bsz, 3))
         has_prior = prior is not None
         hold = (np.zeros(bsz, np.int64) if hold is None
                 else np.ascontiguousarray(hold, dtype=np.int64))
         _step_kernel(frames, idx, self._static_arr, self.static is not None,
-                     np.ascontiguousarray(pose, dtype=np.float64),
+                     np.array(pose, dtype=np.float64, order="C"),
                      np.ascontiguousarray(prior if has_prior else pose, dtype=np.float64),
                      has_prior, hold, self._pts, self._nrm, float(self.lever),
                      int(half_width), bool(area), float(self.polarity),
@@ -1257,14 +1290,17 @@ class _Fitter:
                      float(self.p["min_contrast_sigmas"]), float(self.p["min_probes"]),
                      float(self.p["min_inlier_fraction"]),
                      delta, sigma, free, sens, rms, n_in, n_vis, ok,
-                     np.zeros((0, 0, 3)) if probe_out is None else probe_out)
-        return _Step(delta=delta, sigma=sigma, rms=rms, n_inliers=n_in, n_inframe=n_vis, ok=ok,
-                     free_sigma=free, sens=sens, held=hold.copy())
+                     np.zeros((0, 0, 3)) if probe_out is None else probe_out,
+                     bool(carry), out_carry)
+        return _Step(delta=delta + out_carry, sigma=sigma, rms=rms, n_inliers=n_in,
+                     n_inframe=n_vis, ok=ok, free_sigma=free, sens=sens, held=hold.copy(),
+                     carry=out_carry)
 
     def _step_px(self, st: _Step) -> np.ndarray:
-        return np.maximum(np.abs(st.delta[:, :2]).max(axis=1), np.abs(st.delta[:, 2]) * self.lever)
+        d = st.delta - st.carry
+        return np.maximum(np.abs(d[:, :2]).max(axis=1), np.abs(d[:, 2]) * self.lever)
 
-    def _iterate(self, frames, pose, schedule, pri, hold, idx) -> _Step:
+    def _iterate(self, frames, pose, schedule, pri, hold, idx, carry=False) -> _Step:
         """Steps of ``schedule`` on the frames ``idx`` (poses updated in place), then up
         to ``EXTRA_ITERATIONS`` more fine steps for those whose last step was large.
 
@@ -1272,16 +1308,21 @@ class _Fitter:
         frame's gain): probes that switch between estimates as the trial pose moves
         (an edge at the bed surface line) can make the plain iteration cycle; damped,
         it settles between the states, and half the last undamped step is added to
-        the pose's standard errors.
+        the pose's standard errors. With ``carry`` (consecutive frames from one
+        prediction) the first step starts each frame from the correction the frames
+        before it needed (:meth:`step`).
         """
         last = None
-        for half_width, area in schedule:
+        for k, (half_width, area) in enumerate(schedule):
             last = self.step(frames, pose[idx], half_width, area,
-                             None if pri is None else pri[idx], idx=idx, hold=hold[idx])
+                             None if pri is None else pri[idx], idx=idx, hold=hold[idx],
+                             carry=carry and k == 0)
             pose[idx] += last.delta
+            if k + 1 < len(schedule):
+                last.carry[:] = 0.0   # (the step's size is the last one's)
         half_width, area = schedule[-1]
         gain = np.ones(len(idx))
-        raw = last.delta.copy()
+        raw = last.delta - last.carry
         scale = np.array([1.0, 1.0, self.lever])
         for _ in range(EXTRA_ITERATIONS):
             redo = np.flatnonzero(last.ok & (self._step_px(last) > SETTLED_STEP_PX))
@@ -1308,7 +1349,8 @@ class _Fitter:
 
     def refine(self, frames: np.ndarray, pose0: np.ndarray, schedule: list[tuple[int, bool]],
                prior: bool = False, depth_gap: np.ndarray | None = None, depth_sigma=None,
-               theta_prior: bool = True) -> tuple[np.ndarray, _Step, np.ndarray]:
+               theta_prior: bool = True, carry: bool = False
+               ) -> tuple[np.ndarray, _Step, np.ndarray]:
         """Iterate :meth:`step` over ``schedule`` (half width, area?) and report convergence.
 
         With ``prior``, ``pose0`` (a prediction) is the prior of every step. A parameter
@@ -1330,7 +1372,7 @@ class _Fitter:
         bsz = len(pose)
         all_idx = np.arange(bsz)
         hold = np.full(bsz, 0 if theta_prior else PRIOR_NO_THETA, np.int64)
-        last = self._iterate(frames, pose, schedule, pri, hold, all_idx)
+        last = self._iterate(frames, pose, schedule, pri, hold, all_idx, carry=carry)
         if self.p["hold_theta"]:
             hold[last.ok & (last.free_sigma[:, 0] > self.p["max_theta_sigma_rad"])] |= HOLD_THETA
         if prior and self.p["hold_depth"]:
@@ -1976,7 +2018,7 @@ class PoseTracker:
             pose, st, good = fit.refine(frames[i:i + bsz], pred, self._schedule(cap), prior=True,
                                         depth_gap=self._depth_gap(idx),
                                         depth_sigma=self._hold_sigma,
-                                        theta_prior=not self._theta_was_held)
+                                        theta_prior=not self._theta_was_held, carry=True)
             n_ok = bsz if good.all() else int(np.argmin(good))
             # a frame whose depth is held at the prediction is redone after the frames
             # before it are in the history, so that it is held at the best prediction
