@@ -292,8 +292,9 @@ THETA_HOLD_DEFAULT_RAD = 0.0
 #: intruders within ~1 deg of upright (issue 3: ``initial_tilt_rad``) and in free fall
 #: nothing turns them; twice that covers the real drops' release.
 THETA_HOLD_SIGMA_RAD = math.radians(2.0)
-#: Most frames tracked together in one batch.
-DEFAULT_BATCH_FRAMES = 32
+#: Most frames tracked together in one batch (a batch costs ~0.5 ms of bookkeeping
+#: besides its frames' ~30-60 us each).
+DEFAULT_BATCH_FRAMES = 64
 #: Bound on the intruder's acceleration used to size batches [m/s^2]: impacts at
 #: 2-6 m/s stop within 5-25 cm (the synthetic world's range, issue 3), a mean
 #: deceleration below ~200 m/s^2; peaks at impact are a few times larger. A frame
@@ -1910,7 +1911,12 @@ class PoseTracker:
         The batch grows with the tracked run (the prediction is only as good as its
         history) and, given the frame rate, is kept short enough that an acceleration
         of ``max_accel_m_s2`` moves the intruder less than the fine profiles can follow
-        (``MAX_PREDICTION_ERROR_PX / 3``); beyond that a capture step comes first.
+        (``MAX_PREDICTION_ERROR_PX / 3``) at its first frames; beyond that a capture
+        step comes first. Further on, each frame starts from the correction the frames
+        before it needed (``CARRY_FRAMES``), which follows the prediction's error, so
+        the prediction itself need only stay within the capture window
+        (``MAX_PREDICTION_ERROR_PX``): should it not, the frame fails and the batch is
+        cut there.
         """
         n_hist = len(self._hist_f)
         size = min(self.p["batch_frames"], remaining, max(1, 2 * (self._run - 1)))
@@ -1923,7 +1929,7 @@ class PoseTracker:
                       - 0.5 * n_hist)
             h_capt = math.sqrt(2.0 * MAX_PREDICTION_ERROR_PX / max(a_px, 1e-12)) - 0.5 * n_hist
             if h_fine >= min(size, 8):
-                size = min(size, int(h_fine))
+                size = min(size, int(h_capt))
             else:
                 size, capture = min(size, max(1, int(h_capt))), True
         else:
