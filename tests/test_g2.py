@@ -374,3 +374,15 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
         assert m["n_bright_cluster"][j] == regs["cluster"].count(bright, (zr.start, zc.start))
         assert m["n_bright_edge"][j] == regs["edge"].count(bright, (zr.start, zc.start))
     assert m["F_z_N"].max() > 1.0          # the chunk does hold loaded frames
+    # the same forces from a read-only chunk (as a memory map is), and the force kernel
+    # compiled once per frame dtype whatever the chunk's flags (a cold compile is ~20 s)
+    from photoimpact.stages.g2 import _chunk_kernel
+    ro = frames[ks]
+    ro.flags.writeable = False
+    kw = dict(geom=geom, m_per_px=M_PER_PX, grain_diameter_m=GRAIN_M, background=bg,
+              calibration=photo, g2_floor=floor, surface_row=scene.bed.surface_row)
+    m2 = measure_chunk(ro, u, r, th, **kw)
+    for key in ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right"):
+        assert np.array_equal(m2[key], m[key], equal_nan=True)
+    dtypes = [sig[0].dtype for sig in _chunk_kernel.signatures]
+    assert len(dtypes) == len(set(dtypes))
