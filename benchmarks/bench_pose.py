@@ -53,6 +53,7 @@ from photoimpact.geometry import IntruderGeometry  # noqa: E402
 from photoimpact.scene import load_scene  # noqa: E402
 from photoimpact import process  # noqa: E402
 from photoimpact.stages import flatten  # noqa: E402
+from photoimpact.stages import pose as pose_mod  # noqa: E402
 from photoimpact.stages.flatten import estimate_background  # noqa: E402
 from photoimpact.stages.pose import fit_impact, find_stop, track_pose  # noqa: E402
 from photoimpact.synth.driver import scene_with_overrides, synthesize  # noqa: E402
@@ -90,12 +91,23 @@ def _evaluate(run: Path, frames: np.ndarray, background, params: dict, passes: i
     mpp, fps = scene.camera.m_per_px, scene.camera.fps
     walls, cpus = [], []
     track = None
-    for _ in range(passes):
+    # fine Gauss-Newton samplings per frame (the tracker's main cost), counted on the last pass
+    counted = {"fine": 0}
+    step = pose_mod._Fitter.step
+
+    def counting_step(self, frames, pose, half_width, area, *a, **k):
+        if area:
+            counted["fine"] += len(pose)
+        return step(self, frames, pose, half_width, area, *a, **k)
+    for p in range(passes):
+        counted["fine"] = 0
+        pose_mod._Fitter.step = counting_step if p == passes - 1 else step
         t0, c0 = time.perf_counter(), time.process_time()
         track = track_pose(frames, geom, mpp, scene.intruder.appearance, background=background,
                            fps=fps, **params)
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
+    pose_mod._Fitter.step = step
     n = len(frames)
     eu = track.u_px - truth.u_com_px.to_numpy()
     er = track.r_px - truth.r_com_px.to_numpy()
@@ -115,6 +127,7 @@ def _evaluate(run: Path, frames: np.ndarray, background, params: dict, passes: i
                held_max_sigmas=float(max(np.max(z_u), np.max(z_r), np.max(z_t)))
                if held.any() else float("nan"),
                ms_per_frame=min(walls) / n * 1e3, cpu_ms_per_frame=min(cpus) / n * 1e3,
+               fine_steps_per_frame=counted["fine"] / n,
                mpp=mpp)
     try:
         imp = fit_impact(track, geom, mpp, scene.bed.surface_row, fps,
@@ -182,7 +195,8 @@ def main() -> int:
             print(f"impact {r['impact_err_frames']:+.3f} frames, v0 {r['v0_err_pct']:+.3f} %, "
                   f"t_stop {r['t_stop_err_ms']:+.3f} ms")
         print(f"speed: {r['ms_per_frame']:.4f} ms/frame wall ({1e3 / r['ms_per_frame']:.0f} "
-              f"frames/s), {r['cpu_ms_per_frame']:.4f} ms/frame CPU, one core")
+              f"frames/s), {r['cpu_ms_per_frame']:.4f} ms/frame CPU, one core; "
+              f"{r['fine_steps_per_frame']:.2f} fine steps per frame")
         # straight from the file, chunk by chunk, as the driver streams it
         t0 = time.perf_counter()
         track_pose(open_frames(run / "frames.tif"), IntruderGeometry(scene.intruder),
@@ -203,7 +217,6 @@ def main() -> int:
             params = dict(params)
             n_probes = params.pop("_n_probes", None)
             if n_probes is not None:
-                from photoimpact.stages import pose as pose_mod
                 saved = pose_mod.DEFAULT_N_PROBES
                 pose_mod.DEFAULT_N_PROBES = n_probes
             try:

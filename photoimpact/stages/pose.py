@@ -63,8 +63,10 @@ intensity edges of the frame:
    ``r_held``). The frame is re-sampled at the new pose while the step is larger
    than ``SETTLED_STEP_PX``.
 6. **Tracking.** Each frame starts from the linear extrapolation of the previous
-   frames, in batches whose length keeps the extrapolation error within the fine
-   profiles' reach for an acceleration up to ``max_accel_m_s2``. The per-probe
+   frames plus the mean correction the last ``CARRY_FRAMES`` frames before it
+   needed (the extrapolation's error is smooth in time), in batches whose length
+   keeps the extrapolation error within the capture profiles' reach for an
+   acceleration up to ``max_accel_m_s2``. The per-probe
    work of a batch is one compiled loop (numba). The first frame (or the first
    after the intruder was lost) is found by a coarse search: smooth, uniformly dark
    (bright) blobs of a downsampled frame are matched to the outline by
