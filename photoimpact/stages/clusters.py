@@ -35,7 +35,7 @@ from numba import njit
 
 from ..regions import (CIRCLE_NONE, _strip_polygon_spans, _strip_spans, default_margin_px,
                        region_template)
-from .g2 import _bright_on_spans
+from .g2 import _bright_on_spans, _read_only
 
 #: Bright edge pixels a frame needs to qualify, at the paper's resolution (Sec. II A).
 PAPER_MIN_EDGE_PX = 50.0
@@ -336,7 +336,7 @@ def count_zones(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     n_cluster, n_edge : ndarray (n,)
         NaN where not measured.
     """
-    frames = np.ascontiguousarray(frames)
+    frames = _read_only(frames)          # one compiled signature per frame dtype
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
     n, h, w = frames.shape
@@ -350,8 +350,8 @@ def count_zones(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     clip = np.array([top, h - 2, 1, w - 2], np.int64)
     nose = tpl.nose
     out = np.empty((n, 2))
-    _zones_kernel(frames, np.asarray(u_px, float), np.asarray(r_px, float),
-                  np.asarray(theta_rad, float), nose.pts, nose.normals, nose.arc,
+    _zones_kernel(frames, np.ascontiguousarray(u_px, float), np.ascontiguousarray(r_px, float),
+                  np.ascontiguousarray(theta_rad, float), nose.pts, nose.normals, nose.arc,
                   bool(nose.convex and tpl.margin_px >= 0), float(tpl.margin_px),
                   float(tpl.edge_px), float(tpl.cluster_px), clip,
                   levels if use_level else np.zeros((1, 1), np.int32), use_level,
