@@ -641,7 +641,7 @@ def format_floor(floor: Floor, default: Row | None) -> str:
 def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = None,
               quick: bool = False, with_fit: bool = False, only: list[str] | None = None,
               scene_path: str | os.PathLike | None = None, repeats: int = 3,
-              long_frames: int | None = None, say=print) -> list[Row]:
+              rounds: int = 2, long_frames: int | None = None, say=print) -> list[Row]:
     """The whole benchmark (module docstring); writes ``bench.csv`` and ``bench.png``.
 
     Parameters
@@ -661,6 +661,10 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     repeats : int
         Runs per stack and setting; the first loads the compiled kernels, the
         fastest of the others is reported.
+    rounds : int
+        Passes over the whole sweep; each setting keeps the timings of its fastest
+        pass, so that a slow spell of a shared machine does not fall on one setting
+        only (the errors are the same in every pass: the runs are deterministic).
     long_frames : int, optional
         Also time the default on a stack this long (rest after the stop) for the
         memory's flatness.
@@ -710,6 +714,20 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
             say(f"    failed: {exc}")
             rows.append(Row(name, settings[name], error=str(exc)))
+    for k in range(1, max(1, int(rounds))):
+        say(f"  timing pass {k + 1} of {rounds} ...")
+        for i, name in enumerate(chosen):
+            if rows[i].error:
+                continue
+            try:
+                again = run_setting(name, settings[name], stacks, work, repeats=repeats)
+            except (RuntimeError, OSError, ValueError) as exc:
+                say(f"    {name} failed: {exc}")
+                continue
+            if again.wall_s < rows[i].wall_s:
+                for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
+                             "load"):
+                    setattr(rows[i], attr, getattr(again, attr))
     front = pareto_front([r.s_per_kframe() for r in rows], [r.combined for r in rows])
     for r, p in zip(rows, front):
         r.pareto = bool(p)

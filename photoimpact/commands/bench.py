@@ -35,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, metavar="N",
                         help="runs per stack and setting; the first loads the compiled "
                              "kernels, the fastest of the others is reported (default 3)")
+    parser.add_argument("--rounds", type=int, default=2, metavar="N",
+                        help="passes over the whole sweep, each setting keeping its fastest "
+                             "(a slow spell of a shared machine then hits every setting "
+                             "alike; default 2)")
     parser.add_argument("--long-frames", type=int, metavar="N",
                         help="also time the default on an N-frame stack (memory flatness)")
 
@@ -45,10 +49,13 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import InputError
     if args.repeats < 1:
         raise InputError(f"--repeats: must be >= 1, got {args.repeats}")
+    if args.rounds < 1:
+        raise InputError(f"--rounds: must be >= 1, got {args.rounds}")
     if args.long_frames is not None and args.long_frames < 1000:
         raise InputError(f"--long-frames: must be >= 1000, got {args.long_frames}")
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     run_bench(args.out, cache=args.cache, quick=args.quick, with_fit=args.with_fit, only=only,
-              scene_path=args.scene, repeats=args.repeats, long_frames=args.long_frames,
+              scene_path=args.scene, repeats=args.repeats, rounds=args.rounds,
+              long_frames=args.long_frames,
               say=lambda line: print(line, flush=True))
     return 0
