@@ -1450,6 +1450,12 @@ def _icp_place(body, body_nrm, pose, h, w, pts, nrm, rel):
     return inside
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _icp_residual(contour, pts, nrm, k, i):
+    """Distance along probe ``i``'s normal from it to its matched contour point ``k``."""
+    return (contour[k, 0] - pts[i, 0]) * nrm[i, 0] + (contour[k, 1] - pts[i, 1]) * nrm[i, 1]
+
+
 @njit(cache=True, nogil=True)
 def _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta):
     """One point-to-line step from the matches within ``reach``: the 3 x 3 normal
@@ -1463,7 +1469,7 @@ def _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta):
         if dist[q] > reach:
             continue
         i = sel[q]
-        e = (contour[idx[q], 0] - pts[i, 0]) * nrm[i, 0] + (contour[idx[q], 1] - pts[i, 1]) * nrm[i, 1]
+        e = _icp_residual(contour, pts, nrm, idx[q], i)
         j = (nrm[i, 0], nrm[i, 1], nrm[i, 0] * rel[i, 1] - nrm[i, 1] * rel[i, 0])
         for u in range(3):
             g[u] += j[u] * e
@@ -1481,7 +1487,7 @@ def _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta):
         if dist[q] > reach:
             continue
         i = sel[q]
-        e = (contour[idx[q], 0] - pts[i, 0]) * nrm[i, 0] + (contour[idx[q], 1] - pts[i, 1]) * nrm[i, 1]
+        e = _icp_residual(contour, pts, nrm, idx[q], i)
         f = (nrm[i, 0] * delta[0] + nrm[i, 1] * delta[1]
              + (nrm[i, 0] * rel[i, 1] - nrm[i, 1] * rel[i, 0]) * delta[2])
         rr += (e - f) ** 2
