@@ -1,4 +1,4 @@
-"""Shared fixtures: the repository root and the paper's intruders."""
+"""Shared fixtures: the repository root, the paper's intruders, calibrated synthetic stacks."""
 
 from __future__ import annotations
 
@@ -40,4 +40,28 @@ def paper_ellipse():
     def make(nose_length_m: float) -> IntruderGeometry:
         return IntruderGeometry(Intruder("ellipse", PAPER_WIDTH_M, PAPER_AREA_M2,
                                          PAPER_MASS_KG, nose_length_m=float(nose_length_m)))
+    return make
+
+
+@pytest.fixture(scope="session")
+def render_calibrated():
+    """Factory ``render_calibrated(out, scene_file, v0, seed, *, fps, m_per_px, surface_row,
+    height_px, width_px, duration_s=None)`` -> ``out``: a synthetic stack rendered by
+    :func:`photoimpact.synth.driver.synthesize` with the given camera, and its
+    ``calibration.toml`` written by ``photoimpact calibrate`` from its calibration frames."""
+    from photoimpact.cli import main
+    from photoimpact.scene import load_scene
+    from photoimpact.synth.driver import scene_with_overrides, synthesize
+
+    def make(out: Path, scene_file: Path, v0: float, seed: int, *, fps: float,
+             m_per_px: float, surface_row: float, height_px: int, width_px: int,
+             duration_s: float | None = None) -> Path:
+        scene = scene_with_overrides(load_scene(scene_file), fps=fps, m_per_px=m_per_px,
+                                     surface_row=surface_row)
+        synthesize(scene, v0, seed, out, height_px=height_px, width_px=width_px,
+                   duration_s=duration_s, progress=False)
+        assert main(["calibrate", str(out / "calibration.tif"), "--forces",
+                     str(out / "calibration.csv"), "--scene", str(out / "scene.toml"),
+                     "--out", str(out / "calibration.toml")]) == 0
+        return out
     return make

@@ -22,7 +22,6 @@ import photoimpact.process as proc
 from photoimpact.cli import main
 from photoimpact.parallel import map_local, run_jobs
 from photoimpact.scene import load_calibration, load_scene
-from photoimpact.synth.driver import scene_with_overrides, synthesize
 
 M_PER_PX, FPS, SURFACE_ROW = 1.0e-3, 10000.0, 60.0
 HEIGHT_PX, WIDTH_PX = 288, 128
@@ -32,22 +31,14 @@ DURATION_S = 0.025
 SHORT_SEGMENT_FRAMES = 100
 
 
-def _render(root: Path, v0: float, seed: int, repo_root: Path) -> Path:
-    scene = scene_with_overrides(load_scene(repo_root / "pipelines" / "triangle_s1.5.toml"),
-                                 fps=FPS, m_per_px=M_PER_PX, surface_row=SURFACE_ROW)
-    out = root / f"v{v0}_s{seed}"
-    synthesize(scene, v0, seed, out, height_px=HEIGHT_PX, width_px=WIDTH_PX,
-               duration_s=DURATION_S, progress=False)
-    assert main(["calibrate", str(out / "calibration.tif"), "--forces",
-                 str(out / "calibration.csv"), "--scene", str(out / "scene.toml"),
-                 "--out", str(out / "calibration.toml")]) == 0
-    return out
-
-
 @pytest.fixture(scope="module")
-def stacks(tmp_path_factory, repo_root):
+def stacks(tmp_path_factory, repo_root, render_calibrated):
     root = tmp_path_factory.mktemp("par_stacks")
-    return [_render(root, 4.0, 21, repo_root), _render(root, 3.0, 22, repo_root)]
+    scene_file = repo_root / "pipelines" / "triangle_s1.5.toml"
+    return [render_calibrated(root / f"v{v0}_s{seed}", scene_file, v0, seed, fps=FPS,
+                              m_per_px=M_PER_PX, surface_row=SURFACE_ROW,
+                              height_px=HEIGHT_PX, width_px=WIDTH_PX, duration_s=DURATION_S)
+            for v0, seed in ((4.0, 21), (3.0, 22))]
 
 
 @pytest.fixture()

@@ -20,7 +20,6 @@ import tifffile
 
 from photoimpact.cli import main
 from photoimpact.scene import dumps_scene, load_scene
-from photoimpact.synth.driver import scene_with_overrides, synthesize
 
 #: Test stacks: 1 mm/px (5 px per grain), 10 kHz, 128 x 288 px, bed surface at row 60.
 M_PER_PX = 1.0e-3
@@ -34,23 +33,19 @@ RUN_KEYS = {"frames", "impact_frame", "v0_m_s", "t_stop_s", "z_stop_m", "stages"
             "scene", "version"}
 
 
-def _render(root: Path, scene_file: Path, v0: float, seed: int) -> Path:
-    scene = scene_with_overrides(load_scene(scene_file), fps=FPS, m_per_px=M_PER_PX,
-                                 surface_row=SURFACE_ROW)
-    out = root / f"{scene_file.stem}_v{v0}_s{seed}"
-    synthesize(scene, v0, seed, out, height_px=HEIGHT_PX, width_px=WIDTH_PX, progress=False)
-    assert main(["calibrate", str(out / "calibration.tif"), "--forces",
-                 str(out / "calibration.csv"), "--scene", str(out / "scene.toml"),
-                 "--out", str(out / "calibration.toml")]) == 0
-    return out
-
-
 @pytest.fixture(scope="session")
-def stacks(tmp_path_factory, repo_root):
+def stacks(tmp_path_factory, repo_root, render_calibrated):
     """Rendered stacks: a pointed nose (s = 1.5) and a round one (circle)."""
     root = tmp_path_factory.mktemp("stacks")
-    return {"triangle": _render(root, repo_root / "pipelines" / "triangle_s1.5.toml", 4.0, 3),
-            "circle": _render(root, repo_root / "pipelines" / "circle.toml", 3.5, 4)}
+    camera = dict(fps=FPS, m_per_px=M_PER_PX, surface_row=SURFACE_ROW, height_px=HEIGHT_PX,
+                  width_px=WIDTH_PX)
+    made = {}
+    for name, scene, v0, seed in (("triangle", "triangle_s1.5.toml", 4.0, 3),
+                                  ("circle", "circle.toml", 3.5, 4)):
+        scene_file = repo_root / "pipelines" / scene
+        made[name] = render_calibrated(root / f"{scene_file.stem}_v{v0}_s{seed}", scene_file,
+                                       v0, seed, **camera)
+    return made
 
 
 def _process(stack: Path, out: Path, *extra) -> int:
