@@ -361,21 +361,16 @@ class TruthCheck:
     h_tip_truth_kg_m: float = float("nan")
 
 
-def _truth_moving(path: Path):
-    """``t, z, theta, vz`` of a ``truth.csv`` from impact to rest (None if unreadable)."""
-    import numpy as np
-    import pandas as pd
-    try:
-        tab = pd.read_csv(path)
-    except (OSError, ValueError):
-        return None
+def _truth_moving(cols: dict | None):
+    """``t, z, theta, vz`` of a run's truth (:func:`_truth_columns`) from impact to rest
+    (None if absent)."""
     need = ("t_s", "z_m", "theta_rad", "vz_m_s")
-    if any(c not in tab.columns for c in need):
+    if cols is None or any(c not in cols for c in need):
         return None
-    m = tab["t_s"].to_numpy() >= 0
-    if "at_rest" in tab.columns:
-        m &= tab["at_rest"].to_numpy() == 0
-    return tuple(np.asarray(tab[c].to_numpy(dtype=float)[m]) for c in need)
+    m = cols["t_s"] >= 0
+    if "at_rest" in cols:
+        m &= cols["at_rest"] == 0
+    return tuple(cols[c][m] for c in need)
 
 
 #: f(z) is checked where at least this many trajectories reach the bin (issue 5's target)
@@ -389,7 +384,7 @@ F_CHECK_SIGMA = 2.0
 F_CHECK_MIN_N = 0.5
 
 
-def _f_check(out: Path, res) -> tuple[float, float, int, int, int]:
+def _f_check(res, truths: dict) -> tuple[float, float, int, int, int]:
     """Largest and median relative error of the measured f(z) against the truth's, the
     number of bins checked, within 10 %, and within 10 % or 2 standard errors."""
     import numpy as np
@@ -399,10 +394,8 @@ def _f_check(out: Path, res) -> tuple[float, float, int, int, int]:
     if not keep.any():
         return float("nan"), float("nan"), 0, 0, 0
     best = None
-    for run in res.group.runs:           # the deepest run's truth covers every bin
-        n = len(next(iter(run.columns.values()))) if run.columns else 0
-        cols = _truth_columns(out / "stacks" / Path(run.path).name / "truth.csv", n)
-        if cols is None or "f_N" not in cols:
+    for cols in truths.values():         # the deepest run's truth covers every bin
+        if "f_N" not in cols:
             continue
         m = cols["t_s"] >= 0
         if best is None or np.nanmax(cols["z_m"][m]) > np.nanmax(best[0]):
@@ -440,21 +433,28 @@ def _truth_columns(path: Path, n_rows: int) -> dict | None:
     return cols
 
 
-def _photo_drag_of_truth(out: Path, res, params) -> tuple[float, float]:
+def _truths_of_runs(out: Path, group) -> dict:
+    """Each run's ``truth.csv`` (:func:`_truth_columns`), read once, by run name; runs
+    whose truth is unreadable or not frame for frame are left out."""
+    truths = {}
+    for run in group.runs:
+        n = len(next(iter(run.columns.values()))) if run.columns else 0
+        cols = _truth_columns(out / "stacks" / Path(run.path).name / "truth.csv", n)
+        if cols is not None:
+            truths[run.name] = cols
+    return truths
+
+
+def _photo_drag_of_truth(res, params, truths: dict) -> tuple[float, float]:
     """Sides' and tip's photoelastic drag of a group fitted to its true chain forces."""
     from dataclasses import replace
 
     from .fit.compare import group_photo_drag
     from .fit.photodrag import photo_drag_group
 
-    runs = []
-    for run in res.group.runs:
-        n = len(next(iter(run.columns.values()))) if run.columns else 0
-        cols = _truth_columns(out / "stacks" / Path(run.path).name / "truth.csv", n)
-        if cols is None:
-            continue
-        # the run's own frames and stop, the truth's forces and motion
-        runs.append(replace(run, columns={**run.columns, **cols}))
+    # the run's own frames and stop, the truth's forces and motion
+    runs = [replace(run, columns={**run.columns, **truths[run.name]})
+            for run in res.group.runs if run.name in truths]
     if not runs:
         return float("nan"), float("nan")
     photo = photo_drag_group(list(group_photo_drag(replace(res.group, runs=runs), params,
@@ -513,17 +513,18 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
         except (KeyError, TypeError, ValueError):
             pass
         check.lambda_model_per_m = res.lambda_model_per_m
+        truths = _truths_of_runs(out, res.group)
         (check.f_err_max_pct, check.f_err_median_pct, check.f_bins, check.f_bins_within,
-         check.f_bins_within_err) = _f_check(out, res)
+         check.f_bins_within_err) = _f_check(res, truths)
         check.h_side_photo_kg_m = res.photo.h_side_kg_m
         check.h_tip_photo_kg_m = res.photo.h_tip_kg_m
         check.h_side_truth_kg_m, check.h_tip_truth_kg_m = _photo_drag_of_truth(
-            out, res, result.params)
+            res, result.params, truths)
         for run in res.group.runs:
             fit = res.rotation.get(run.name)
             if fit is None or not fit.measured:
                 continue
-            cols = _truth_moving(out / "stacks" / Path(run.path).name / "truth.csv")
+            cols = _truth_moving(truths.get(run.name))
             if cols is None:
                 continue
             true = fit_run_rotation(res, result.params, *cols, v0_m_s=run.v0_m_s,
