@@ -35,7 +35,8 @@ from numba import njit
 
 from ..regions import (CIRCLE_NONE, _strip_polygon_spans, _strip_spans, default_margin_px,
                        region_template)
-from .g2 import _bright_on_spans, _read_only
+from .flatten import _read_only
+from .g2 import _bright_on_spans
 
 #: Bright edge pixels a frame needs to qualify, at the paper's resolution (Sec. II A).
 PAPER_MIN_EDGE_PX = 50.0

@@ -641,10 +641,16 @@ def _prepare(frames, background: Background, rows, cols, out, out_dtype):
     return f3, f_off, (r0, c0), o3, out
 
 
-def _read_only(a: np.ndarray) -> np.ndarray:
-    """A read-only plain view: the compiled kernels' one array type for the frames
-    (a writable array and a read-only memory map would each compile them anew)."""
-    v = a.view(np.ndarray)
+def _read_only(a, dtype=None) -> np.ndarray:
+    """A C-contiguous read-only plain view (a copy if the layout or dtype differ).
+
+    The compiled kernels (here, in :mod:`.g2`, :mod:`.pose` and :mod:`.clusters`) are
+    specialised on each argument's dtype, layout and writability; their callers pass
+    the frames and the large float32 maps this way so that a fresh install compiles
+    each kernel once per frame dtype (a writable array and a read-only memory map
+    would each compile them anew).
+    """
+    v = np.ascontiguousarray(a, dtype).view(np.ndarray)
     v.flags.writeable = False
     return v
 

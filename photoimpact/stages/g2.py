@@ -73,7 +73,7 @@ from scipy.interpolate import PchipInterpolator
 
 from ..regions import NOSE_REGION, Region, _check_covers, _strip_spans  # noqa: F401
 # the flattening's own compiled kernel, reused by the fused chunk pass (one formula)
-from .flatten import _flatten_c
+from .flatten import _flatten_c, _read_only
 
 #: Weights of the horizontal, vertical and two diagonal squared central differences.
 G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
@@ -803,19 +803,6 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         out[name] = RegionForce(float(res[0]), float(res[1]), float(res[2]), region.n_px,
                                 region.coverage, int(res[3]), bool(res[4]), float(res[5]))
     return out
-
-
-def _read_only(a, dtype=None) -> np.ndarray:
-    """A C-contiguous read-only plain view (a copy if the layout or dtype differ).
-
-    The compiled kernels are specialised on each argument's dtype, layout and
-    writability; the callers pass every input this way (and every float array as
-    float64 but the frames, the background and the floor) so that a fresh install
-    compiles each kernel once per frame dtype.
-    """
-    v = np.ascontiguousarray(a, dtype).view(np.ndarray)
-    v.flags.writeable = False
-    return v
 
 
 def _f64(a) -> np.ndarray:

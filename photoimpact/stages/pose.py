@@ -114,6 +114,7 @@ from scipy.special import erf
 from ..errors import InputError
 from ..geometry import IntruderGeometry
 from ..scene import STANDARD_GRAVITY_M_S2
+from .flatten import _read_only
 
 # ---------------------------------------------------------------------------
 # parameters (every one can be overridden through ``track_pose(**params)``)
@@ -1191,12 +1192,7 @@ def _kernel_frames(frames: np.ndarray) -> np.ndarray:
     specialisation of ``_step_kernel`` costs ~12 s to compile on a fresh install).
     """
     frames = np.asarray(frames)
-    if frames.dtype not in _KERNEL_DTYPES:
-        frames = frames.astype(np.float32)
-    frames = np.ascontiguousarray(frames)
-    view = frames.view()
-    view.flags.writeable = False
-    return view
+    return _read_only(frames, None if frames.dtype in _KERNEL_DTYPES else np.float32)
 
 
 class _Fitter:
