@@ -36,7 +36,6 @@ from numba import njit
 from ..regions import (CIRCLE_NONE, _strip_polygon_spans, _strip_spans, default_margin_px,
                        region_template)
 from .flatten import _read_only
-from .g2 import _bright_on_spans
 
 #: Bright edge pixels a frame needs to qualify, at the paper's resolution (Sec. II A).
 PAPER_MIN_EDGE_PX = 50.0
@@ -262,6 +261,29 @@ def _zone_spans(pts, nrm, arc, polygon, c, s, u, r, d_in, d_out, clip):
                                     CIRCLE_NONE, clip[0], clip[1], clip[2], clip[3])
     return _strip_spans(pts, nrm, arc, c, s, u, r, d_in, d_out, 0.0, 0.0, 0.0, CIRCLE_NONE,
                         clip[0], clip[1], clip[2], clip[3])
+
+
+@njit(cache=True, nogil=True)
+def _bright_on_spans(frames, k, spans, static, illum, thr):
+    """Bright pixels of frame ``k`` on the spans.
+
+    The test is :func:`photoimpact.stages.flatten.bright_mask`'s (``_bright_c``),
+    written out here so that only the spans' pixels are read, with no window to
+    fill and count (``tests/test_clusters.py`` checks the counts against
+    ``bright_mask``). Each span is read as contiguous row slices, which the
+    compiler vectorises.
+    """
+    n = 0
+    for q in range(spans.shape[0]):
+        i = int(spans[q, 0])
+        j0, j1 = int(spans[q, 1]), int(spans[q, 2]) + 1
+        f = frames[k, i, j0:j1]
+        st = static[i, j0:j1]
+        il = illum[i, j0:j1]
+        for j in range(j1 - j0):
+            if np.float32(f[j]) > st[j] + thr * il[j]:
+                n += 1
+    return n
 
 
 @njit(cache=True, nogil=True)

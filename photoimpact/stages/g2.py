@@ -1175,29 +1175,6 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
             out[k, 8] = 0.0
 
 
-@njit(cache=True, nogil=True)
-def _bright_on_spans(frames, k, spans, static, illum, thr):
-    """Bright pixels of frame ``k`` on the spans.
-
-    The test is :func:`photoimpact.stages.flatten.bright_mask`'s (``_bright_c``),
-    written out here so that only the spans' pixels are read, with no window to
-    fill and count (``tests/test_clusters.py`` checks the counts against
-    ``bright_mask``). Each span is read as contiguous row slices, which the
-    compiler vectorises.
-    """
-    n = 0
-    for q in range(spans.shape[0]):
-        i = int(spans[q, 0])
-        j0, j1 = int(spans[q, 1]), int(spans[q, 2]) + 1
-        f = frames[k, i, j0:j1]
-        st = static[i, j0:j1]
-        il = illum[i, j0:j1]
-        for j in range(j1 - j0):
-            if np.float32(f[j]) > st[j] + thr * il[j]:
-                n += 1
-    return n
-
-
 def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                   grain_diameter_m: float, background, calibration=None, g2_floor=None,
                   bright_threshold: float | None = None, surface_row: float | None = None,
