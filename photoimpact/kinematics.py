@@ -45,6 +45,7 @@ True
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -439,19 +440,70 @@ class _Sos:
         self.edge = 3 * ntaps
 
 
+#: Pilot cutoff of the default cutoff's fixed point, as a fraction of the frame rate
+#: (200 Hz at 40 kHz).
+PILOT_CUTOFF_FRACTION = 0.005
+#: Filter designs kept (:func:`_sos_design`): the pilot's and its band's (every series
+#: of every trajectory starts from them) for a few frame rates.
+SOS_CACHE_SIZE = 16
+
+
+@functools.lru_cache(maxsize=SOS_CACHE_SIZE)
+def _sos_design(order: int, cutoff_hz: float, fps: float) -> _Sos:
+    """:class:`_Sos` of these exact arguments, designed once (~0.9 ms a design; the
+    arrays are never written to)."""
+    return _Sos(order, cutoff_hz, fps)
+
+
+def _filter(order: int, cutoff_hz: float, fps: float) -> _Sos:
+    """The low-pass of :func:`_apply`: the pilot's and its band's from the cache (they
+    recur in every series), any other cutoff designed afresh (the fixed point's
+    cutoffs are those of one series)."""
+    key = (int(order), float(cutoff_hz), float(fps))
+    pilot = PILOT_CUTOFF_FRACTION * key[2]
+    if key[1] == pilot or key[1] == BAND_SMOOTH_FRACTION * pilot:
+        return _sos_design(*key)
+    return _Sos(*key)
+
+
+@njit(cache=True, nogil=True)
+def _sos_pass(sos, x, zi, out):  # pragma: no cover - compiled
+    """``scipy.signal.sosfilt(sos, x, zi=zi)[0]`` into ``out``: the same direct-form II
+    transposed sections, the same operations in the same order (the same bits), without
+    scipy's argument handling (~0.1 ms of a call's ~0.12 ms on a few thousand samples)."""
+    ns = sos.shape[0]
+    z0 = np.empty(ns)
+    z1 = np.empty(ns)
+    for s in range(ns):
+        z0[s] = zi[s, 0]
+        z1[s] = zi[s, 1]
+    for n in range(x.shape[0]):
+        xc = x[n]
+        for s in range(ns):
+            xn = sos[s, 0] * xc + z0[s]
+            z0[s] = sos[s, 1] * xc - sos[s, 4] * xn + z1[s]
+            z1[s] = sos[s, 2] * xc - sos[s, 5] * xn
+            xc = xn
+        out[n] = xc
+
+
 def _sosfiltfilt(f: "_Sos", x: np.ndarray) -> np.ndarray:
     """``scipy.signal.sosfiltfilt(f.sos, x)`` (default odd padding), the same operations.
 
     Written out so that the initial conditions are computed once per filter rather
-    than once per call, without scipy's argument checks: ~0.6 ms a call there, of
-    which the two passes are ~0.15 ms (63 calls per stack for the three series).
+    than once per call, without scipy's argument checks (~0.6 ms a call there, of
+    which the two passes are ~0.15 ms; 63 calls per stack for the three series); the
+    passes are :func:`_sos_pass` (``tests/test_kinematics.py`` checks the result
+    against scipy's, bit for bit).
     """
     n = f.edge
     if len(x) <= n:          # too short for the padding: scipy's own checks and message
         return signal.sosfiltfilt(f.sos, x)
     ext = np.concatenate((2 * x[0] - x[n:0:-1], x, 2 * x[-1] - x[-2:-(n + 2):-1]))
-    y, _ = signal.sosfilt(f.sos, ext, zi=f.zi * ext[0])
-    y, _ = signal.sosfilt(f.sos, y[::-1], zi=f.zi * y[-1])
+    y = np.empty_like(ext)
+    _sos_pass(f.sos, ext, f.zi * ext[0], y)
+    back = np.ascontiguousarray(y[::-1])
+    _sos_pass(f.sos, back, f.zi * back[0], y)
     return y[::-1][n:-n]
 
 
@@ -484,7 +536,7 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
 
 def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     """Filter every piece; returns the smoothed series, derivatives and the end window."""
-    sos = _Sos(order, cutoff_hz, fps)
+    sos = _filter(order, cutoff_hz, fps)
     period = fps / cutoff_hz
     n_fit = max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * period)))
     n_knot = max(MIN_END_SAMPLES, int(round(KNOT_WINDOW_PERIODS * period)))
@@ -637,7 +689,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         return (*out, info) if return_info else out
     if cutoff_hz is None:
         noise_white = noise = estimate_noise(y, breaks)
-        fc = 0.005 * fps  # pilot: 200 Hz at 40 kHz
+        fc = PILOT_CUTOFF_FRACTION * fps
         scale = float("nan")
         for _ in range(CUTOFF_ITERATIONS):
             _, _, a2, n_fit = _apply(y, dt, fps, fc, runs, order, noise)

@@ -209,3 +209,16 @@ def test_red_noise_lowers_the_default_cutoff():
     err = np.sqrt(np.mean((a[inner] - a0) ** 2))
     # the white (third-difference) estimate alone would give ~3x this error
     assert err < 2.5 * DEFAULT_ACCEL_NOISE_FRACTION * abs(a0)
+
+
+@pytest.mark.parametrize("cutoff_hz", [50.0, 137.25, 200.0])
+def test_filter_passes_are_scipys_bit_for_bit(cutoff_hz):
+    """The compiled zero-phase filter gives ``scipy.signal.sosfiltfilt``'s samples exactly,
+    and the cached pilot design is the one scipy makes."""
+    from scipy.signal import butter, sosfiltfilt
+    from photoimpact import kinematics as kin
+    fps = 40000.0
+    y = np.cumsum(np.random.default_rng(7).normal(size=1500)) * 1e-4
+    f = kin._filter(kin.BUTTER_ORDER, cutoff_hz, fps)
+    assert np.array_equal(f.sos, butter(kin.BUTTER_ORDER, cutoff_hz, fs=fps, output="sos"))
+    assert np.array_equal(kin._sosfiltfilt(f, y), sosfiltfilt(f.sos, y))
