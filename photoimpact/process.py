@@ -42,7 +42,10 @@ The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s`
 record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
 placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass),
 ``partly_out_frames`` (frames showing the intruder partly out of the frame),
-``theta_held_frames`` and ``r_held_frames`` (frames whose tilt, or depth, the
+``force_out_of_range_frames`` (the ``[first, stop)`` runs of frames on which a
+grain patch lay above the calibrated G2 range, so that its force is only
+extrapolated; present when the forces ran), ``theta_held_frames`` and
+``r_held_frames`` (frames whose tilt, or depth, the
 tracker held at its prediction instead of measuring it: a circular arc alone in
 view, a flat bottom on the bed surface line; the track's ``theta_held`` and
 ``r_held`` flags), ``background`` (how the static scene was made), ``settings``,
@@ -274,6 +277,24 @@ class _Timer:
         for name, b in busy.items():
             part = wall_s * b / total if total > 0 else wall_s / len(busy)
             self.seconds[name] = self.seconds.get(name, 0.0) + part
+
+
+def frame_ranges(flags: np.ndarray) -> list[list[int]]:
+    """Runs of set flags as ``[first, stop)`` frame pairs (compact for ``run.json``).
+
+    Parameters
+    ----------
+    flags : ndarray of bool
+        One flag per frame.
+
+    Returns
+    -------
+    list of [int, int]
+        ``[first, stop)`` of each run of consecutive set flags, in order.
+    """
+    f = np.concatenate([[False], np.asarray(flags, bool), [False]])
+    edges = np.flatnonzero(f[1:] != f[:-1])
+    return [[int(a), int(b)] for a, b in zip(edges[::2], edges[1::2])]
 
 
 def _interp_at(frames_f: float, values: np.ndarray) -> float:
@@ -540,9 +561,9 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         first = max(0, int(math.ceil(impact_frame)))
         last = n if stop_frame is None or not np.isfinite(stop_frame) else \
             min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
-        cols, extra_warn = _region_pass(stack, track, scene, geom, plan, background,
-                                        impact_frame, first, last, settings, timer,
-                                        workers, ahead)
+        cols, extra_warn, out_of_range = _region_pass(stack, track, scene, geom, plan,
+                                                      background, impact_frame, first, last,
+                                                      settings, timer, workers, ahead)
         warn += extra_warn
     if kin is not None:
         kin_result = kin.result()
@@ -580,6 +601,8 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "r_held_frames": int(np.count_nonzero(track.r_held & track.visible)),
         "background": background.method,
         "settings": settings.describe(),
+        **({"force_out_of_range_frames": frame_ranges(out_of_range)}
+           if regions and plan.runs("forces") else {}),
         "workers": workers,
         "notes": plan.notes,
         "warnings": warn,
@@ -778,12 +801,12 @@ class _RegionMeasure:
         """Measure a chunk; pose (n, 3) NaN where a frame is not measured.
 
         Returns the (5, n) columns F_left, F_right, F_tip, F_z, cluster size, the
-        number of frames with a patch above the calibrated range, and the busy
+        frames with a patch above the calibrated range (bool, n), and the busy
         seconds of each stage.
         """
         out = np.full((5, len(frames)), np.nan)
         busy = {"forces": 0.0, "clusters": 0.0}
-        oor = 0
+        oor = np.zeros(len(frames), bool)
         t0 = time.perf_counter()
         if self.fused:
             u, r, th = pose.T
@@ -795,7 +818,7 @@ class _RegionMeasure:
                                           g2_floor=self.floor, **kw)
                 for j, k in enumerate(("F_left_N", "F_right_N", "F_tip_N", "F_z_N")):
                     out[j] = m[k]
-                oor = int(np.count_nonzero(m["out_of_range"]))
+                oor = np.asarray(m["out_of_range"], bool)
                 t1 = time.perf_counter()
                 busy["forces"] += t1 - t0
                 t0 = t1
@@ -816,7 +839,7 @@ class _RegionMeasure:
                         out[j, k] = res[name].force_N
                 if res:
                     out[3, k] = sum(v.fz_up_N for v in res.values())
-                    oor += any(v.out_of_range for v in res.values())
+                    oor[k] = any(v.out_of_range for v in res.values())
             tb = time.perf_counter()
             if self.clusters:
                 out[4, k] = self._cluster_of(frames[k], p)
@@ -849,12 +872,13 @@ class _RegionMeasure:
 def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry, plan: Plan,
                  background, impact_frame: float, first: int, last: int,
                  settings: ProcessSettings, timer: _Timer, workers: int, ahead=None
-                 ) -> tuple[dict, list[str]]:
+                 ) -> tuple[dict, list[str], np.ndarray]:
     """G2 forces and cluster sizes on frames ``first`` to ``last`` (exclusive).
 
     Only the pixels of the regions placed from each frame's pose are flattened
     and differentiated. Columns are NaN on the frames outside the range or
-    without a pose.
+    without a pose. Also returns the frames (bool, one per frame) on which a grain
+    patch lay above the calibrated G2 range.
     """
     warn: list[str] = []
     t0 = time.perf_counter()
@@ -889,12 +913,12 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         results = map_local(piece, ranges, workers=workers, backend=settings.backend,
                             progress=bar)
     out = {k: np.full(n, np.nan) for k in keys}
-    out_of_range = 0
+    out_of_range = np.zeros(n, bool)
     busy = {"forces": 0.0, "clusters": 0.0}
     for (a, b), (vals, oor, bz) in zip(ranges, results):
         for j, k in enumerate(keys):
             out[k][a:b] = vals[j]
-        out_of_range += oor
+        out_of_range[a:b] = oor
         for k in busy:
             busy[k] += bz[k]
     if settings.region_stride > 1 and plan.runs("forces"):
@@ -908,11 +932,11 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
                 out[k][fill] = np.interp(frames_all[fill], frames_all[ok], out[k][ok])
     timer.share(time.perf_counter() - t0,
                 {k: v for k, v in busy.items() if plan.runs(k)} or {"forces": 1.0})
-    if out_of_range:
+    if out_of_range.any():
         hi = meas.conv.g2_high if meas.conv is not None else float("nan")
-        warn.append(f"{out_of_range} frames had a grain patch above the calibrated G2 "
-                    f"range (> {hi:.4g}); their forces are extrapolated")
-    return out, warn
+        warn.append(f"{int(np.count_nonzero(out_of_range))} frames had a grain patch above "
+                    f"the calibrated G2 range (> {hi:.4g}); their forces are extrapolated")
+    return out, warn, out_of_range
 
 
 #: Number format of the float columns of trajectory.csv (9 significant digits: the

@@ -74,6 +74,27 @@ def test_reports_follow_spec(triangle_run):
     assert run["theta_held_frames"] == 0 and run["r_held_frames"] == 0
 
 
+def test_out_of_range_frames_are_listed(triangle_run):
+    """run.json lists the frames whose force is extrapolated, as the warning counts them."""
+    import re
+    traj, run, _ = triangle_run
+    ranges = run["force_out_of_range_frames"]
+    assert all(0 <= a < b <= run["frames"] for a, b in ranges)
+    assert all(b0 < a1 for (_, b0), (a1, _) in zip(ranges, ranges[1:]))   # sorted, disjoint
+    n = sum(b - a for a, b in ranges)
+    said = [w for w in run["warnings"] if "above the calibrated G2 range" in w]
+    assert (int(re.match(r"(\d+) frames", said[0]).group(1)) if said else 0) == n
+    flagged = np.concatenate([np.arange(a, b) for a, b in ranges] or [np.zeros(0, int)])
+    assert np.isfinite(traj.F_z_N.values[flagged]).all()   # only measured frames are flagged
+
+
+def test_frame_ranges():
+    from photoimpact.process import frame_ranges
+    assert frame_ranges(np.array([0, 1, 1, 0, 1], bool)) == [[1, 3], [4, 5]]
+    assert frame_ranges(np.ones(3, bool)) == [[0, 3]]
+    assert frame_ranges(np.zeros(4, bool)) == []
+
+
 def test_pose_and_kinematics_against_truth(triangle_run):
     """Sub-pixel pose, v0 and vz on a noisy, unevenly lit stack (tolerances stated)."""
     traj, run, truth = triangle_run
