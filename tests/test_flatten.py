@@ -324,3 +324,21 @@ def test_synth_loaded_grains_are_equally_bright_everywhere(synth_run):
             cv_raw = raw_sum[size].std() / raw_sum[size].mean()
             assert cv_flat < 0.03
             assert cv_raw > 2 * cv_flat
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int32])
+@pytest.mark.parametrize("n", [1, 2, 5, 16, 31, 32, 33])
+def test_static_median_is_numpys(dtype, n):
+    """The sorting network's per-pixel median is ``np.median``'s, value for value (ties,
+    extremes of the dtype, odd and even counts)."""
+    from photoimpact.stages.flatten import _median_frames
+    info = np.iinfo(dtype)
+    rng = np.random.default_rng(n)
+    sub = rng.integers(info.min, int(info.max) + 1, size=(n, 9, 37)).astype(dtype)
+    sub[:, 0] = sub[0, 0]                        # ties across every frame
+    sub[:, 1, :5] = info.max                     # the extremes
+    sub[:, 2, :5] = info.min
+    sub[:, 3] = rng.integers(0, 3, size=(n, 37))  # few distinct values
+    got = _median_frames(sub)
+    assert got.dtype == np.float32
+    assert np.array_equal(got, np.median(sub, axis=0).astype(np.float32))

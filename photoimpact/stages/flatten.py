@@ -82,6 +82,7 @@ Method
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -202,21 +203,89 @@ def _evenly_spaced(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, k)).round().astype(np.int64))
 
 
+def _merge_network(n: int) -> list[tuple[int, int]]:
+    """Comparators ``(a, b)``, ``a < b``, of Batcher's odd-even merge sort of ``n`` values.
+
+    The network of the next power of two, without the comparators that reach past
+    ``n`` (those positions hold +inf, so such a comparator never moves anything).
+    """
+    p2 = 1 << max(0, (n - 1).bit_length())
+    pairs = []
+    p = 1
+    while p < p2:
+        k = p
+        while k >= 1:
+            for j in range(k % p, p2 - k, 2 * k):
+                for i in range(min(k, p2 - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return [(a, b) for a, b in pairs if b < n]
+
+
+@functools.lru_cache(maxsize=8)
+def _median_network(n: int) -> np.ndarray:
+    """The comparators of :func:`_merge_network` that the middle position(s) depend on,
+    as an (m, 2) int64 array (157 of 191 for 32 values)."""
+    need = {n // 2} if n % 2 else {n // 2 - 1, n // 2}
+    keep = []
+    for a, b in reversed(_merge_network(n)):
+        if a in need or b in need:
+            keep.append((a, b))
+            need |= {a, b}
+    out = np.array(keep[::-1], np.int64).reshape(-1, 2)
+    out.flags.writeable = False
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _median_kernel(sub, pairs, out):  # pragma: no cover - compiled
+    """Per-pixel median of integer frames ``sub`` (n, H, W) into ``out`` (H, W) float32.
+
+    Row by row, the frames' values go through the comparators ``pairs``, each a
+    min/max over the whole row (which the compiler vectorises), and the middle value,
+    or the mean of the two middle values in float64, is taken.
+    """
+    n, h, w = sub.shape
+    half = n // 2
+    buf = np.empty((n, w), sub.dtype)
+    for i in range(h):
+        for k in range(n):
+            buf[k, :] = sub[k, i, :]
+        for q in range(pairs.shape[0]):
+            ra = buf[pairs[q, 0]]
+            rb = buf[pairs[q, 1]]
+            for j in range(w):
+                x = ra[j]
+                y = rb[j]
+                ra[j] = min(x, y)
+                rb[j] = max(x, y)
+        o = out[i]
+        if n % 2:
+            for j in range(w):
+                o[j] = np.float32(buf[half, j])
+        else:
+            lo = buf[half - 1]
+            hi = buf[half]
+            for j in range(w):
+                o[j] = np.float32((np.float64(lo[j]) + np.float64(hi[j])) / 2.0)
+
+
 def _median_frames(sub: np.ndarray) -> np.ndarray:
     """Per-pixel median of frames ``(n, H, W)`` as float32, what ``np.median(sub, axis=0)`` gives.
 
-    Integer frames (no NaN to propagate) are sorted along the frames instead: numpy's
-    sort of small integers is ~3x faster than the partition ``np.median`` makes
-    (110 ms -> 33 ms for 32 frames of 584 x 256 uint16), and the median is the same
-    middle value, or the mean of the two middle values in float64.
+    Integer frames (no NaN to propagate) go through a sorting network instead
+    (:func:`_median_kernel`; written by hand because numpy sorts or partitions each
+    pixel's few values on their own, ~36 ms for 32 frames of 584 x 256 uint16, where
+    the network's min/max over whole rows takes ~6 ms); the median is the same middle
+    value, or the mean of the two middle values in float64.
     """
-    if sub.dtype.kind not in "iu" or len(sub) == 0:
+    if sub.dtype.kind not in "iu" or len(sub) == 0 or sub.ndim != 3:
         return np.median(sub, axis=0).astype(np.float32)
-    srt = np.sort(sub, axis=0)
-    half = len(sub) // 2
-    if len(sub) % 2:
-        return srt[half].astype(np.float32)
-    return ((srt[half - 1].astype(np.float64) + srt[half]) / 2.0).astype(np.float32)
+    out = np.empty(sub.shape[1:], np.float32)
+    _median_kernel(_read_only(sub), _median_network(len(sub)), out)
+    return out
 
 
 def _static_scene(frames_pre, all_frames, appearance, min_pre_frames, fallback_quantile):
