@@ -42,8 +42,9 @@ The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s`
 record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
 placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass),
 ``partly_out_frames`` (frames showing the intruder partly out of the frame),
-``force_out_of_range_frames`` (the ``[first, stop)`` runs of frames on which a
-grain patch lay above the calibrated G2 range, so that its force is only
+``force_out_of_range_frames`` (per force section, ``left``, ``right`` and
+``tip``: the ``[first, stop)`` runs of frames on which a grain patch of that
+section lay above the calibrated G2 range, so that its force is only
 extrapolated; present when the forces ran), ``theta_held_frames`` and
 ``r_held_frames`` (frames whose tilt, or depth, the
 tracker held at its prediction instead of measuring it: a circular arc alone in
@@ -277,6 +278,10 @@ class _Timer:
         for name, b in busy.items():
             part = wall_s * b / total if total > 0 else wall_s / len(busy)
             self.seconds[name] = self.seconds.get(name, 0.0) + part
+
+
+#: The force sections, in the order of the out-of-range bits (``1 << j``).
+SECTIONS = ("left", "right", "tip")
 
 
 def frame_ranges(flags: np.ndarray) -> list[list[int]]:
@@ -601,7 +606,9 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "r_held_frames": int(np.count_nonzero(track.r_held & track.visible)),
         "background": background.method,
         "settings": settings.describe(),
-        **({"force_out_of_range_frames": frame_ranges(out_of_range)}
+        **({"force_out_of_range_frames": {
+            name: frame_ranges(out_of_range & (1 << j) != 0)
+            for j, name in enumerate(SECTIONS) if name in plan.regions}}
            if regions and plan.runs("forces") else {}),
         "workers": workers,
         "notes": plan.notes,
@@ -801,12 +808,12 @@ class _RegionMeasure:
         """Measure a chunk; pose (n, 3) NaN where a frame is not measured.
 
         Returns the (5, n) columns F_left, F_right, F_tip, F_z, cluster size, the
-        frames with a patch above the calibrated range (bool, n), and the busy
-        seconds of each stage.
+        sections with a patch above the calibrated range in each frame (int, n:
+        bit 1 left, 2 right, 4 tip), and the busy seconds of each stage.
         """
         out = np.full((5, len(frames)), np.nan)
         busy = {"forces": 0.0, "clusters": 0.0}
-        oor = np.zeros(len(frames), bool)
+        oor = np.zeros(len(frames), np.int64)
         t0 = time.perf_counter()
         if self.fused:
             u, r, th = pose.T
@@ -818,7 +825,7 @@ class _RegionMeasure:
                                           g2_floor=self.floor, **kw)
                 for j, k in enumerate(("F_left_N", "F_right_N", "F_tip_N", "F_z_N")):
                     out[j] = m[k]
-                oor = np.asarray(m["out_of_range"], bool)
+                oor = np.asarray(m["out_of_range_sections"], np.int64)
                 t1 = time.perf_counter()
                 busy["forces"] += t1 - t0
                 t0 = t1
@@ -839,7 +846,8 @@ class _RegionMeasure:
                         out[j, k] = res[name].force_N
                 if res:
                     out[3, k] = sum(v.fz_up_N for v in res.values())
-                    oor[k] = any(v.out_of_range for v in res.values())
+                    oor[k] = sum(1 << j for j, name in enumerate(SECTIONS)
+                                 if name in res and res[name].out_of_range)
             tb = time.perf_counter()
             if self.clusters:
                 out[4, k] = self._cluster_of(frames[k], p)
@@ -877,8 +885,8 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
 
     Only the pixels of the regions placed from each frame's pose are flattened
     and differentiated. Columns are NaN on the frames outside the range or
-    without a pose. Also returns the frames (bool, one per frame) on which a grain
-    patch lay above the calibrated G2 range.
+    without a pose. Also returns, per frame, the sections in which a grain patch lay
+    above the calibrated G2 range (int: bit ``1 << j`` for ``SECTIONS[j]``).
     """
     warn: list[str] = []
     t0 = time.perf_counter()
@@ -913,7 +921,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         results = map_local(piece, ranges, workers=workers, backend=settings.backend,
                             progress=bar)
     out = {k: np.full(n, np.nan) for k in keys}
-    out_of_range = np.zeros(n, bool)
+    out_of_range = np.zeros(n, np.int64)
     busy = {"forces": 0.0, "clusters": 0.0}
     for (a, b), (vals, oor, bz) in zip(ranges, results):
         for j, k in enumerate(keys):
@@ -932,9 +940,9 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
                 out[k][fill] = np.interp(frames_all[fill], frames_all[ok], out[k][ok])
     timer.share(time.perf_counter() - t0,
                 {k: v for k, v in busy.items() if plan.runs(k)} or {"forces": 1.0})
-    if out_of_range.any():
+    if (out_of_range != 0).any():
         hi = meas.conv.g2_high if meas.conv is not None else float("nan")
-        warn.append(f"{int(np.count_nonzero(out_of_range))} frames had a grain patch above "
+        warn.append(f"{int(np.count_nonzero(out_of_range != 0))} frames had a grain patch above "
                     f"the calibrated G2 range (> {hi:.4g}); their forces are extrapolated")
     return out, warn, out_of_range
 

@@ -78,14 +78,17 @@ def test_out_of_range_frames_are_listed(triangle_run):
     """run.json lists the frames whose force is extrapolated, as the warning counts them."""
     import re
     traj, run, _ = triangle_run
-    ranges = run["force_out_of_range_frames"]
-    assert all(0 <= a < b <= run["frames"] for a, b in ranges)
-    assert all(b0 < a1 for (_, b0), (a1, _) in zip(ranges, ranges[1:]))   # sorted, disjoint
-    n = sum(b - a for a, b in ranges)
+    sections = run["force_out_of_range_frames"]
+    assert sorted(sections) == sorted(run["regions"])
+    any_flag = np.zeros(run["frames"], bool)
+    for ranges in sections.values():
+        assert all(0 <= a < b <= run["frames"] for a, b in ranges)
+        assert all(b0 < a1 for (_, b0), (a1, _) in zip(ranges, ranges[1:]))  # sorted, disjoint
+        for a, b in ranges:
+            any_flag[a:b] = True
     said = [w for w in run["warnings"] if "above the calibrated G2 range" in w]
-    assert (int(re.match(r"(\d+) frames", said[0]).group(1)) if said else 0) == n
-    flagged = np.concatenate([np.arange(a, b) for a, b in ranges] or [np.zeros(0, int)])
-    assert np.isfinite(traj.F_z_N.values[flagged]).all()   # only measured frames are flagged
+    assert (int(re.match(r"(\d+) frames", said[0]).group(1)) if said else 0) == any_flag.sum()
+    assert np.isfinite(traj.F_z_N.values[any_flag]).all()   # only measured frames are flagged
 
 
 def test_frame_ranges():

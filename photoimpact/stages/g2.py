@@ -1120,7 +1120,8 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
     :mod:`photoimpact.stages.flatten`'s kernel, and it is measured by
     :func:`_nose_force`. ``floor`` is the floor map, its top-left pixel frame pixel
     ``(fo_r, fo_c)``. ``out[k]``: F_left, F_right, F_tip, F_z, G2 left, right, tip,
-    out-of-range, smallest coverage (NaN where not measured).
+    out-of-range sections (bits 1 left, 2 right, 4 tip), smallest coverage (NaN
+    where not measured).
     """
     n = u.shape[0]
     for k in range(n):
@@ -1167,7 +1168,8 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
                 out[k, reg] = res3[reg, 0]
                 out[k, 4 + reg] = res3[reg, 2]
                 fz += res3[reg, 1]
-                oor = max(oor, res3[reg, 4])
+                if res3[reg, 4] > 0:
+                    oor += 2.0 ** reg
             out[k, 3] = fz
             out[k, 7] = oor
             out[k, 8] = npb / fb_ if fb_ > 0 else 1.0
@@ -1215,8 +1217,9 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     -------
     dict of ndarray
         ``F_left_N, F_right_N, F_tip_N, F_z_N, g2_left, g2_right, g2_tip``, ``out_of_range``
-        (bool), ``coverage``, ``n_bright_cluster``, ``n_bright_edge`` (NaN where not
-        measured).
+        (bool: a grain patch above the calibrated range), ``out_of_range_sections``
+        (int: bit 1 left, 2 right, 4 tip), ``coverage``, ``n_bright_cluster``,
+        ``n_bright_edge`` (NaN where not measured).
     """
     from ..regions import default_margin_px, region_template
 
@@ -1264,7 +1267,8 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         if not tpl.has_tip:
             res["F_tip_N"][:] = np.nan
             res["g2_tip"][:] = np.nan
-    res["out_of_range"] = np.nan_to_num(res["out_of_range"]) > 0
+    res["out_of_range_sections"] = np.nan_to_num(res["out_of_range"]).astype(np.int64)
+    res["out_of_range"] = res["out_of_range_sections"] > 0
     res["n_bright_cluster"] = np.full(n, np.nan)
     res["n_bright_edge"] = np.full(n, np.nan)
     if bright_threshold is not None:
