@@ -98,3 +98,63 @@ def test_lowpass_and_slope():
     assert np.all(np.isfinite(lowpass(t, with_nan, 500.0)))
     k, err = slope_through_origin(np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0]))
     assert k == pytest.approx(2.0) and err == pytest.approx(0.0, abs=1e-12)
+
+
+def _saturated(force, cap_N):
+    """A G^2 reading that stops growing above ``cap_N`` (flag: above the range)."""
+    return np.minimum(force, cap_N), force > cap_N
+
+
+def test_fit_keeps_to_the_calibrated_range():
+    """Forces that saturate early (fast) read low; the window then starts after the
+    flagged part, and the slope comes back to the model's, sides and tip each with
+    their own flags (a saturated tip does not cut the sides' window)."""
+    it = triangle(1.0)
+    cols, meta = simulate(QUIET, it, 6.0, seed=4)
+    tr = truth(QUIET, it)
+    t = cols["t_s"]
+    m = (t >= 0) & (t <= meta["t_stop_s"])
+    side_true = cols["F_z_N"][m] - cols["F_tip_N"][m]
+    fast = (cols["vz_m_s"][m] > 2.5) & (cols["z_m"][m] > tr["z_sub"] + 0.0104)
+    side, side_flag = _saturated(side_true, float(np.percentile(side_true[fast], 60)))
+    tip_true = cols["F_tip_N"][m]
+    tip, tip_flag = _saturated(tip_true, float(np.percentile(tip_true[fast], 80)))
+    args = dict(f_z_N=side + tip, f_tip_N=tip, theta_rad=cols["theta_rad"][m],
+                side_model=SideModel(tr["geom"]), has_tip=True, z_min_m=tr["z_sub"] + 0.0104)
+    blind = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], **args)
+    seen = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], side_out_of_range=side_flag,
+                          tip_out_of_range=np.zeros_like(tip_flag), **args)
+    assert blind.h_side_kg_m < 0.95 * tr["h_side"]            # saturation reads low
+    assert seen.h_side_kg_m == pytest.approx(tr["h_side"], rel=5e-3)
+    assert seen.n_out_of_range_cut > 0 and seen.max_speed_m_s < cols["vz_m_s"][m].max()
+    assert seen.tip_n_out_of_range_cut == 0
+    both = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], side_out_of_range=side_flag,
+                          tip_out_of_range=tip_flag, **args)
+    assert both.h_side_kg_m == seen.h_side_kg_m                # the tip's flags: its own window
+    assert both.tip_n_out_of_range_cut > 0
+    assert both.h_tip_kg_m == pytest.approx(tr["h_tip"], rel=5e-3)
+
+
+def test_forces_out_of_range_down_to_the_slowest_give_a_reason():
+    it = triangle(1.0)
+    cols, meta = simulate(QUIET, it, 4.0, seed=4)
+    tr = truth(QUIET, it)
+    t = cols["t_s"]
+    m = (t >= 0) & (t <= meta["t_stop_s"])
+    r = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], f_z_N=cols["F_z_N"][m],
+                       f_tip_N=cols["F_tip_N"][m], has_tip=True, z_min_m=tr["z_sub"],
+                       side_out_of_range=np.ones(int(m.sum()), bool))
+    assert np.isnan(r.h_side_kg_m) and "above the calibrated G2 range" in r.reason
+
+
+def test_isolated_flags_do_not_cut_the_window():
+    """A flagged frame here and there (below the fraction) leaves the window whole."""
+    from photoimpact.fit.photodrag import after_out_of_range
+    t = np.arange(2000) / 20000.0
+    flags = np.zeros(2000, bool)
+    flags[::50] = True                                         # 2 % of the frames
+    window = np.ones(2000, bool)
+    assert after_out_of_range(t, flags, window, 0.1, 1e-3).all()
+    flags[300:340] = True                                      # 2 ms saturated
+    keep = after_out_of_range(t, flags, window, 0.1, 1e-3)
+    assert not keep[:340].any() and keep[360:].all()

@@ -176,6 +176,15 @@ def log_text(result: FitResult, problems: list[str]) -> str:
             photo = r.photo_runs.get(run.name)
             if photo is not None and photo.reason:
                 lines.append(f"{r.name}: {run.name}: no photoelastic drag: {photo.reason}")
+            elif photo is not None:
+                for part, n, cut, v in (("sides", photo.n_points, photo.n_out_of_range_cut,
+                                         photo.max_speed_m_s),
+                                        ("tip", photo.tip_n_points, photo.tip_n_out_of_range_cut,
+                                         photo.tip_max_speed_m_s)):
+                    if cut:
+                        lines.append(f"{r.name}: {run.name}: photoelastic drag of the {part}: "
+                                     f"{cut} fast samples left out (forces above the calibrated "
+                                     f"G2 range), fit on {n} samples up to {v:.2f} m/s")
     return "\n".join(lines) + ("\n" if lines else "")
 
 

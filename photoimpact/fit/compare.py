@@ -34,7 +34,8 @@ from .forcelaw import (DEFAULT_BIN_WIDTH_M, DEFAULT_H0_MARGIN_GRAINS, DEFAULT_MI
                        DEFAULT_MIN_TRAJECTORIES, DEFAULT_MIN_V2_RANGE_M2_S2, ForceLaw,
                        TrajectorySamples, fit_force_law)
 from .io import Group, Run, group_runs
-from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_PHOTO_MIN_POINTS,
+from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
+                        DEFAULT_PHOTO_MIN_POINTS, OUT_OF_RANGE_WINDOW_S,
                         PAPER_PHOTO_MIN_SPEED_M_S, PhotoDragGroup, PhotoDragRun, SideModel,
                         photo_drag_group, photo_drag_run)
 from .rotation import RotationFit, RotationParams, fit_rotation, group_lambda
@@ -61,8 +62,8 @@ class FitParams:
     h0_margin_grains : float
         h0 plateau and photoelastic fits start at the nose's submersion depth plus
         this many grain diameters.
-    photo_min_speed_m_s, lowpass_hz, photo_min_points, tilt_correction : see
-        :func:`.photodrag.photo_drag_run`.
+    photo_min_speed_m_s, lowpass_hz, photo_min_points, tilt_correction,
+    photo_max_out_of_range, photo_range_window_s : see :func:`.photodrag.photo_drag_run`.
     rotation : RotationParams
     rotation_start_grains : float
         The rotation fit window starts this many grain diameters below impact.
@@ -76,6 +77,8 @@ class FitParams:
     photo_min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S
     lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ
     photo_min_points: int = DEFAULT_PHOTO_MIN_POINTS
+    photo_max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION
+    photo_range_window_s: float = OUT_OF_RANGE_WINDOW_S
     tilt_correction: bool = True
     rotation: RotationParams = RotationParams()
     rotation_start_grains: float = DEFAULT_ROTATION_START_GRAINS
@@ -246,7 +249,8 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
     """Per-run photoelastic drag of one group (runs without force columns are noted).
 
     The fit window starts where the force law's h0 plateau starts (``law``), at
-    least at the nose's submersion depth plus the margin.
+    least at the nose's submersion depth plus the margin, and keeps to the
+    calibrated G2 range (``run.json``'s ``force_out_of_range_frames``).
     """
     out = {}
     z_min = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
@@ -264,7 +268,11 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             f_right_N=present["F_right_N"], theta_rad=c["theta_rad"], side_model=side_model,
             has_tip=group.intruder.has_tip, z_min_m=z_min, tilt_correction=params.tilt_correction,
             min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
-            min_points=params.photo_min_points)
+            min_points=params.photo_min_points,
+            side_out_of_range=run.out_of_range(("left", "right"))[run.moving()],
+            tip_out_of_range=run.out_of_range(("tip",))[run.moving()],
+            max_out_of_range=params.photo_max_out_of_range,
+            range_window_s=params.photo_range_window_s)
     return out
 
 

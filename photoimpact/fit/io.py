@@ -88,6 +88,35 @@ class Run:
         """True when every column in ``names`` is present and not all NaN."""
         return all(n in self.columns and np.isfinite(self.columns[n]).any() for n in names)
 
+    def out_of_range(self, sections=("left", "right", "tip")) -> np.ndarray:
+        """Mask of rows on which a force section was above the calibrated G2 range.
+
+        From ``run.json``'s ``force_out_of_range_frames`` (per section, the
+        ``[first, stop)`` runs of frames whose force is extrapolated; rows are
+        matched by the ``frame`` column, else by position). All False for a run
+        that does not list them (older runs, or no force stage).
+
+        Parameters
+        ----------
+        sections : iterable of str
+            The sections whose flags count (``left``, ``right``, ``tip``).
+        """
+        n = len(self.columns["t_s"])
+        frame = self.columns.get("frame")
+        frame = np.arange(n, dtype=float) if frame is None else frame
+        flags = np.zeros(n, bool)
+        listed = self.meta.get("force_out_of_range_frames")
+        if not isinstance(listed, dict):
+            return flags
+        for name in sections:
+            for pair in listed.get(name) or []:
+                try:
+                    a, b = (float(v) for v in pair)
+                except (TypeError, ValueError):
+                    continue
+                flags |= (frame >= a) & (frame < b)
+        return flags
+
     def moving(self) -> np.ndarray:
         """Mask of rows after impact and up to the stop (``0 <= t_s <= t_stop_s``)."""
         t = self.columns["t_s"]

@@ -3,7 +3,13 @@
 Per trajectory, the strongly fluctuating force time series is low-passed and
 fitted against ``v^2`` through the origin for the fast part of the impact
 (``v > 2.5 m/s``, where collisional drag dominates), after the nose is
-submerged. The slopes are the drag coefficients of the whole nose
+submerged, and within the calibrated G^2 range: the window starts only after
+the last moment at which a sizeable fraction of the frames had a grain patch
+above the calibrated range (``run.json``'s ``force_out_of_range_frames``). A
+grain's G^2 saturates, so a chain above the range reads low; it is the fast,
+early part of a blunt nose's impact that goes, and the window is cut by time
+(speed), never by picking frames on their force, which would bias the slope.
+The slopes are the drag coefficients of the whole nose
 (``F_z``), of its sides (their vertical part) and of its tip (``F_tip``);
 they are averaged over a group's trajectories.
 
@@ -18,7 +24,7 @@ which for a triangle is the up-component of the side's inward normal.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
@@ -37,6 +43,17 @@ DEFAULT_FORCE_LOWPASS_HZ = 500.0
 FORCE_LOWPASS_ORDER = 4
 #: Fewest samples in a trajectory's fit window.
 DEFAULT_PHOTO_MIN_POINTS = 10
+#: The fit window starts after the last moment at which more than this fraction of the
+#: frames within :data:`OUT_OF_RANGE_WINDOW_S` had a grain patch above the calibrated
+#: G^2 range. The flag catches only part of the saturated chains (a grain far above the
+#: range gives a G^2 back inside it, the saturated grain's), so the threshold is low:
+#: on the default study's flat nose at 6 m/s the flagged fraction is 0-10 % while
+#: the photoelastic F_z reads 0.94-1.04 of the truth, and 20-80 % where it reads
+#: 0.3-0.8 (v = 3.5-6 m/s).
+DEFAULT_MAX_OUT_OF_RANGE_FRACTION = 0.1
+#: Time window [s] over which the flagged fraction is taken: 1 ms, a few chain
+#: lifetimes (a chain lives about one grain diameter of travel, 1-2 ms at 3-5 m/s).
+OUT_OF_RANGE_WINDOW_S = 1.0e-3
 #: Tilt grid [rad] on which the model's vertical-to-normal ratio of each half is tabulated
 #: (used only for runs without F_z_N); tilts beyond it use its end values.
 RATIO_GRID_HALF_RAD = math.radians(60.0)
@@ -55,7 +72,16 @@ class PhotoDragRun:
     h_side_err_kg_m, h_tip_err_kg_m, h_total_err_kg_m : float
         Their standard errors (from the residuals).
     n_points : int
-        Samples in the fit window.
+        Samples in the sides' fit window (the tip's when there are no sides).
+    n_out_of_range_cut : int
+        Samples that were fast enough but left out of that window because the
+        sides' forces were above the calibrated range then.
+    max_speed_m_s : float
+        Fastest speed in that window [m/s].
+    tip_n_points, tip_n_out_of_range_cut : int
+        The same for the tip's window (0 without a tip).
+    tip_max_speed_m_s : float
+        Fastest speed in the tip's window [m/s].
     reason : str
         Why nothing was measured (empty when measured).
     """
@@ -67,10 +93,12 @@ class PhotoDragRun:
     h_side_err_kg_m: float = math.nan
     h_tip_err_kg_m: float = math.nan
     n_points: int = 0
+    n_out_of_range_cut: int = 0
+    max_speed_m_s: float = math.nan
+    tip_n_points: int = 0
+    tip_n_out_of_range_cut: int = 0
+    tip_max_speed_m_s: float = math.nan
     reason: str = ""
-    v2_m2_s2: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
-    f_side_N: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
-    f_tip_N: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
 
 
 @dataclass
@@ -196,7 +224,9 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                    has_tip: bool, z_min_m: float = 0.0, tilt_correction: bool = True,
                    min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S,
                    lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ,
-                   min_points: int = DEFAULT_PHOTO_MIN_POINTS) -> PhotoDragRun:
+                   min_points: int = DEFAULT_PHOTO_MIN_POINTS, side_out_of_range=None,
+                   tip_out_of_range=None, max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
+                   range_window_s: float = OUT_OF_RANGE_WINDOW_S) -> PhotoDragRun:
     """Photoelastic drag coefficients of one trajectory.
 
     Parameters
@@ -226,6 +256,15 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         Cut-off of the zero-phase low-pass applied to the forces before the fit.
     min_points : int
         Fewest samples in the fit window.
+    side_out_of_range, tip_out_of_range : ndarray of bool or None
+        Samples on which a grain patch of the sides (of the tip) lay above the
+        calibrated G^2 range; they limit the sides' (the tip's) fit window. The
+        sides' vertical force ``F_z - F_tip`` does not depend on the tip's range.
+    max_out_of_range : float
+        The window starts after the last sample at which more than this fraction
+        of the samples within ``range_window_s`` are out of range (1: no limit).
+    range_window_s : float
+        Width of the moving window of that fraction [s].
 
     Returns
     -------
@@ -252,32 +291,93 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         return PhotoDragRun(reason="no photoelastic force columns")
     window = (np.isfinite(vz_m_s) & (vz_m_s > min_speed_m_s) & np.isfinite(z_m)
               & (z_m >= z_min_m))
-    n = int(window.sum())
+    n_fast = int(window.sum())
+    vz = np.asarray(vz_m_s, float)
+
+    def in_range(flags):
+        """The window less the time its forces were above the calibrated range."""
+        if flags is None or not n_fast:
+            return window, 0
+        keep = window & after_out_of_range(t_s, flags, window, max_out_of_range,
+                                           range_window_s)
+        return keep, n_fast - int(keep.sum())
+
+    w_side, cut_side = in_range(side_out_of_range)
+    tip_measured = tip is not None and has_tip
+    w_tip, cut_tip = in_range(tip_out_of_range) if tip_measured else (window, 0)
+    main_w, main_cut = (w_side, cut_side) if side is not None else (w_tip, cut_tip)
+    n = int(main_w.sum())
     if n < min_points:
-        return PhotoDragRun(n_points=n, reason=(
+        because = (f"; {main_cut} of the {n_fast} fast samples left out, their forces above "
+                   "the calibrated G2 range" if main_cut else "")
+        return PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut, reason=(
             f"only {n} samples faster than {min_speed_m_s:g} m/s with the nose submerged "
-            f"(z > {z_min_m:.3g} m), need {min_points}"))
-    v2 = np.asarray(vz_m_s, float)[window] ** 2
-    rel = np.ones_like(v2)
-    if tilt_correction and side_model is not None and theta_rad is not None:
-        rel = side_model.relative_side_drag(np.asarray(theta_rad, float)[window])
-    out = PhotoDragRun(n_points=n, v2_m2_s2=v2)
+            f"(z > {z_min_m:.3g} m), need {min_points}{because}"))
+    out = PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut,
+                       max_speed_m_s=float(vz[main_w].max()))
     if side is not None:
-        out.f_side_N = side[window]
-        out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(v2 * rel, side[window])
+        v2 = vz[w_side] ** 2
+        rel = np.ones_like(v2)
+        if tilt_correction and side_model is not None and theta_rad is not None:
+            rel = side_model.relative_side_drag(np.asarray(theta_rad, float)[w_side])
+        out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(v2 * rel, side[w_side])
     if tip is not None:
-        out.f_tip_N = tip[window]
-        if has_tip:
-            out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(v2, tip[window])
-        else:
+        if not has_tip:
             out.h_tip_kg_m, out.h_tip_err_kg_m = 0.0, 0.0
+        elif int(w_tip.sum()) >= min_points:
+            out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
+            out.tip_max_speed_m_s = float(vz[w_tip].max())
+            out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(vz[w_tip] ** 2,
+                                                                      tip[w_tip])
+        else:
+            out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
     if side is not None and tip is not None:
         # the whole nose of the upright intruder: the two parts' sum
         out.h_total_kg_m = out.h_side_kg_m + out.h_tip_kg_m
         out.h_total_err_kg_m = math.hypot(out.h_side_err_kg_m, out.h_tip_err_kg_m)
     elif total is not None:
-        out.h_total_kg_m, out.h_total_err_kg_m = slope_through_origin(v2, total[window])
+        out.h_total_kg_m, out.h_total_err_kg_m = slope_through_origin(vz[main_w] ** 2,
+                                                                      total[main_w])
     return out
+
+
+def after_out_of_range(t_s, out_of_range, window, max_fraction: float,
+                       window_s: float) -> np.ndarray:
+    """Samples after the last moment the forces were above the calibrated range.
+
+    Parameters
+    ----------
+    t_s : ndarray
+        Sample times [s], uniformly spaced, in order.
+    out_of_range : ndarray of bool
+        Samples with a grain patch above the calibrated G^2 range.
+    window : ndarray of bool
+        The candidate samples (fast enough, nose submerged); only their
+        exceedances count.
+    max_fraction : float
+        Largest tolerated fraction of out-of-range samples in the moving window.
+    window_s : float
+        Width of the moving window [s].
+
+    Returns
+    -------
+    ndarray of bool
+        True from just after the last candidate sample at which the moving
+        fraction exceeds ``max_fraction`` (all True when it never does).
+    """
+    from scipy.ndimage import uniform_filter1d
+
+    flags = np.asarray(out_of_range, bool)
+    keep = np.ones(len(flags), bool)
+    if not flags.any() or len(flags) < 2:
+        return keep
+    dt = float(np.median(np.diff(np.asarray(t_s, float))))
+    size = max(1, int(round(window_s / dt))) if dt > 0 else 1
+    frac = uniform_filter1d(flags.astype(float), size=size, mode="constant")
+    over = np.flatnonzero(np.asarray(window, bool) & (frac > max_fraction))
+    if len(over):
+        keep[:over[-1] + 1] = False
+    return keep
 
 
 def _mean_err(values: list[float], errors: list[float]) -> tuple[float, float]:
