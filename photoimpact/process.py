@@ -74,7 +74,7 @@ from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
 from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local
-from .plan import Plan, make_plan
+from .plan import KINEMATICS_COLUMNS, POSE_COLUMNS, Plan, make_plan
 from .scene import Scene
 from .stages import flatten as flatten_stage
 from .stages import pose as pose_stage
@@ -553,12 +553,16 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                 "omega_rad_s": omega}
         kin_s = time.perf_counter() - ta
         if on_side:
-            # their text too, while the workers measure forces (less to write at the end)
-            text = {k: format_column(v) for k, v in cols.items()}
-            return cols, info, z_stop, kin_s, text
-        return cols, info, z_stop, kin_s, {}
+            # their text too, joined, while the workers measure forces (less to write
+            # at the end)
+            return cols, info, z_stop, kin_s, join_columns({c: cols[c] for c in lead})
+        return cols, info, z_stop, kin_s, None
 
-    on_side = side is not None and regions
+    # trajectory.csv: the pose and kinematics columns, then the force and cluster ones
+    columns = plan.columns()
+    kin_names = set(POSE_COLUMNS) | set(KINEMATICS_COLUMNS)
+    lead = [c for c in columns if c in kin_names]
+    on_side = side is not None and regions and columns[:len(lead)] == lead
     kin = side.submit(kinematics) if on_side else None
     if kin is None:
         kin_result = kinematics()
@@ -566,9 +570,9 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         first = max(0, int(math.ceil(impact_frame)))
         last = n if stop_frame is None or not np.isfinite(stop_frame) else \
             min(n, int(stop_frame) + 1 + AFTER_STOP_FRAMES)
-        cols, extra_warn, out_of_range = _region_pass(stack, track, scene, geom, plan,
-                                                      background, impact_frame, first, last,
-                                                      settings, timer, workers, ahead)
+        cols, extra_warn, out_of_range, region_text = _region_pass(
+            stack, track, scene, geom, plan, background, impact_frame, first, last, settings,
+            timer, workers, ahead, text_columns=columns[len(lead):] if on_side else None)
         warn += extra_warn
     if kin is not None:
         kin_result = kin.result()
@@ -579,8 +583,10 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
 
     # -- report ---------------------------------------------------------------------
     plan.mark_ran()
-    columns = plan.columns()
-    df = {c: kin_text[c] if c in kin_text else np.asarray(table[c]) for c in columns}
+    if kin_text is not None and region_text is not None:
+        df = {"pose": kin_text, "regions": region_text}     # (their names in the header)
+    else:
+        df = {c: np.asarray(table[c]) for c in columns}
     partly_out = int(np.count_nonzero(track.partly_out))
     if partly_out:
         warn.append(f"{partly_out} frames show the intruder partly out of the frame "
@@ -879,14 +885,18 @@ class _RegionMeasure:
 
 def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry, plan: Plan,
                  background, impact_frame: float, first: int, last: int,
-                 settings: ProcessSettings, timer: _Timer, workers: int, ahead=None
-                 ) -> tuple[dict, list[str], np.ndarray]:
+                 settings: ProcessSettings, timer: _Timer, workers: int, ahead=None,
+                 text_columns: list[str] | None = None
+                 ) -> tuple[dict, list[str], np.ndarray, "JoinedColumns | None"]:
     """G2 forces and cluster sizes on frames ``first`` to ``last`` (exclusive).
 
     Only the pixels of the regions placed from each frame's pose are flattened
     and differentiated. Columns are NaN on the frames outside the range or
     without a pose. Also returns, per frame, the sections in which a grain patch lay
-    above the calibrated G2 range (int: bit ``1 << j`` for ``SECTIONS[j]``).
+    above the calibrated G2 range (int: bit ``1 << j`` for ``SECTIONS[j]``), and
+    with ``text_columns`` (names among the columns, in ``trajectory.csv``'s order)
+    those columns as a :class:`JoinedColumns`, formatted by the workers piece by
+    piece (None with ``region_stride`` > 1, whose interpolation comes after them).
     """
     warn: list[str] = []
     t0 = time.perf_counter()
@@ -906,11 +916,16 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
                                     -(-(last - first) // (TASKS_PER_WORKER * workers))))
     ranges = [(a, min(a + size, last)) for a in range(first, last, size)]
 
+    text_idx = ([keys.index(c) for c in text_columns]
+                if text_columns is not None and settings.region_stride == 1 else None)
+
     def piece(rng, tick):
         a, b = rng
         with _Reader(stack, workers > 1) as st:
             for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, then released
                 res = meas.chunk(frames, pose[a:b])
+        if text_idx is not None:    # its text too, beside the other worker's compiled pass
+            res = res + (join_columns({j: res[0][j] for j in text_idx}),)
         tick(b - a)
         return res
 
@@ -923,7 +938,12 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     out = {k: np.full(n, np.nan) for k in keys}
     out_of_range = np.zeros(n, np.int64)
     busy = {"forces": 0.0, "clusters": 0.0}
-    for (a, b), (vals, oor, bz) in zip(ranges, results):
+    text = None
+    if text_idx is not None:
+        text = JoinedColumns(text_columns, [",".join([""] * len(text_idx))] * n)
+        for (a, b), res in zip(ranges, results):
+            text[a:b] = res[3]
+    for (a, b), (vals, oor, bz, *_) in zip(ranges, results):
         for j, k in enumerate(keys):
             out[k][a:b] = vals[j]
         out_of_range[a:b] = oor
@@ -944,7 +964,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         hi = meas.conv.g2_high if meas.conv is not None else float("nan")
         warn.append(f"{int(np.count_nonzero(out_of_range != 0))} frames had a grain patch above "
                     f"the calibrated G2 range (> {hi:.4g}); their forces are extrapolated")
-    return out, warn, out_of_range
+    return out, warn, out_of_range, text
 
 
 #: Number format of the float columns of trajectory.csv (9 significant digits: the
@@ -974,6 +994,32 @@ def format_column(values) -> FormattedColumn:
     return FormattedColumn(fmt % v if v == v else "" for v in arr.astype(float).tolist())
 
 
+class JoinedColumns(FormattedColumn):
+    """Consecutive ``trajectory.csv`` columns already formatted and joined, one string a
+    row (:func:`join_columns`); ``names`` are the columns' names, in order.
+
+    The pose and kinematics columns are joined on the side thread, and the force and
+    cluster columns by the workers piece by piece, so that the end of a run only
+    joins two strings a row.
+    """
+
+    def __init__(self, names, rows=()):
+        super().__init__(rows)
+        self.names = tuple(names)
+
+
+def _column_names(table: dict) -> list[str]:
+    return [name for k, v in table.items()
+            for name in (v.names if isinstance(v, JoinedColumns) else (k,))]
+
+
+def join_columns(table: dict) -> JoinedColumns:
+    """The columns of ``table`` (arrays, :class:`FormattedColumn` or :class:`JoinedColumns`)
+    as one :class:`JoinedColumns`: each row's fields as :func:`csv_blocks` writes them."""
+    texts = [v if isinstance(v, FormattedColumn) else format_column(v) for v in table.values()]
+    return JoinedColumns(_column_names(table), (",".join(row) for row in zip(*texts)))
+
+
 def csv_blocks(table: dict):
     """``trajectory.csv`` as text blocks: the header, then rows of :data:`CSV_BLOCK_ROWS` frames.
 
@@ -981,11 +1027,12 @@ def csv_blocks(table: dict):
     as an empty field -- what ``pandas.DataFrame.to_csv(index=False,
     float_format=CSV_FLOAT_FORMAT)`` writes, done here because pandas spends
     ~40 us per row on it (a tenth of a fast run) and holds every row's text.
-    Columns given as :class:`FormattedColumn` are written as they are.
+    Columns given as :class:`FormattedColumn` are written as they are, and a
+    :class:`JoinedColumns` stands for its columns (its names in the header).
     """
     arrays = [v if isinstance(v, FormattedColumn) else np.asarray(v) for v in table.values()]
     n = len(arrays[0]) if arrays else 0
-    yield ",".join(table) + "\n"
+    yield ",".join(_column_names(table)) + "\n"
     for a in range(0, n, CSV_BLOCK_ROWS):
         cols = [arr[a:a + CSV_BLOCK_ROWS] if isinstance(arr, FormattedColumn)
                 else format_column(arr[a:a + CSV_BLOCK_ROWS]) for arr in arrays]
