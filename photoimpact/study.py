@@ -332,8 +332,12 @@ class TruthCheck:
         Number of those bins.
     f_bins_within, f_bins_within_err : int
         Of those, the bins within ``F_CHECK_REL`` of the truth, and those within it or
-        within ``F_CHECK_SIGMA`` of their standard error (shallow bins of a few
-        trajectories are noise-limited: the collisions' fluctuations).
+        within ``F_CHECK_SIGMA`` of their standard error.
+    f_bins_true_kin, f_bins_within_true_kin : int
+        The same count for the force law fitted to the runs' *true* depth, speed and
+        acceleration (``truth.csv``): what a perfect tracker would give. Where it
+        meets the target and the video does not, the error is the acceleration's
+        (the pose while the nose enters the bed), not the fit's or the world's.
     h_side_photo_kg_m, h_tip_photo_kg_m : float
         The group's photoelastic drag from the video (sides, tip).
     h_side_truth_kg_m, h_tip_truth_kg_m : float
@@ -355,6 +359,8 @@ class TruthCheck:
     f_bins: int = 0
     f_bins_within: int = 0
     f_bins_within_err: int = 0
+    f_bins_true_kin: int = 0
+    f_bins_within_true_kin: int = 0
     h_side_photo_kg_m: float = float("nan")
     h_tip_photo_kg_m: float = float("nan")
     h_side_truth_kg_m: float = float("nan")
@@ -384,12 +390,28 @@ F_CHECK_SIGMA = 2.0
 F_CHECK_MIN_N = 0.5
 
 
-def _f_check(res, truths: dict) -> tuple[float, float, int, int, int]:
-    """Largest and median relative error of the measured f(z) against the truth's, the
+def _force_law_of_truth(res, params, truths: dict):
+    """The group's force law fitted to its runs' true depth, speed and acceleration."""
+    from dataclasses import replace
+
+    from .fit.compare import group_force_law
+
+    kin = ("z_m", "vz_m_s", "az_m_s2")
+    runs = [replace(run, columns={**run.columns, **{k: truths[run.name][k] for k in kin}})
+            for run in res.group.runs
+            if run.name in truths and all(k in truths[run.name] for k in kin)]
+    if not runs:
+        return None
+    return group_force_law(replace(res.group, runs=runs), params)
+
+
+def _f_check(law, truths: dict) -> tuple[float, float, int, int, int]:
+    """Largest and median relative error of a fitted f(z) against the truth's, the
     number of bins checked, within 10 %, and within 10 % or 2 standard errors."""
     import numpy as np
 
-    law = res.force_law
+    if law is None:
+        return float("nan"), float("nan"), 0, 0, 0
     keep = np.asarray(law.n) >= F_CHECK_MIN_TRAJECTORIES
     if not keep.any():
         return float("nan"), float("nan"), 0, 0, 0
@@ -515,7 +537,9 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
         check.lambda_model_per_m = res.lambda_model_per_m
         truths = _truths_of_runs(out, res.group)
         (check.f_err_max_pct, check.f_err_median_pct, check.f_bins, check.f_bins_within,
-         check.f_bins_within_err) = _f_check(res, truths)
+         check.f_bins_within_err) = _f_check(res.force_law, truths)
+        _, _, check.f_bins_true_kin, check.f_bins_within_true_kin, _ = _f_check(
+            _force_law_of_truth(res, result.params, truths), truths)
         check.h_side_photo_kg_m = res.photo.h_side_kg_m
         check.h_tip_photo_kg_m = res.photo.h_tip_kg_m
         check.h_side_truth_kg_m, check.h_tip_truth_kg_m = _photo_drag_of_truth(
@@ -560,13 +584,18 @@ def truth_table(checks: list[TruthCheck]) -> str:
                      f"{num(c.lambda_model_world_per_m, '.2f')} |")
     lines += ["", f"| group | f(z) bins (n ≥ {F_CHECK_MIN_TRAJECTORIES}, f > {F_CHECK_MIN_N:g} N) | "
               f"within {100 * F_CHECK_REL:g} % | within it or {F_CHECK_SIGMA:g} σ | "
-              "error, median | error, largest |", "|---|---|---|---|---|---|"]
+              "error, median | error, largest | same fit on the true kinematics: within "
+              f"{100 * F_CHECK_REL:g} % |", "|---|---|---|---|---|---|---|"]
     for c in checks:
         lines.append(f"| {c.group} | {c.f_bins} | {c.f_bins_within} | {c.f_bins_within_err} | "
-                     f"{num(c.f_err_median_pct, '.1f')} % | {num(c.f_err_max_pct, '.1f')} % |")
+                     f"{num(c.f_err_median_pct, '.1f')} % | {num(c.f_err_max_pct, '.1f')} % | "
+                     f"{c.f_bins_within_true_kin} of {c.f_bins_true_kin} |")
     lines += ["", "f(z) against the world's static force at each bin's depth (`truth.csv`); "
-              "σ: the bin's standard error. The shallow bins, where the nose enters and few "
-              "trajectories differ in v², are limited by the collisions' fluctuations."]
+              "σ: the bin's standard error. The last column fits the runs' true depth, speed "
+              "and acceleration the same way: where it meets the target and the video does "
+              "not, what is missing is the acceleration's accuracy while the nose enters the "
+              "bed (a slowly varying pose error of a few hundredths of a pixel, twice "
+              "differentiated), not the fit's."]
     lines += ["", "| group | h_side photo [kg/m] | h_side truth (same fit) [kg/m] | error | "
               "h_tip photo [kg/m] | h_tip truth (same fit) [kg/m] | error |",
               "|---|---|---|---|---|---|---|"]
