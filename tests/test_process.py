@@ -122,8 +122,9 @@ def test_pose_and_kinematics_against_truth(triangle_run):
 def test_photoelastic_force_follows_the_truth(triangle_run):
     """Low-passed F_z against the truth's chain forces while v > 2.5 m/s.
 
-    The issue's 5 % target holds on realistic 0.5 mm/px stacks (benchmark); at the
-    tests' 1 mm/px (5 px per grain) the tolerance is 25 %.
+    At the tests' 1 mm/px (5 px per grain) the tolerance is 25 %; the benchmark
+    measures the slope on realistic 0.5 mm/px stacks (0.91 there: the fastest
+    chains saturate the grains' G^2, README *Accuracy*).
     """
     from scipy.signal import butter, sosfiltfilt
     traj, run, truth = triangle_run
