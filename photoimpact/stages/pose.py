@@ -1417,9 +1417,34 @@ class _Fitter:
 
     def partly_out(self, pose: np.ndarray) -> np.ndarray:
         """True where part of the outline polygon lies outside the frame."""
-        v = _rotate(self._hull, pose[:, 2]) + pose[:, None, :2]
-        return ((v[..., 0].min(-1) < -0.5) | (v[..., 0].max(-1) > self.w - 0.5)
-                | (v[..., 1].min(-1) < -0.5) | (v[..., 1].max(-1) > self.h - 0.5))
+        pose = np.ascontiguousarray(pose, dtype=np.float64)
+        out = np.empty(len(pose), bool)
+        _hull_outside(self._hull, np.cos(pose[:, 2]), np.sin(pose[:, 2]), pose,
+                      float(self.w), float(self.h), out)
+        return out
+
+
+@njit(cache=True, nogil=True)
+def _hull_outside(hull, cos_t, sin_t, pose, w, h, out):  # pragma: no cover - compiled
+    """Per frame, whether a hull vertex at the pose ``pose[k]`` (tilt's cosine and sine
+    given) lies outside the frame's pixel centres' box grown by half a pixel.
+
+    :func:`_rotate`'s map, operation for operation (the same vertex coordinates as
+    numpy's), one frame at a time instead of ~20 numpy calls over the batch (~0.13
+    ms a batch of the tracker's bookkeeping)."""
+    for k in range(pose.shape[0]):
+        c = cos_t[k]
+        s = sin_t[k]
+        hit = False
+        for i in range(hull.shape[0]):
+            x = hull[i, 0]
+            z = hull[i, 1]
+            vu = (x * c + z * s) + pose[k, 0]
+            vr = (-x * s + z * c) + pose[k, 1]
+            if vu < -0.5 or vu > w - 0.5 or vr < -0.5 or vr > h - 0.5:
+                hit = True
+                break
+        out[k] = hit
 
 
 # ---------------------------------------------------------------------------
