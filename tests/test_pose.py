@@ -482,3 +482,15 @@ def test_pose_pieces_cut_at_equal_estimated_cost():
     assert lengths[0] > lengths[1] and np.ptp(lengths[1:-1]) <= 1 and lengths[-1] > lengths[1]
     # without costs, equal lengths (a function of the length only)
     assert proc.pose_segments(5000, 2) == [(0, 2500), (2500, 5000)]
+
+
+def test_singular_normal_equations_do_not_raise():
+    """A 3 x 3 system with determinant exactly 0 (every ICP match on one straight
+    edge, e.g. a noise-free frame) gives NaN and determinant 0, not ZeroDivisionError."""
+    from photoimpact.stages.pose import _solve3
+    a = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    out = np.zeros(3)
+    assert _solve3(a.copy(), np.ones(3), out) == 0.0 and np.isnan(out).all()
+    good = np.diag([2.0, 4.0, 8.0])
+    assert _solve3(good.copy(), np.ones(3), out) == pytest.approx(64.0)
+    np.testing.assert_allclose(out, [0.5, 0.25, 0.125])

@@ -600,13 +600,19 @@ def _bilinear(img, u, r):
 @njit(cache=True, nogil=True)
 def _solve3(a, g, out):
     """Solve the symmetric 3 x 3 system ``a x = g`` into ``out`` by the adjugate;
-    returns the determinant (the inverse is ``adj / det``, written into ``a``).
+    returns the determinant (the inverse is ``adj / det``, written into ``a``). A
+    singular system (determinant exactly 0: e.g. every match on one straight edge)
+    leaves ``a`` as it was, fills ``out`` with NaN and returns 0.
 
     Written out: numba's LAPACK calls cost more than the whole 3 x 3 algebra."""
     c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
     c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
     c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
     det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    if det == 0.0:
+        for k in range(3):
+            out[k] = np.nan
+        return 0.0
     c10 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
     c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
     c12 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
