@@ -343,13 +343,56 @@ def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
     return coef, cov[1, 1], pw[:nb].copy(), sd[:nb].copy()
 
 
-def _lepski(fits):
-    """Longest window whose slope agrees with every shorter one's (``fits`` longest first)."""
-    for i, cand in enumerate(fits):
-        if all(abs(cand[3] - short[3]) <= KNOT_AGREEMENT_SIGMAS * short[4]
-               for short in fits[i + 1:]):
-            return i
-    return len(fits) - 1
+@njit(cache=True, nogil=True)
+def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: no cover
+    """The windows ``(n_left, n_right)`` that :func:`_knot_fit`'s Lepski search picks.
+
+    The right side first (the left at its longest), then the left: for each window
+    length in ``ns`` (longest first) that leaves more samples than coefficients, the
+    slope at the knot and its standard error from :func:`_knot_system` (the running
+    sums of :class:`_KnotMoments`), then Lepski's rule: the longest window whose
+    slope agrees with every shorter one's within ``KNOT_AGREEMENT_SIGMAS`` of the
+    shorter one's standard error (the shortest if none does). Compiled: as Python
+    around the compiled solves, ten solves cost ~0.25 ms a knot (42 knots a
+    trajectory), mostly call overhead; the same arithmetic, so the same windows.
+    """
+    n_left = ns[0]
+    n_right = ns[0]
+    k = ns.shape[0]
+    slopes = np.empty(k)
+    ses = np.empty(k)
+    wins = np.empty(k, np.int64)
+    for side in range(2):                  # 0: the right side, 1: the left
+        m = 0
+        for q in range(k):
+            nl, nr = (n_left, ns[q]) if side == 0 else (ns[q], n_right)
+            m0 = min(nl, sxx0.shape[0])
+            m1 = min(nr, sxx1.shape[0])
+            n_cols = 2 + max(0, min(degree, m0 - 1) - 1) + max(0, min(degree, m1 - 1) - 1)
+            if m0 + m1 <= n_cols:
+                continue
+            coef, cov11, _, _ = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree)
+            se = noise * math.sqrt(max(cov11, 0.0))
+            slopes[m] = coef[1] / n_fit
+            ses[m] = se / n_fit
+            wins[m] = ns[q]
+            m += 1
+        if m > 1:
+            pick = m - 1
+            for i in range(m):
+                agree = True
+                for j in range(i + 1, m):
+                    if not abs(slopes[i] - slopes[j]) <= KNOT_AGREEMENT_SIGMAS * ses[j]:
+                        agree = False
+                        break
+                if agree:
+                    pick = i
+                    break
+            if side == 0:
+                n_right = wins[pick]
+            else:
+                n_left = wins[pick]
+    return n_left, n_right
 
 
 def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot: float,
@@ -388,19 +431,9 @@ def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot
         return coef, slots, slope / n_fit, se / n_fit
 
     if np.isfinite(noise) and noise > 0:
-        for side in ("right", "left"):
-            fits = []
-            for n in ns:
-                nl, nr = (n_left, n) if side == "right" else (n, n_right)
-                res = solve(nl, nr)
-                if res is not None:
-                    fits.append((n,) + res)
-            if len(fits) > 1:
-                pick = fits[_lepski([(f[0], f[1], f[2], f[3], f[4]) for f in fits])][0]
-                if side == "right":
-                    n_right = pick
-                else:
-                    n_left = pick
+        (sxx0, sxy0), (sxx1, sxy1) = moments.sides
+        n_left, n_right = _knot_windows(sxx0, sxy0, sxx1, sxy1, np.array(ns, np.int64),
+                                        int(degree), int(n_fit), float(noise))
     res = solve(n_left, n_right)
     coef, slots = res[0], res[1]
     out = np.zeros((2, degree + 1))
