@@ -557,14 +557,41 @@ def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, hea
     s0 = poly.polyval((i_head[0] - head[0]) / head[1], poly.polyder(head[2])) / head[1]
     s1 = poly.polyval((i_tail[-1] - tail[0]) / tail[1], poly.polyder(tail[2])) / tail[1]
     span = len(padded) - 1.0
-    u = np.arange(len(padded)) / span
-    trend = ((2 * u - 3) * u * u + 1) * padded[0] + (u - 1) ** 2 * u * (span * s0) \
-        + (3 - 2 * u) * u * u * padded[-1] + (u - 1) * u * u * (span * s1)
+    trend = np.empty(len(padded))
+    _cubic_trend(padded[0], padded[-1], span * s0, span * s1, trend)
     smooth = _sosfiltfilt(sos, padded - trend) + trend
-    d1 = np.gradient(smooth, dt)
-    d2 = np.gradient(d1, dt)
+    d1 = np.empty(len(smooth))
+    d2 = np.empty(len(smooth))
+    _gradient(smooth, dt, d1)
+    _gradient(d1, dt, d2)
     sl = slice(n_pad, n_pad + n)
     return smooth[sl], d1[sl], d2[sl]
+
+
+@njit(cache=True, nogil=True)
+def _cubic_trend(y0, y1, g0, g1, out):  # pragma: no cover - compiled
+    """The cubic Hermite trend of :func:`_smooth_piece` into ``out`` (m,): value ``y0``
+    and scaled slope ``g0`` at ``u = 0``, ``y1`` and ``g1`` at ``u = 1``,
+    ``u = i / (m - 1)``; numpy's operations on the whole array in the same order,
+    one sample at a time (the same values; a dozen temporaries fewer)."""
+    m = out.shape[0]
+    span = m - 1.0
+    for i in range(m):
+        u = i / span
+        v = u - 1.0
+        out[i] = (((2.0 * u - 3.0) * u * u + 1.0) * y0 + v * v * u * g0
+                  + (3.0 - 2.0 * u) * u * u * y1 + v * u * u * g1)
+
+
+@njit(cache=True, nogil=True)
+def _gradient(f, dt, out):  # pragma: no cover - compiled
+    """``np.gradient(f, dt)`` into ``out`` (central differences inside, one-sided at the
+    two ends; at least 2 samples), the same operations."""
+    n = f.shape[0]
+    for i in range(1, n - 1):
+        out[i] = (f[i + 1] - f[i - 1]) / (2.0 * dt)
+    out[0] = (f[1] - f[0]) / dt
+    out[n - 1] = (f[n - 1] - f[n - 2]) / dt
 
 
 def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):

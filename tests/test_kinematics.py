@@ -222,3 +222,19 @@ def test_filter_passes_are_scipys_bit_for_bit(cutoff_hz):
     f = kin._filter(kin.BUTTER_ORDER, cutoff_hz, fps)
     assert np.array_equal(f.sos, butter(kin.BUTTER_ORDER, cutoff_hz, fs=fps, output="sos"))
     assert np.array_equal(kin._sosfiltfilt(f, y), sosfiltfilt(f.sos, y))
+
+
+def test_compiled_trend_and_gradient_are_numpys_bit_for_bit():
+    """The smoothing's cubic trend and derivatives give numpy's values exactly."""
+    from photoimpact import kinematics as kin
+    rng = np.random.default_rng(11)
+    f = np.cumsum(rng.normal(size=2001))
+    y0, y1, g0, g1 = rng.normal(size=4)
+    u = np.arange(len(f)) / (len(f) - 1.0)
+    want = ((2 * u - 3) * u * u + 1) * y0 + (u - 1) ** 2 * u * g0 \
+        + (3 - 2 * u) * u * u * y1 + (u - 1) * u * u * g1
+    got = np.empty(len(f))
+    kin._cubic_trend(y0, y1, g0, g1, got)
+    assert np.array_equal(got, want)
+    kin._gradient(f, 2.5e-5, got)
+    assert np.array_equal(got, np.gradient(f, 2.5e-5))
