@@ -342,3 +342,15 @@ def test_static_median_is_numpys(dtype, n):
     got = _median_frames(sub)
     assert got.dtype == np.float32
     assert np.array_equal(got, np.median(sub, axis=0).astype(np.float32))
+
+
+def test_fast_median_is_numpys():
+    """The illumination fit's median helper returns np.median's value and type (NaN too)."""
+    from photoimpact.stages.flatten import _median1d
+    rng = np.random.default_rng(5)
+    for n in [1, 2, 3, 4, 7, 64, 255, 256]:
+        a = rng.normal(size=n) * 1e3
+        a[: n // 3] = np.round(a[: n // 3])          # ties
+        assert _median1d(a) == np.median(a) and type(_median1d(a)) is type(np.median(a))
+        a[-1] = np.nan
+        assert np.isnan(_median1d(a)) and np.isnan(np.median(a))

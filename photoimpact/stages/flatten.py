@@ -379,6 +379,24 @@ def _brighter_half_mean(blocks: np.ndarray) -> np.ndarray:
     return np.partition(blocks, n // 2, axis=-1)[..., n // 2:].mean(axis=-1)
 
 
+def _median1d(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array, the same value at a fifth of the cost.
+
+    numpy's own steps (the partition at the middle and the last position, the mean
+    of the one or two middle values, NaN when the last is NaN) without its generic
+    axis handling (~25 us a call; the robust fit below takes ~250 medians of a few
+    hundred values).
+    """
+    n = a.shape[0]
+    if n == 0 or a.ndim != 1 or a.dtype.kind != "f":
+        return np.median(a)
+    k = n // 2
+    part = np.partition(a, [k - 1, k, -1] if n % 2 == 0 else [k, -1])
+    if np.isnan(part[-1]):
+        return part.dtype.type(np.nan)
+    return part[k] if n % 2 else (part[k - 1] + part[k]) / 2.0
+
+
 def _fit_illumination(static, surface_row, block_px, degree, black_level):
     """Robust fit of block statistics to ``offset + coef_g * L`` (module docstring).
 
@@ -450,10 +468,10 @@ def _fit_illumination(static, surface_row, block_px, degree, black_level):
                     in_g = gi == g
                     r_g = resid[in_g & use]
                     if r_g.size > 2:
-                        scales[g] = max(1.4826 * float(np.median(np.abs(r_g - np.median(r_g)))),
+                        scales[g] = max(1.4826 * float(_median1d(np.abs(r_g - _median1d(r_g)))),
                                         MIN_RELATIVE_SCATTER)
                     a_g = np.abs(resid)
-                    limit = np.median(a_g[in_g]) if it < n_half else OUTLIER_Z * scales[g]
+                    limit = _median1d(a_g[in_g]) if it < n_half else OUTLIER_Z * scales[g]
                     new_use |= in_g & (a_g <= limit)
                 if new_use.sum() < n_g + cols + 2 or (it >= n_half
                                                       and np.array_equal(new_use, use)):
