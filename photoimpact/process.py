@@ -132,6 +132,10 @@ WARM_UP_FRAMES = 8
 #: each, at least ``MIN_TASK_FRAMES`` frames), so that none waits long for the last.
 TASKS_PER_WORKER = 8
 MIN_TASK_FRAMES = 128
+#: The last pieces shrink (:func:`region_pieces`), to no fewer than this many frames (a
+#: piece's own cost, ~0.1 ms, against ~3 ms of measuring), so that the workers finish
+#: within a few ms of each other instead of up to a whole piece (~15 ms) apart.
+MIN_TAIL_FRAMES = 32
 #: OpenBLAS threads during a run: the stages' matrices are tiny, and BLAS threads would
 #: spin on the cores the workers use (:func:`photoimpact.parallel.blas_threads`).
 BLAS_THREADS = 1
@@ -883,6 +887,30 @@ class _RegionMeasure:
         return self.cl.cluster_size(bright, zones, self.min_edge, (rows.start, cols.start))
 
 
+def region_pieces(first: int, last: int, chunk_frames: int, workers: int
+                  ) -> list[tuple[int, int]]:
+    """Frame ranges ``[a, b)`` of the force and cluster pass, in the order they are handed out.
+
+    Pieces of at most a chunk and enough of them that each worker gets about
+    :data:`TASKS_PER_WORKER` (at least :data:`MIN_TASK_FRAMES` frames each); once
+    fewer than two such pieces per worker are left, each piece takes half a worker's
+    share of what remains (at least :data:`MIN_TAIL_FRAMES`), so that the last
+    pieces are short and the workers finish together (guided self-scheduling; every
+    frame is measured on its own, so the cut changes nothing but the timing).
+    """
+    n = max(0, last - first)
+    size = max(MIN_TASK_FRAMES, min(chunk_frames, -(-n // (TASKS_PER_WORKER * workers))))
+    out = []
+    a = first
+    while a < last:
+        left = last - a
+        step = size if left >= 2 * workers * size or workers < 2 else \
+            max(MIN_TAIL_FRAMES, -(-left // (2 * workers)))
+        out.append((a, min(a + step, last)))
+        a += step
+    return out
+
+
 def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry, plan: Plan,
                  background, impact_frame: float, first: int, last: int,
                  settings: ProcessSettings, timer: _Timer, workers: int, ahead=None,
@@ -911,10 +939,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     todo &= track.visible
     pose = np.stack([track.u_px, track.r_px, track.theta_rad], axis=1)
     pose[~todo] = np.nan
-    # pieces of at most a chunk, and enough of them that the workers finish together
-    size = max(MIN_TASK_FRAMES, min(settings.chunk_frames,
-                                    -(-(last - first) // (TASKS_PER_WORKER * workers))))
-    ranges = [(a, min(a + size, last)) for a in range(first, last, size)]
+    ranges = region_pieces(first, last, settings.chunk_frames, workers)
 
     text_idx = ([keys.index(c) for c in text_columns]
                 if text_columns is not None and settings.region_stride == 1 else None)

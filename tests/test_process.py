@@ -296,3 +296,21 @@ def test_many_stacks_on_a_pool_match_the_serial_run(stacks, tmp_path):
                  "--quiet", "--workers", "1"])
     assert code == 2
     assert (tmp_path / "mixed" / "frames" / "trajectory.csv").exists()
+
+
+@pytest.mark.parametrize("first,last,workers", [(0, 10, 2), (100, 2780, 2), (7, 5000, 3),
+                                                (100, 2780, 1), (5, 5, 2)])
+def test_region_pieces_cover_the_range_and_shrink_at_the_end(first, last, workers):
+    """The force pass's pieces tile [first, last) in order, none longer than a chunk, and
+    with several workers the last ones shrink (to no fewer than MIN_TAIL_FRAMES but the
+    very last)."""
+    from photoimpact.process import MIN_TAIL_FRAMES, region_pieces
+    pieces = region_pieces(first, last, 256, workers)
+    assert [a for a, _ in pieces] == ([first] if pieces else []) + [b for _, b in pieces[:-1]]
+    assert (pieces[-1][1] if pieces else first) == last and bool(pieces) == (last > first)
+    sizes = [b - a for a, b in pieces]
+    assert all(0 < s <= 256 for s in sizes)
+    assert all(s >= MIN_TAIL_FRAMES for s in sizes[:-1])
+    assert sizes == sorted(sizes, reverse=True)
+    if workers > 1 and last - first > 1000:
+        assert sizes[-2] < sizes[0] / 2
