@@ -897,6 +897,20 @@ def region_pieces(first: int, last: int, chunk_frames: int, workers: int
     share of what remains (at least :data:`MIN_TAIL_FRAMES`), so that the last
     pieces are short and the workers finish together (guided self-scheduling; every
     frame is measured on its own, so the cut changes nothing but the timing).
+
+    Parameters
+    ----------
+    first, last : int
+        Frame range of the pass ``[first, last)``.
+    chunk_frames : int
+        Longest piece (``ProcessSettings.chunk_frames``).
+    workers : int
+        Cores the pass runs on (one: pieces of a chunk, no shrinking).
+
+    Returns
+    -------
+    list of (int, int)
+        Consecutive ranges tiling ``[first, last)``, longest first.
     """
     n = max(0, last - first)
     size = max(MIN_TASK_FRAMES, min(chunk_frames, -(-n // (TASKS_PER_WORKER * workers))))
@@ -1039,8 +1053,19 @@ def _column_names(table: dict) -> list[str]:
 
 
 def join_columns(table: dict) -> JoinedColumns:
-    """The columns of ``table`` (arrays, :class:`FormattedColumn` or :class:`JoinedColumns`)
-    as one :class:`JoinedColumns`: each row's fields as :func:`csv_blocks` writes them."""
+    """The columns of ``table`` as one :class:`JoinedColumns`.
+
+    Parameters
+    ----------
+    table : dict
+        Column name -> array, :class:`FormattedColumn` or :class:`JoinedColumns` (all
+        of one length), in ``trajectory.csv``'s order.
+
+    Returns
+    -------
+    JoinedColumns
+        Each row's fields as :func:`csv_blocks` writes them, joined by commas.
+    """
     texts = [v if isinstance(v, FormattedColumn) else format_column(v) for v in table.values()]
     return JoinedColumns(_column_names(table), (",".join(row) for row in zip(*texts)))
 
