@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import sys
 import tempfile
@@ -343,6 +344,11 @@ class TruthCheck:
     h_side_truth_kg_m, h_tip_truth_kg_m : float
         The same fit (same window, low-pass and averaging) applied to the true
         chain forces of ``truth.csv``: what a perfect force reading would give.
+    reading_sides, reading_tip : list of (float, int)
+        The photoelastic reading against the truth by true force level
+        (:func:`_reading_by_level`): per bin of :data:`READING_BINS_N`, the
+        measured force summed over the frames whose true section force falls in
+        the bin over the true force summed, and the number of frames.
     """
 
     group: str
@@ -361,6 +367,8 @@ class TruthCheck:
     f_bins_within_err: int = 0
     f_bins_true_kin: int = 0
     f_bins_within_true_kin: int = 0
+    reading_sides: list = field(default_factory=list)
+    reading_tip: list = field(default_factory=list)
     h_side_photo_kg_m: float = float("nan")
     h_tip_photo_kg_m: float = float("nan")
     h_side_truth_kg_m: float = float("nan")
@@ -388,6 +396,57 @@ F_CHECK_SIGMA = 2.0
 #: ... and where the world's static force is above this [N] (a relative error of a force
 #: still ramping in from 0 at the surface says little)
 F_CHECK_MIN_N = 0.5
+
+
+#: Bins of the true force of one section [N] in which the study reports the
+#: photoelastic reading against the truth: the weak chains near the noise, the
+#: calibrated middle, and loads where grains saturate (~7.5 N per grain).
+READING_BINS_N = (0.01, 0.3, 1.0, 3.0, 8.0, math.inf)
+#: The reading is taken on frames after impact and faster than this [m/s] (the
+#: intruder moving, chains fresh).
+READING_MIN_SPEED_M_S = 1.0
+
+
+def _reading_by_level(group, truths: dict, columns) -> list:
+    """Measured over true section force by true force level, pooled over a group's runs.
+
+    Parameters
+    ----------
+    group : Group
+    truths : dict
+        Each run's ``truth.csv`` columns (:func:`_truths_of_runs`).
+    columns : tuple of str
+        The section columns pooled (``F_left_N``, ``F_right_N``, or ``F_tip_N``).
+
+    Returns
+    -------
+    list of (float, int)
+        Per bin of :data:`READING_BINS_N`: the ratio of the sums (NaN without
+        frames) and the number of section-frames.
+    """
+    import numpy as np
+
+    edges = np.asarray(READING_BINS_N)
+    meas = np.zeros(len(edges) - 1)
+    true = np.zeros(len(edges) - 1)
+    count = np.zeros(len(edges) - 1, int)
+    for run in group.runs:
+        cols = truths.get(run.name)
+        if cols is None or "vz_m_s" not in cols:
+            continue
+        moving = (cols["t_s"] > 0) & (cols["vz_m_s"] > READING_MIN_SPEED_M_S)
+        for c in columns:
+            if c not in cols or c not in run.columns:
+                continue
+            t, m = cols[c], run.columns[c]
+            ok = moving & np.isfinite(m) & np.isfinite(t)
+            j = np.searchsorted(edges, t[ok], side="right") - 1
+            inside = (j >= 0) & (j < len(count))
+            np.add.at(meas, j[inside], m[ok][inside])
+            np.add.at(true, j[inside], t[ok][inside])
+            np.add.at(count, j[inside], 1)
+    return [(float(a / b) if b > 0 else float("nan"), int(n))
+            for a, b, n in zip(meas, true, count)]
 
 
 def _force_law_of_truth(res, params, truths: dict):
@@ -544,6 +603,9 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
         check.h_tip_photo_kg_m = res.photo.h_tip_kg_m
         check.h_side_truth_kg_m, check.h_tip_truth_kg_m = _photo_drag_of_truth(
             res, result.params, truths)
+        check.reading_sides = _reading_by_level(res.group, truths, ("F_left_N", "F_right_N"))
+        if res.group.intruder.has_tip:
+            check.reading_tip = _reading_by_level(res.group, truths, ("F_tip_N",))
         for run in res.group.runs:
             fit = res.rotation.get(run.name)
             if fit is None or not fit.measured:
@@ -609,6 +671,21 @@ def truth_table(checks: list[TruthCheck]) -> str:
     lines += ["", "Photoelastic drag against the truth: the same fit applied to the true chain "
               "forces (`truth.csv`, less the collisions whose chain is not drawn). G² saturates "
               "above ~7.5 N per grain, so fast blunt noses read low (README, *Why a curve*)."]
+    bins = list(READING_BINS_N)
+    heads = [f"{a:g}–{b:g} N" if math.isfinite(b) else f"> {a:g} N"
+             for a, b in zip(bins[:-1], bins[1:])]
+    lines += ["", "| group | section | " + " | ".join(heads) + " |",
+              "|---|---|" + "---|" * len(heads)]
+    for c in checks:
+        for part, reading in (("sides", c.reading_sides), ("tip", c.reading_tip)):
+            if reading and any(n for _, n in reading):
+                lines.append(f"| {c.group} | {part} | " + " | ".join(
+                    f"{r:.2f} ({n})" if n else "—" for r, n in reading) + " |")
+    lines += ["", "The photoelastic reading by true force level: measured over true force of "
+              "one section (left and right pooled as the sides), summed over the frames whose "
+              "true force falls in the bin (number of section-frames in brackets; frames after "
+              "impact, v > 1 m/s). Weak sections read low (patches near the noise fall in the "
+              "3σ dead zone; G² grows as ~F³ there), saturated ones too."]
     lines += ["", "λ+ realised: the same fit applied to each measured trajectory's true tilt "
               "and depth (`truth.csv`), averaged like the measured one (number of trajectories "
               "in brackets). The world's static force grows to several m g late in a run, the "
