@@ -344,6 +344,10 @@ DETECT_THETAS_RAD = (0.0, math.radians(15.0), math.radians(-15.0), math.radians(
                      math.radians(-30.0))
 #: ICP iterations of the coarse detection.
 ICP_ITERATIONS = 30
+#: The ICP's nearest-neighbour queries search no further than this factor times the
+#: match reach: a hair beyond it, so that a match exactly at the reach is still found
+#: (the tree compares squared distances against the bound's square), ~2x faster.
+ICP_BOUND_FACTOR = 1.0 + 1e-9
 
 
 # ---------------------------------------------------------------------------
@@ -1546,8 +1550,10 @@ def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tu
         sel = np.flatnonzero(inside)
         if len(sel) < 10:
             return pose, np.inf, 0.0
-        dist, idx = tree.query(pts[sel])
         reach = max(max_dist0 * (1.0 - it / ICP_ITERATIONS), 3.0)
+        # only matches within reach count: the tree need not look further (the same
+        # matches; those beyond come back at infinity, index len(contour), unused)
+        dist, idx = tree.query(pts[sel], distance_upper_bound=reach * ICP_BOUND_FACTOR)
         n_m, step_rms = _icp_solve(contour, pts, nrm, rel, sel, idx, dist, reach, delta)
         frac = n_m / len(sel)
         if n_m < 10:
@@ -1569,8 +1575,9 @@ def _icp(contour: np.ndarray, probes: OutlineProbes, pose: np.ndarray, shape: tu
     inside = _icp_place(body, body_nrm, pose, h, w, pts, nrm, rel)
     if inside.sum() < 10:
         return pose, np.inf, 0.0
-    back, _ = cKDTree(pts[inside]).query(contour)
-    frac *= float(np.mean(back <= max(3.0, 0.5 * max_dist0)))
+    near = max(3.0, 0.5 * max_dist0)
+    back, _ = cKDTree(pts[inside]).query(contour, distance_upper_bound=near * ICP_BOUND_FACTOR)
+    frac *= float(np.mean(back <= near))
     return pose, rms, frac
 
 
