@@ -489,8 +489,8 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     # Side work in a thread, beside the main thread's and the workers' compiled or
     # GIL-free work (not beside forked workers: a fork beside a running thread could
     # inherit a held lock): the camera's noise model during the background (it needs
-    # only the frames) and its floor map during the pose pass, the kinematics during
-    # the force and cluster pass.
+    # only the frames) and its floor map during the pose pass, the kinematics and the
+    # text of their trajectory.csv columns during the force and cluster pass.
     regions = plan.runs("forces") or plan.runs("clusters")
     side = ThreadPoolExecutor(max_workers=1) if (workers > 1 and
                                                  settings.backend == "thread") else None
