@@ -46,10 +46,11 @@ DEFAULT_PHOTO_MIN_POINTS = 10
 #: The fit window starts after the last moment at which more than this fraction of the
 #: frames within :data:`OUT_OF_RANGE_WINDOW_S` had a grain patch above the calibrated
 #: G^2 range. The flag catches only part of the saturated chains (a grain far above the
-#: range gives a G^2 back inside it, the saturated grain's), so the threshold is low:
-#: on the default study's flat nose at 6 m/s the flagged fraction is 0-10 % while
-#: the photoelastic F_z reads 0.94-1.04 of the truth, and 20-80 % where it reads
-#: 0.3-0.8 (v = 3.5-6 m/s).
+#: range gives a G^2 back inside it, the saturated grain's), so the threshold is low.
+#: Measured on the default study's flat nose at 6 m/s (0.75 mm/px, 20 kHz), per speed
+#: band: 0 % of the frames flagged at 2.5-3 m/s (F_z reads 1.00 of the truth), 19 % at
+#: 3-3.5 m/s (1.04), 26-47 % at 3.5-6 m/s (0.94 falling to 0.31); the window kept
+#: v <= 3.2 m/s, where F_z reads 0.997 of the truth.
 DEFAULT_MAX_OUT_OF_RANGE_FRACTION = 0.1
 #: Time window [s] over which the flagged fraction is taken: 1 ms, a few chain
 #: lifetimes (a chain lives about one grain diameter of travel, 1-2 ms at 3-5 m/s).
