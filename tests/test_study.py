@@ -157,3 +157,26 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     assert tri.h_tip_truth_kg_m > 0 and circ.h_tip_truth_kg_m == 0
     assert tri.h_tip_photo_kg_m == pytest.approx(tri.h_tip_truth_kg_m, rel=0.25)
     assert "h_side truth (same fit)" in (out / "report.md").read_text()
+
+
+def test_study_reports_where_the_reading_and_f_of_z_fall_short(tiny_study):
+    """The report's two diagnostics: the photoelastic reading by true force level
+    (the calibrated middle reads near 1, the weakest sections low: the dead zone),
+    and f(z) fitted on the true kinematics, which meets the target wherever the
+    video's bins are checked (the fit itself adds no error)."""
+    _, out = tiny_study
+    from photoimpact.fit import fit_runs, load_runs
+    from photoimpact.study import READING_BINS_N, truth_checks
+    runs, _ = load_runs([out / "runs"])
+    for c in truth_checks(out, fit_runs(runs)):
+        assert len(c.reading_sides) == len(READING_BINS_N) - 1
+        middle = [r for (r, n), lo in zip(c.reading_sides, READING_BINS_N) if n > 50
+                  and 1.0 <= lo < 8.0]
+        assert middle and all(0.7 < r < 1.3 for r in middle), (c.group, c.reading_sides)
+        weakest, n_weak = c.reading_sides[0]
+        assert n_weak == 0 or weakest < 0.8               # below the 3 sigma dead zone
+        if c.f_bins_true_kin:
+            assert c.f_bins_within_true_kin >= c.f_bins_within
+    report = (out / "report.md").read_text()
+    assert "The photoelastic reading by true force level" in report
+    assert "same fit on the true kinematics" in report
