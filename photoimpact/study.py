@@ -102,6 +102,35 @@ def process_job(job: ProcessJob) -> dict:
     return run
 
 
+@dataclass(frozen=True)
+class StackJob:
+    """A stack to render (when missing) and then process at once (picklable).
+
+    A study that does not keep its stacks runs each trajectory as one job, so that a
+    stack is deleted as soon as it is processed and the disk holds only as many
+    stacks as there are workers (a paper-scale stack is ~0.9 GB; rendering all
+    before processing any would need 100 of them at once).
+    """
+
+    render: RenderJob | None
+    process: ProcessJob
+
+    def __str__(self) -> str:
+        return self.process.name
+
+
+def stack_job(job: StackJob) -> dict:
+    """Render a stack if needed, then process it (worker function)."""
+    if job.render is not None:
+        try:
+            render_job(job.render)
+        except InputError as exc:
+            raise InputError(f"render: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - reported as this stack's failure
+            raise RuntimeError(f"render: {type(exc).__name__}: {exc}") from None
+    return process_job(job.process)
+
+
 def _run_complete(run_dir: Path) -> bool:
     """A run folder with both reports and a readable run.json."""
     try:
@@ -188,18 +217,27 @@ def run_study(recipe_path: str | os.PathLike, out_dir: str | os.PathLike, *,
                                   delete_frames=not recipe.keep_stacks))
     say(f"study {recipe.name}: {len(recipe.trajectories)} trajectories, "
         f"{len(render)} stacks to render")
-    failed_names: set[str] = set()
-    if render:
-        results = run_jobs(render_job, render, workers=workers, scheduler=scheduler,
-                           progress=_stage_progress(say, "render", len(render)))
-        report_failures(results, "render")
-        failed_names |= {r.job.trajectory.name for r in results if not r.ok}
-    # 2. process
-    process = [p for p in process if p.name not in failed_names]
-    results = run_jobs(process_job, process, workers=workers, scheduler=scheduler,
-                       progress=_stage_progress(say, "process", len(process)))
-    report_failures(results, "process")
-    run_dirs = done + [r.job.out_dir for r in results if r.ok]
+    if recipe.keep_stacks:
+        failed_names: set[str] = set()
+        if render:
+            results = run_jobs(render_job, render, workers=workers, scheduler=scheduler,
+                               progress=_stage_progress(say, "render", len(render)))
+            report_failures(results, "render")
+            failed_names |= {r.job.trajectory.name for r in results if not r.ok}
+        # 2. process
+        process = [p for p in process if p.name not in failed_names]
+        results = run_jobs(process_job, process, workers=workers, scheduler=scheduler,
+                           progress=_stage_progress(say, "process", len(process)))
+        report_failures(results, "process")
+        run_dirs = done + [r.job.out_dir for r in results if r.ok]
+    else:
+        # 1 and 2 together, stack by stack: each is deleted once processed
+        renders = {r.trajectory.name: r for r in render}
+        jobs = [StackJob(renders.get(p.name), p) for p in process]
+        results = run_jobs(stack_job, jobs, workers=workers, scheduler=scheduler,
+                           progress=_stage_progress(say, "render and process", len(jobs)))
+        report_failures(results, "stack")
+        run_dirs = done + [r.job.process.out_dir for r in results if r.ok]
     if not run_dirs:
         raise InputError(f"{recipe.path}: no trajectory could be processed")
     # 3. fit

@@ -180,3 +180,26 @@ def test_study_reports_where_the_reading_and_f_of_z_fall_short(tiny_study):
     report = (out / "report.md").read_text()
     assert "The photoelastic reading by true force level" in report
     assert "same fit on the true kinematics" in report
+
+
+def test_a_stack_that_fails_to_render_is_reported_and_not_processed(monkeypatch, tmp_path):
+    """Without kept stacks each trajectory is rendered and processed as one job; a
+    render that fails names its stage and stops only that job."""
+    import photoimpact.study as study
+    from photoimpact.errors import InputError
+    from photoimpact.parallel import run_jobs
+
+    def bad_render(job):
+        raise InputError(f"{job.out_dir}: cannot write (No space left on device)")
+
+    processed = []
+    monkeypatch.setattr(study, "render_job", bad_render)
+    monkeypatch.setattr(study, "process_job", lambda job: processed.append(job) or {})
+    render = study.RenderJob(trajectory=None, out_dir=str(tmp_path / "s"), synth_options=())
+    proc = study.ProcessJob("t", str(tmp_path / "s" / "frames.tif"), "scene.toml", None,
+                            str(tmp_path / "run"), delete_frames=True)
+    (res,) = run_jobs(study.stack_job, [study.StackJob(render, proc)], workers=1)
+    assert not res.ok and res.error.startswith("render: ") and "No space left" in res.error
+    assert processed == []
+    (res,) = run_jobs(study.stack_job, [study.StackJob(None, proc)], workers=1)
+    assert res.ok and processed == [proc]                  # nothing to render: processed
