@@ -157,8 +157,10 @@ class ProcessSettings:
     pose : dict
         Extra parameters of the pose tracker (:class:`photoimpact.stages.pose.PoseTracker`).
     region_margin_px : float or None
-        Gap between the outline and the regions [px]; None for the default of the
-        intruder's appearance (:func:`photoimpact.regions.default_margin_px`).
+        Gap between the outline and the regions [px]; None for the defaults of the
+        intruder's appearance (:func:`photoimpact.regions.default_force_margin_px` for
+        the force band, :func:`photoimpact.regions.default_margin_px` for the cluster
+        zones).
     region_scale : float
         Width of the side bands and radius of the tip disk, as a multiple of the
         regions' default (one grain diameter); the cluster zones keep their
@@ -785,7 +787,7 @@ class _RegionMeasure:
 
     def __init__(self, scene: Scene, geom: IntruderGeometry, plan: Plan, background, floor,
                  settings: ProcessSettings, dtype=np.uint16):
-        from .regions import default_margin_px, region_template
+        from .regions import default_force_margin_px, default_margin_px, region_template
         from .stages import clusters as cluster_stage
         from .stages import g2 as g2_stage
         self.g2 = g2_stage
@@ -798,11 +800,17 @@ class _RegionMeasure:
         self.clusters = plan.runs("clusters")
         self.force_names = list(plan.regions)
         self.grain_m = scene.bed.grain_diameter_m
+        # the force band keeps to the bed: above the surface there are no chains, only
+        # the lit background, whose noise the bed's noise model extrapolates
+        self.surface_row = scene.bed.surface_row
         self.scale = settings.region_scale
-        self.margin = (default_margin_px(scene.intruder.appearance)
+        appearance = scene.intruder.appearance
+        self.margin = (default_margin_px(appearance)
                        if settings.region_margin_px is None else settings.region_margin_px)
+        self.force_margin = (default_force_margin_px(appearance)
+                             if settings.region_margin_px is None else settings.region_margin_px)
         self.tpl_force = region_template(geom, self.m_per_px, self.grain_m * self.scale,
-                                         self.margin)
+                                         self.force_margin)
         self.tpl_zone = region_template(geom, self.m_per_px, self.grain_m, self.margin)
         self.conv = g2_stage.G2ToForce(scene.photoelastic) if self.forces else None
         self.min_edge = cluster_stage.min_edge_px(self.grain_m, self.m_per_px)
@@ -827,12 +835,12 @@ class _RegionMeasure:
         t0 = time.perf_counter()
         if self.fused:
             u, r, th = pose.T
-            kw = dict(geom=self.geom, m_per_px=self.m_per_px, background=self.background,
-                      margin_px=self.margin)
+            kw = dict(geom=self.geom, m_per_px=self.m_per_px, background=self.background)
             if self.forces:
                 m = self.g2.measure_chunk(frames, u, r, th, grain_diameter_m=self.grain_m
                                           * self.scale, calibration=self.conv,
-                                          g2_floor=self.floor, **kw)
+                                          g2_floor=self.floor, surface_row=self.surface_row,
+                                          margin_px=self.force_margin, **kw)
                 for j, k in enumerate(("F_left_N", "F_right_N", "F_tip_N", "F_z_N")):
                     out[j] = m[k]
                 oor = np.asarray(m["out_of_range_sections"], np.int64)
@@ -842,7 +850,7 @@ class _RegionMeasure:
             if self.clusters:
                 n_cluster, n_edge = self.cl.count_zones(
                     frames, u, r, th, grain_diameter_m=self.grain_m, bright_threshold=self.thr,
-                    min_edge_px=self.min_edge, levels=self.levels, **kw)
+                    min_edge_px=self.min_edge, levels=self.levels, margin_px=self.margin, **kw)
                 out[4] = self.cl.sizes_from_counts(n_cluster, n_edge, self.min_edge)
                 busy["clusters"] += time.perf_counter() - t0
             return out, oor, busy
@@ -867,7 +875,8 @@ class _RegionMeasure:
 
     def _forces_of(self, frame: np.ndarray, pose) -> dict:
         from .regions import union_window
-        regions = self.tpl_force.place(*pose, frame.shape, self.force_names)
+        regions = self.tpl_force.place(*pose, frame.shape, self.force_names,
+                                       surface_row=self.surface_row)
         rows, cols = union_window(regions, frame.shape, halo=1)
         if rows.stop <= rows.start or cols.stop <= cols.start:
             return {}

@@ -69,6 +69,15 @@ DEFAULT_MARGIN_PX = 1.5
 #: synthetic stacks a 1.5 px margin triples the side forces, 3 px leaves them within
 #: 5 % (the stencil reaches one pixel further than the margin, the blur ~2 px).
 BRIGHT_INTRUDER_MARGIN_PX = 3.0
+#: The force band's margin [px], for either intruder: the G^2 stencil reads one pixel
+#: further than the margin, and within ~2 px of a dark outline the blurred edge (optics
+#: ~0.6 px, motion, pose error) clips the bed's noise to zero, which the noise floor
+#: (taken for bed pixels) then over-subtracts. With the patches below the dead zone
+#: read (:data:`photoimpact.stages.g2.DEFAULT_LOW_END`) an unloaded band along an
+#: s = 3 triangle's sides read -0.09 N per side and frame at 1.5 px and +0.01 N at 3 px
+#: (0.75 mm/px); the chains' reading moved by under 0.02 between 0.5 and 3 px (two
+#: 0.5 mm/px stacks). The cluster zones keep :func:`default_margin_px`.
+FORCE_MARGIN_PX = 3.0
 #: Width of the side bands, in grain diameters (the first layer of grains along the
 #: side, Clark et al., Fig. photodrag).
 BAND_WIDTH_GRAINS = 1.0
@@ -107,6 +116,11 @@ NOSE_REGION = "nose"
 def default_margin_px(appearance: str) -> float:
     """Region margin for a ``dark`` or ``bright`` intruder (scene ``intruder.appearance``)."""
     return BRIGHT_INTRUDER_MARGIN_PX if appearance == "bright" else DEFAULT_MARGIN_PX
+
+
+def default_force_margin_px(appearance: str) -> float:
+    """The force band's margin for a ``dark`` or ``bright`` intruder (:data:`FORCE_MARGIN_PX`)."""
+    return max(FORCE_MARGIN_PX, default_margin_px(appearance))
 
 ZONE_REGIONS = ("edge", "cluster")
 ALL_REGIONS = FORCE_REGIONS + ZONE_REGIONS

@@ -253,16 +253,17 @@ def test_each_section_follows_its_truth(synth_stack):
     """Low-passed section forces against v^2 for v > 2.5 m/s: measured/true slopes.
 
     The regions are placed from the true pose (a test of the force stage). Measured on
-    this stack (s = 1.5, 4 m/s, 0.5 mm/px): left 0.95, right 0.91, tip 0.97, F_z 0.95;
-    correlations 0.998, 0.989, 0.965, 0.957. With the former tip disk measured apart
-    from the side bands the tip's and F_z's correlations were 0.907 and 0.903 (the
-    disk took side chains near the tip, the bands the tip's).
+    this stack (s = 1.5, 4 m/s, 0.5 mm/px): left 0.98, right 0.95, tip 1.00, F_z 0.98;
+    correlations 0.998, 0.986, 0.947, 0.939 (with the patches below the dead zone
+    dropped instead of read on the secant: 0.95, 0.92, 0.99, 0.96). With the former tip
+    disk measured apart from the side bands the tip's and F_z's correlations were 0.907
+    and 0.903 (the disk took side chains near the tip, the bands the tip's).
     """
     scene, truth, ff = _measure(synth_stack, "curve")
     v = truth.vz_m_s.to_numpy()
     fast = v > 2.5
     sos = signal.butter(4, 250.0, fs=scene.camera.fps, output="sos")
-    for name, corr_min in (("left", 0.97), ("right", 0.97), ("tip", 0.94), ("z", 0.94)):
+    for name, corr_min in (("left", 0.97), ("right", 0.97), ("tip", 0.93), ("z", 0.92)):
         meas = signal.sosfiltfilt(sos, getattr(ff, f"F_{name}_N"))
         true = signal.sosfiltfilt(sos, truth[f"F_{name}_N"].to_numpy()
                                   - (truth.F_z_unseen_N.to_numpy() if name == "z" else 0.0))
@@ -316,10 +317,12 @@ def test_nose_band_splits_chains_without_counting_them_twice(paper_triangle):
 
 
 def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
-    """Pre-impact bed: noise only; the floor and the dead zone leave no force."""
+    """Pre-impact bed: noise only. Patches below the dead zone dropped: no force; read on
+    the secant (the default): zero-mean noise, ~0.35 N per frame here (5 px per grain is
+    coarse), its mean within its error (measured: +0.01 +- 0.08 N over 18 frames)."""
     scene = load_scene(synth_stack / "scene.toml")
     geom = IntruderGeometry(scene.intruder)
-    frames = tifffile.imread(synth_stack / "frames.tif", key=range(0, 40))
+    frames = tifffile.imread(synth_stack / "frames.tif", key=range(0, 48))   # impact: 50
     bg = estimate_background(frames[:30], surface_row=scene.bed.surface_row)
     floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(frames[:30]),
                          static_variance_factor=MEDIAN_VARIANCE_FACTOR / 30)
@@ -327,11 +330,15 @@ def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
                          curve_force_N=(0.3, 0.48, 0.75, 1.2), g2_range=(0.05, 12.0),
                          patch_px=10.4)
     # an imaginary intruder deep in the unloaded bed
-    n = 10
-    ff = frame_forces(frames[30:40], np.full(n, 127.0), np.full(n, 120.0), np.zeros(n),
-                      geom=geom, m_per_px=M_PER_PX, grain_diameter_m=GRAIN_M, background=bg,
-                      calibration=photo, g2_floor=floor)
+    n = 18
+    kw = dict(geom=geom, m_per_px=M_PER_PX, grain_diameter_m=GRAIN_M, background=bg,
+              calibration=photo, g2_floor=floor)
+    pose = (np.full(n, 127.0), np.full(n, 120.0), np.zeros(n))
+    ff = frame_forces(frames[30:48], *pose, low_end="zero", **kw)
     assert np.abs(ff.F_z_N).max() < 0.35 and abs(ff.F_z_N.mean()) < 0.05
+    ff = frame_forces(frames[30:48], *pose, **kw)
+    sd = float(ff.F_z_N.std())
+    assert 0.0 < sd < 0.5 and abs(ff.F_z_N.mean()) < 3.0 * sd / math.sqrt(n)
     res = region_forces(np.zeros((600, 300), np.float32),
                         regions_for_frame(geom, 127.0, 120.0, 0.0, M_PER_PX, GRAIN_M, (584, 256)),
                         photo)
@@ -340,6 +347,7 @@ def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
 
 def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
     """measure_chunk gives exactly what regions + flatten + region_forces + counts give."""
+    from photoimpact.regions import default_force_margin_px
     from photoimpact.stages.flatten import bright_mask, flatten
     from photoimpact.stages.g2 import measure_chunk
 
@@ -360,7 +368,10 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
     for j, k in enumerate(ks):
         regs = regions_for_frame(geom, u[j], r[j], th[j], M_PER_PX, GRAIN_M, frames.shape[1:],
                                  surface_row=scene.bed.surface_row)
-        force_regs = {n: regs[n] for n in ("left", "right", "tip", "nose")}
+        force_regs = regions_for_frame(geom, u[j], r[j], th[j], M_PER_PX, GRAIN_M,
+                                       frames.shape[1:], surface_row=scene.bed.surface_row,
+                                       margin_px=default_force_margin_px("dark"),
+                                       names=("left", "right", "tip"))
         rows, cols = union_window(force_regs, frames.shape[1:])
         flat = flatten(frames[k], bg, rows, cols)
         res = region_forces(flat, force_regs, photo, origin=(rows.start, cols.start),
@@ -386,3 +397,30 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
         assert np.array_equal(m2[key], m[key], equal_nan=True)
     dtypes = [sig[0].dtype for sig in _chunk_kernel.signatures]
     assert len(dtypes) == len(set(dtypes))
+
+
+def test_stencils_reading_the_dark_intruder_are_left_out(paper_triangle):
+    """A G^2 stencil that reads the dark intruder (clipped to zero, no noise) is left
+    out with its floor, which takes every pixel as bed; the bed's own noise never trips
+    the test (eight pixels summed, 4 sigma)."""
+    from photoimpact.stages.g2 import G2_PER_NOISE_VARIANCE_CLIPPED, DARK_SUM_SIGMAS
+    geom = paper_triangle(1.5)
+    regs = regions_for_frame(geom, 127.3, 150.2, 0.05, M_PER_PX, GRAIN_M, (584, 256))
+    reg = regs["left"]
+    rows, cols = union_window({"left": reg}, (584, 256))
+    floor = 0.5
+    sigma = math.sqrt(floor / G2_PER_NOISE_VARIANCE_CLIPPED)
+    rng = np.random.default_rng(3)
+    bed = rng.normal(0.0, sigma, (584, 256))
+    _, flo, _, _ = region_g2_profile(bed[rows, cols], reg, (rows.start, cols.start),
+                                     g2_floor=floor)
+    assert flo.sum() == pytest.approx(floor * reg.n_px)             # noise: nothing out
+    dark = bed.copy()
+    c_mid = int(np.median(np.nonzero(reg.mask)[1])) + cols.start
+    dark[:, :c_mid] = -50.0 * sigma                                 # the intruder, left half
+    _, flo_d, _, _ = region_g2_profile(dark[rows, cols], reg, (rows.start, cols.start),
+                                       g2_floor=floor)
+    mask_cols = np.nonzero(reg.mask)[1] + reg.cols.start
+    reads_dark = int(np.count_nonzero(mask_cols - 1 < c_mid))      # a read left of it is dark
+    assert flo_d.sum() == pytest.approx(floor * (reg.n_px - reads_dark))
+    assert DARK_SUM_SIGMAS >= 4.0

@@ -134,7 +134,11 @@ def test_photoelastic_force_follows_the_truth(triangle_run):
     true = sosfiltfilt(sos, truth.F_z_N.values)[fast]
     slope = np.sum(meas * true) / np.sum(true * true)
     assert slope == pytest.approx(1.0, abs=0.25)
-    assert np.nanmin(traj.F_left_N) > -0.5          # noise only, no large negative forces
+    # the weak patches' reading is zero-mean noise frame by frame (negative values too),
+    # not a negative force once low-passed
+    left = traj.F_left_N.values
+    ok = np.isfinite(left)
+    assert np.min(sosfiltfilt(sos, left[ok])) > -0.25
 
 
 def test_cluster_size_near_the_truth(triangle_run):

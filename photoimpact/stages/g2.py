@@ -106,6 +106,27 @@ G2_SUM_VAR_PER_FLOOR2_CLIPPED = 4.6
 #: truth at 3 sigma, 0.95-0.97 at 2 sigma (nose band, true pose, frames with every
 #: chain under 6 N; the s = 0.5 sides 1.02-1.07 and 1.03-1.08).
 DEFAULT_DEAD_ZONE_SIGMAS = 3.0
+#: A G^2 stencil is left out of the profile (its G^2 and its floor) when the sum of the
+#: eight flattened pixels it reads lies more than this many of the sum's noise standard
+#: deviations below the unloaded bed: it reads the dark intruder or its blurred edge,
+#: whose clipped pixels carry no noise, so the floor map (which takes every pixel as
+#: bed) would over-subtract it. On the synthetic stacks such stencils lie within ~3 px
+#: of the outline and gave an unloaded band along a steep side -0.3 N per frame once
+#: the patches below the dead zone were read. The sum of eight pixels makes the test
+#: blind to the bed's own noise (a chance of ~3e-5 at 4 sigma), so it selects nothing
+#: there and adds no bias; a single pixel 2 sigma below would catch 2 % of them.
+DARK_SUM_SIGMAS = 4.0
+#: Mean G^2 of the clipped noise per unit pixel variance (uniform variance): the floor
+#: map's ``sum_w w ((v + v)/2 - v/pi)``, with the stencil's weights.
+G2_PER_NOISE_VARIANCE_CLIPPED = sum(G2_WEIGHTS) * (1.0 - 1.0 / math.pi)
+#: Patches within the dead zone: ``"secant"`` reads them on the line from zero to the
+#: curve at the dead zone's edge (linear in G^2, so zero-mean noise gives zero-mean
+#: force however skewed it is, and a weak chain gives part of its force instead of
+#: none: the default study's sides carrying 0.3-1 N read 0.79-1.03 of the truth
+#: instead of 0.52-0.89); ``"zero"`` drops them (no noise from the unloaded patches,
+#: but a grain under ~0.3 N at 0.75 mm/px is lost).
+DEFAULT_LOW_END = "secant"
+LOW_ENDS = ("zero", "secant")
 #: Noise of a per-pixel median of N frames relative to one frame's, squared (pi / 2N).
 MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
 #: Level bins of the noise-model fit.
@@ -157,15 +178,16 @@ def g2_image(img: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-             floor_scalar, prof, flo, flo2):
+             floor_scalar, clip, dark_scale, prof, flo, flo2):
     """Sum G^2 of the spans' pixels into 1-px arc bins, with the noise floor per bin.
 
     ``a`` is a window of the frame whose top-left pixel is frame pixel ``(r0, c0)``;
     ``floor`` one whose top-left pixel is ``(fo_r, fo_c)`` (unused when
-    ``floor_scalar`` >= 0, a uniform floor). Returns the total G^2. The callers take
-    the positive part of ``a`` first when G^2 is of ``max(flat, 0)``
-    (:func:`_kernel_window`): once per pixel rather than at each of the stencil's
-    eight reads (the same values).
+    ``floor_scalar`` >= 0, a uniform floor). Returns the total G^2. With ``clip``
+    G^2 is of ``max(flat, 0)``, the positive part taken at each of the stencil's
+    eight reads. With ``dark_scale`` > 0 a stencil whose eight reads sum to less
+    than ``-dark_scale * sqrt(floor)`` (:data:`DARK_SUM_SIGMAS`, :func:`_dark_scale`)
+    reads the dark intruder and is left out, its G^2 and its floor.
 
     Each span is done in three loops: its pixels' G^2 and their bins (loops over a
     row's contiguous slices, which the compiler vectorises), then the sums into the
@@ -174,6 +196,7 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
     """
     total = 0.0
     gbuf = np.empty(a.shape[1])
+    sbuf = np.empty(a.shape[1])
     bbuf = np.empty(a.shape[1], np.int64)
     for k in range(spans.shape[0]):
         row = spans[k, 0]
@@ -186,10 +209,16 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
         mid = a[i, x0 - 1:x0 + m + 1]
         dn = a[i + 1, x0 - 1:x0 + m + 1]
         for q in range(m):
-            dh = mid[q + 2] - mid[q]
-            dv = dn[q + 1] - up[q + 1]
-            e1 = dn[q + 2] - up[q]
-            e2 = dn[q] - up[q + 2]
+            ml, mr, uc, dc = mid[q], mid[q + 2], up[q + 1], dn[q + 1]
+            ul, ur, dl, dr = up[q], up[q + 2], dn[q], dn[q + 2]
+            sbuf[q] = ((ml + mr) + (uc + dc)) + ((ul + ur) + (dl + dr))
+            if clip:
+                ml, mr, uc, dc = max(ml, 0.0), max(mr, 0.0), max(uc, 0.0), max(dc, 0.0)
+                ul, ur, dl, dr = max(ul, 0.0), max(ur, 0.0), max(dl, 0.0), max(dr, 0.0)
+            dh = mr - ml
+            dv = dc - uc
+            e1 = dr - ul
+            e2 = dl - ur
             gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
         if tip_scale > 0:
             for q in range(m):
@@ -204,7 +233,10 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
                 bbuf[q] = min(max(int(s0 + t * (s1 - s0)), 0), n_bins - 1)
         if floor_scalar >= 0:
             f = floor_scalar
+            dark = -dark_scale * math.sqrt(f) if dark_scale > 0 and f > 0 else -np.inf
             for q in range(m):
+                if sbuf[q] < dark:
+                    continue
                 b = bbuf[q]
                 g = gbuf[q]
                 total += g
@@ -215,9 +247,11 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
             fr = floor[int(row) - fo_r]
             fx0 = ja - fo_c
             for q in range(m):
+                f = float(fr[fx0 + q])
+                if dark_scale > 0 and f > 0 and sbuf[q] < -dark_scale * math.sqrt(f):
+                    continue
                 b = bbuf[q]
                 g = gbuf[q]
-                f = float(fr[fx0 + q])
                 total += g
                 prof[b] += g
                 flo[b] += f
@@ -461,7 +495,8 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
     a, fl_arr, fl_scalar = _kernel_window(flat, g2_floor, clip_negative)
     total = _profile(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
                      float(tr), float(scale), n_bins, fl_arr,
-                     int(origin[0]), int(origin[1]), fl_scalar, prof, flo, flo2)
+                     int(origin[0]), int(origin[1]), fl_scalar, bool(clip_negative),
+                     _dark_scale(clip_negative), prof, flo, flo2)
     return prof, flo, flo2, float(total)
 
 
@@ -577,8 +612,10 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
     :func:`_nose_force` (``nose`` True: each patch goes to the tip, row 2, when its
     G^2-weighted centre lies within ``tip_half`` of ``apex_arc``, else to the half of
     the nose it lies on, rows 0 and 1; the normal is taken at that centre, the tip's
-    force as vertical). A patch within ``dead_zone`` noise standard deviations of zero
-    gives no force. Writes ``out[q]``: force, upward component, raw G^2 of the
+    force as vertical). A patch within ``|dead_zone|`` noise standard deviations of
+    zero gives no force when ``dead_zone`` > 0, and the secant's when it is < 0 (the
+    line from zero to the curve at the dead zone's edge; :data:`DEFAULT_LOW_END`;
+    :func:`_dead_zone_code` makes the code). Writes ``out[q]``: force, upward component, raw G^2 of the
     patches, number of patches, out-of-range flag, largest patch G^2 (-inf without a
     patch).
     """
@@ -622,9 +659,13 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
         out[sec, 5] = max(out[sec, 5], g)
         if g > g2_high:
             out[sec, 4] = 1.0
-        if abs(g) <= dead_zone * math.sqrt(var_per_floor2 * v2):
-            continue
-        f = _curve_force(g, knots, coeffs, top_slope, linear)
+        thr = abs(dead_zone) * math.sqrt(var_per_floor2 * v2)
+        if abs(g) <= thr:
+            if dead_zone >= 0 or not thr > 0:
+                continue
+            f = g * (_curve_force(thr, knots, coeffs, top_slope, linear) / thr)
+        else:
+            f = _curve_force(g, knots, coeffs, top_slope, linear)
         out[sec, 0] += f
         if sec == 2 or normals.shape[0] == 0:
             out[sec, 1] += f
@@ -634,7 +675,7 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
 
 @njit(cache=True, nogil=True)
 def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-                  floor_scalar, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  floor_scalar, clip, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                   peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
     """The whole of :func:`region_forces` for one region, compiled.
 
@@ -646,7 +687,7 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
     total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-                     floor_scalar, prof, flo, flo2)
+                     floor_scalar, clip, dark_scale, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
     nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
@@ -660,7 +701,8 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
 
 
 @njit(cache=True, nogil=True)
-def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_per_floor2,
+def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, clip, dark_scale,
+                var_per_floor2,
                 method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots,
                 coeffs, top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
     """Forces of the nose band, split into left, right and tip patch by patch, compiled.
@@ -678,8 +720,8 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
-    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, floor, fo_r, fo_c, floor_scalar, prof,
-             flo, flo2)
+    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, floor, fo_r, fo_c, floor_scalar, clip,
+             dark_scale, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
     # the one-patch method: one patch per section (the bins before, in and after the tip
@@ -700,7 +742,7 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
 def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0),
                   g2_floor=0.0, patch_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                  clip_negative: bool = CLIP_NEGATIVE,
+                  low_end: str = DEFAULT_LOW_END, clip_negative: bool = CLIP_NEGATIVE,
                   names=("left", "right", "tip")) -> dict:
     """Photoelastic force on each force region of one frame.
 
@@ -728,8 +770,11 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         Patching, see :func:`patch_bounds`; with a linear calibration only, the
         region is one patch.
     dead_zone_sigmas : float
-        Patches within this many noise standard deviations of zero give no force
-        (0 to turn off).
+        Patches within this many noise standard deviations of zero are read by the
+        low end (0 to turn off).
+    low_end : {"secant", "zero"}
+        How they are read (:data:`DEFAULT_LOW_END`): on the secant from zero to the
+        curve at the dead zone's edge, or as no force.
     clip_negative : bool
         See :func:`region_g2_profile`; must match the calibration's setting.
     names : iterable of str
@@ -766,11 +811,12 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         n_bins = nose.arc_normals.shape[0] + 1     # the whole nose's length, as measure_chunk
         res3 = np.zeros((3, 6))
         _nose_force(a, int(origin[0]), int(origin[1]), _f64(nose.spans), n_bins, fl_arr,
-                    int(origin[0]), int(origin[1]), fl_scalar,
-                    float(var_per_floor2), code, plen,
+                    int(origin[0]), int(origin[1]), fl_scalar, bool(clip_negative),
+                    _dark_scale(clip_negative), float(var_per_floor2), code, plen,
                     float(PATCH_SMOOTH_FRACTION * plen), float(PATCH_MIN_PEAK_SEPARATION * plen),
                     float(PATCH_PEAK_LENGTH * plen), float(PATCH_PEAK_SIGMAS),
-                    float(dead_zone_sigmas), _f64(conv.knots), _f64(conv.coeffs),
+                    _dead_zone_code(dead_zone_sigmas, low_end), _f64(conv.knots),
+                    _f64(conv.coeffs),
                     float(conv._top_slope), linear, float(conv.g2_high), _f64(nose.arc_normals),
                     float(nose.split[0]), float(nose.split[1]), float(nose.split[2]), res3)
         for name in wanted:
@@ -794,10 +840,11 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         normals = _NO_NORMALS if normals is None else _f64(normals)
         _region_force(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
                       float(tr), float(scale), n_bins, fl_arr, int(origin[0]), int(origin[1]),
-                      fl_scalar,
+                      fl_scalar, bool(clip_negative), _dark_scale(clip_negative),
                       float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
                       float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
-                      float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), _f64(conv.knots),
+                      float(PATCH_PEAK_SIGMAS), _dead_zone_code(dead_zone_sigmas, low_end),
+                      _f64(conv.knots),
                       _f64(conv.coeffs), float(conv._top_slope), linear, float(conv.g2_high),
                       normals, res)
         out[name] = RegionForce(float(res[0]), float(res[1]), float(res[2]), region.n_px,
@@ -811,17 +858,40 @@ def _f64(a) -> np.ndarray:
     return a if a.flags.writeable else a.copy()
 
 
+def _dead_zone_code(dead_zone_sigmas: float, low_end: str) -> float:
+    """The kernels' dead-zone argument: its width, negative for the secant low end."""
+    if low_end not in LOW_ENDS:
+        raise ValueError(f"low_end must be one of {LOW_ENDS}, got {low_end!r}")
+    if not dead_zone_sigmas >= 0:
+        raise ValueError(f"dead_zone_sigmas must be >= 0, got {dead_zone_sigmas}")
+    return -float(dead_zone_sigmas) if low_end == "secant" else float(dead_zone_sigmas)
+
+
+def _dark_scale(clip_negative: bool) -> float:
+    """The dark test's factor of ``sqrt(floor)`` on a stencil's eight reads (0: no test).
+
+    A pixel's noise variance is ``floor / G2_PER_NOISE_VARIANCE_CLIPPED`` (uniform
+    variance), so the eight reads' sum has the standard deviation
+    ``sqrt(8 floor / G2_PER_NOISE_VARIANCE_CLIPPED)``; the test is for clipped G^2,
+    whose floor assumes every pixel is bed.
+    """
+    if not clip_negative:
+        return 0.0
+    return DARK_SUM_SIGMAS * math.sqrt(8.0 / G2_PER_NOISE_VARIANCE_CLIPPED)
+
+
 def _kernel_window(flat, g2_floor, clip_negative):
     """The flattened window, floor array and uniform floor for the kernels.
 
-    The window as a float64 copy, its positive part with ``clip_negative``: float64
-    is exact for every input, and the stencil's vectorised loop, given float32,
-    narrows the differences of the widened values to float32. The floor map is
-    taken as float32 (:func:`g2_floor_map`'s dtype).
+    The window as a float64 copy (NaN read as 0 with ``clip_negative``, as
+    ``max(v, 0)``): float64 is exact for every input, and the stencil's vectorised
+    loop, given float32, narrows the differences of the widened values to float32.
+    The kernels take the positive part at each read. The floor map is taken as
+    float32 (:func:`g2_floor_map`'s dtype).
     """
     a = np.array(flat, np.float64, order="C")
     if clip_negative:
-        a = np.where(a > 0, a, 0.0)       # NaN -> 0 as well, as max(v, 0) in the stencil
+        a = np.nan_to_num(a, nan=0.0, posinf=np.inf, neginf=-np.inf)
     if np.ndim(g2_floor) == 0:
         fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
         if fl_scalar < 0:
@@ -1056,7 +1126,7 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                  grain_diameter_m: float, background, calibration, g2_floor=None,
                  margin_px: float | None = None, method: str = "peaks",
                  dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                 clip_negative: bool = CLIP_NEGATIVE,
+                 low_end: str = DEFAULT_LOW_END, clip_negative: bool = CLIP_NEGATIVE,
                  surface_row: float | None = None) -> FrameForces:
     """Regions, flattening and forces for a run of frames (e.g. one chunk).
 
@@ -1079,7 +1149,7 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     margin_px : float, optional
         Gap between outline and regions; default
         :func:`photoimpact.regions.default_margin_px` of the intruder's appearance.
-    method, dead_zone_sigmas, clip_negative
+    method, dead_zone_sigmas, low_end, clip_negative
         See :func:`region_forces`.
     surface_row : float, optional
         Bed surface row: region pixels above the bed are left out.
@@ -1092,7 +1162,7 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                       grain_diameter_m=grain_diameter_m, background=background,
                       calibration=calibration, g2_floor=g2_floor, surface_row=surface_row,
                       margin_px=margin_px, method=method, dead_zone_sigmas=dead_zone_sigmas,
-                      clip_negative=clip_negative)
+                      low_end=low_end, clip_negative=clip_negative)
     return FrameForces(m["F_left_N"], m["F_right_N"], m["F_tip_N"], m["F_z_N"], m["g2_left"],
                        m["g2_right"], m["g2_tip"], m["out_of_range"], m["coverage"])
 
@@ -1111,7 +1181,7 @@ def _world_normals(body, cos_t, sin_t):
 @njit(cache=True, nogil=True)
 def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th, nbn,
                   apex_arc, left_first, tip_half, npts, nn, na, has_tip, margin, band, clip,
-                  clip_neg, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  clip_neg, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                   peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, out):
     """Regions, flattening and forces of a chunk of frames.
 
@@ -1140,10 +1210,10 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
             hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
             w3 = np.empty((1, hh, ww), np.float32)
             _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, w3)
-            # in float64, with the positive part taken once per pixel rather than by
-            # each of the stencil's eight reads (the same values: both are exact). The
-            # stencil's vectorised loop must read float64: on float32 input the
-            # compiler narrows the differences of widened values to float32.
+            # in float64 (NaN read as 0 when clipping, as max(v, 0)); the stencil takes
+            # the positive part at each read and tests its reads for the dark intruder.
+            # Its vectorised loop must read float64: on float32 input the compiler
+            # narrows the differences of widened values to float32.
             win = np.empty((hh, ww))
             for i in range(hh):
                 src = w3[0, i]
@@ -1151,13 +1221,13 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
                 if clip_neg:
                     for j in range(ww):
                         v = src[j]
-                        dst[j] = v if v > 0 else 0.0
+                        dst[j] = v if v == v else 0.0
                 else:
                     for j in range(ww):
                         dst[j] = src[j]
             res3 = np.zeros((3, 6))
             _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, fo_r, fo_c, floor_scalar,
-                        var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                        clip_neg, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                         peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
                         _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
             fz = 0.0
@@ -1182,7 +1252,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
                   bright_threshold: float | None = None, surface_row: float | None = None,
                   margin_px: float | None = None, method: str = "peaks",
                   dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
-                  clip_negative: bool = CLIP_NEGATIVE,
+                  low_end: str = DEFAULT_LOW_END, clip_negative: bool = CLIP_NEGATIVE,
                   min_edge_px: float | None = None) -> dict:
     """Forces and bright-pixel counts of a chunk of frames in compiled passes.
 
@@ -1208,8 +1278,10 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         Counts the zones' bright pixels when given (``photoelastic.bright_threshold``).
     surface_row : float, optional
         Regions keep to the bed.
-    margin_px, method, dead_zone_sigmas, clip_negative
-        As in :func:`frame_forces`.
+    margin_px, method, dead_zone_sigmas, low_end, clip_negative
+        As in :func:`frame_forces` (``margin_px`` None: the force band's default,
+        :func:`photoimpact.regions.default_force_margin_px`, and the cluster zones'
+        own, :func:`photoimpact.regions.default_margin_px`; a number sets both).
     min_edge_px : float, optional
         As in :func:`photoimpact.stages.clusters.count_zones`.
 
@@ -1221,15 +1293,16 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         (int: bit 1 left, 2 right, 4 tip), ``coverage``, ``n_bright_cluster``,
         ``n_bright_edge`` (NaN where not measured).
     """
-    from ..regions import default_margin_px, region_template
+    from ..regions import default_force_margin_px, region_template
 
     # one array type whether the chunk is a read-only memory map or a writable array
     frames = _read_only(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
     n, h, w = frames.shape
+    zone_margin_px = margin_px           # None: the zones' own default
     if margin_px is None:
-        margin_px = default_margin_px(geom.intruder.appearance)
+        margin_px = default_force_margin_px(geom.intruder.appearance)
     keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
             "out_of_range", "coverage")
     res = {key: np.full(n, np.nan) for key in keys}
@@ -1257,10 +1330,12 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             float(tpl.nose_split[0]), float(tpl.nose_split[1]), float(tpl.nose_split[2]),
             _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), bool(tpl.has_tip),
             float(tpl.margin_px), float(tpl.band_px), clip, bool(clip_negative),
+            float(_dark_scale(clip_negative)),
             float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
             int(code), plen, float(PATCH_SMOOTH_FRACTION * plen),
             float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
-            float(PATCH_PEAK_SIGMAS), float(dead_zone_sigmas), _f64(conv.knots),
+            float(PATCH_PEAK_SIGMAS), _dead_zone_code(dead_zone_sigmas, low_end),
+            _f64(conv.knots),
             _f64(conv.coeffs), float(conv._top_slope), float(conv.newton_per_g2 or 0.0),
             float(conv.g2_high), out)
         res = {key: out[:, j].copy() for j, key in enumerate(keys)}
@@ -1276,6 +1351,6 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         res["n_bright_cluster"], res["n_bright_edge"] = count_zones(
             frames, u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
             grain_diameter_m=grain_diameter_m, background=background,
-            bright_threshold=bright_threshold, surface_row=surface_row, margin_px=margin_px,
-            min_edge_px=min_edge_px)
+            bright_threshold=bright_threshold, surface_row=surface_row,
+            margin_px=zone_margin_px, min_edge_px=min_edge_px)
     return res
