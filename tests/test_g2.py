@@ -401,26 +401,30 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
 
 def test_stencils_reading_the_dark_intruder_are_left_out(paper_triangle):
     """A G^2 stencil that reads the dark intruder (clipped to zero, no noise) is left
-    out with its floor, which takes every pixel as bed; the bed's own noise never trips
-    the test (eight pixels summed, 4 sigma)."""
-    from photoimpact.stages.g2 import G2_PER_NOISE_VARIANCE_CLIPPED, DARK_SUM_SIGMAS
+    out with its floor, which takes every pixel as bed; the bed's own noise does not
+    trip the test (4 sigma: ~3e-5 of its pixels)."""
+    from photoimpact.stages.g2 import (DARK_NOISE_SIGMAS, G2_PER_NOISE_VARIANCE_CLIPPED,
+                                       dark_threshold_map)
     geom = paper_triangle(1.5)
     regs = regions_for_frame(geom, 127.3, 150.2, 0.05, M_PER_PX, GRAIN_M, (584, 256))
     reg = regs["left"]
     rows, cols = union_window({"left": reg}, (584, 256))
     floor = 0.5
     sigma = math.sqrt(floor / G2_PER_NOISE_VARIANCE_CLIPPED)
+    assert dark_threshold_map(np.full((2, 2), floor))[0, 0] == pytest.approx(
+        -DARK_NOISE_SIGMAS * sigma, rel=1e-6)
     rng = np.random.default_rng(3)
     bed = rng.normal(0.0, sigma, (584, 256))
     _, flo, _, _ = region_g2_profile(bed[rows, cols], reg, (rows.start, cols.start),
                                      g2_floor=floor)
-    assert flo.sum() == pytest.approx(floor * reg.n_px)             # noise: nothing out
+    # noise: next to nothing out (a pixel past 4 sigma takes out the eight stencils
+    # around it; one or two such pixels here)
+    assert flo.sum() == pytest.approx(floor * reg.n_px, rel=0.01)
+    c_mid = int(np.median(np.nonzero(reg.mask)[1])) + reg.cols.start
     dark = bed.copy()
-    c_mid = int(np.median(np.nonzero(reg.mask)[1])) + cols.start
     dark[:, :c_mid] = -50.0 * sigma                                 # the intruder, left half
     _, flo_d, _, _ = region_g2_profile(dark[rows, cols], reg, (rows.start, cols.start),
                                        g2_floor=floor)
     mask_cols = np.nonzero(reg.mask)[1] + reg.cols.start
     reads_dark = int(np.count_nonzero(mask_cols - 1 < c_mid))      # a read left of it is dark
     assert flo_d.sum() == pytest.approx(floor * (reg.n_px - reads_dark))
-    assert DARK_SUM_SIGMAS >= 4.0

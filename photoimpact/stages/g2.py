@@ -106,16 +106,15 @@ G2_SUM_VAR_PER_FLOOR2_CLIPPED = 4.6
 #: truth at 3 sigma, 0.95-0.97 at 2 sigma (nose band, true pose, frames with every
 #: chain under 6 N; the s = 0.5 sides 1.02-1.07 and 1.03-1.08).
 DEFAULT_DEAD_ZONE_SIGMAS = 3.0
-#: A G^2 stencil is left out of the profile (its G^2 and its floor) when the sum of the
-#: eight flattened pixels it reads lies more than this many of the sum's noise standard
-#: deviations below the unloaded bed: it reads the dark intruder or its blurred edge,
-#: whose clipped pixels carry no noise, so the floor map (which takes every pixel as
-#: bed) would over-subtract it. On the synthetic stacks such stencils lie within ~3 px
-#: of the outline and gave an unloaded band along a steep side -0.3 N per frame once
-#: the patches below the dead zone were read. The sum of eight pixels makes the test
-#: blind to the bed's own noise (a chance of ~3e-5 at 4 sigma), so it selects nothing
-#: there and adds no bias; a single pixel 2 sigma below would catch 2 % of them.
-DARK_SUM_SIGMAS = 4.0
+#: A flattened pixel more than this many of its noise standard deviations below the
+#: unloaded bed is the dark intruder (or its blurred edge): clipped to zero it carries no
+#: noise, so a G^2 stencil that reads it would have the floor map's noise (which takes
+#: every pixel as bed) over-subtracted. Such stencils are left out of the profile, their
+#: G^2 and their floor. At 4 sigma the bed's own noise marks ~3e-5 of the pixels, so the
+#: test selects nothing there and adds no bias (2 sigma would catch 2 % of the pixels and
+#: leave out the stencils around them, ~15 %, whose clipped G^2 is below average: a net
+#: positive reading on an unloaded bed).
+DARK_NOISE_SIGMAS = 4.0
 #: Mean G^2 of the clipped noise per unit pixel variance (uniform variance): the floor
 #: map's ``sum_w w ((v + v)/2 - v/pi)``, with the stencil's weights.
 G2_PER_NOISE_VARIANCE_CLIPPED = sum(G2_WEIGHTS) * (1.0 - 1.0 / math.pi)
@@ -178,16 +177,17 @@ def g2_image(img: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-             floor_scalar, clip, dark_scale, prof, flo, flo2):
+             floor_scalar, prof, flo, flo2):
     """Sum G^2 of the spans' pixels into 1-px arc bins, with the noise floor per bin.
 
     ``a`` is a window of the frame whose top-left pixel is frame pixel ``(r0, c0)``;
     ``floor`` one whose top-left pixel is ``(fo_r, fo_c)`` (unused when
-    ``floor_scalar`` >= 0, a uniform floor). Returns the total G^2. With ``clip``
-    G^2 is of ``max(flat, 0)``, the positive part taken at each of the stencil's
-    eight reads. With ``dark_scale`` > 0 a stencil whose eight reads sum to less
-    than ``-dark_scale * sqrt(floor)`` (:data:`DARK_SUM_SIGMAS`, :func:`_dark_scale`)
-    reads the dark intruder and is left out, its G^2 and its floor.
+    ``floor_scalar`` >= 0, a uniform floor). Returns the total G^2. The callers take
+    the positive part of ``a`` first when G^2 is of ``max(flat, 0)``
+    (:func:`_kernel_window`): once per pixel rather than at each of the stencil's
+    eight reads (the same values), and mark the dark intruder's pixels NaN
+    (:data:`DARK_NOISE_SIGMAS`): a stencil that reads one has a NaN G^2 and is left
+    out, its G^2 and its floor.
 
     Each span is done in three loops: its pixels' G^2 and their bins (loops over a
     row's contiguous slices, which the compiler vectorises), then the sums into the
@@ -196,7 +196,6 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
     """
     total = 0.0
     gbuf = np.empty(a.shape[1])
-    sbuf = np.empty(a.shape[1])
     bbuf = np.empty(a.shape[1], np.int64)
     for k in range(spans.shape[0]):
         row = spans[k, 0]
@@ -209,16 +208,10 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
         mid = a[i, x0 - 1:x0 + m + 1]
         dn = a[i + 1, x0 - 1:x0 + m + 1]
         for q in range(m):
-            ml, mr, uc, dc = mid[q], mid[q + 2], up[q + 1], dn[q + 1]
-            ul, ur, dl, dr = up[q], up[q + 2], dn[q], dn[q + 2]
-            sbuf[q] = ((ml + mr) + (uc + dc)) + ((ul + ur) + (dl + dr))
-            if clip:
-                ml, mr, uc, dc = max(ml, 0.0), max(mr, 0.0), max(uc, 0.0), max(dc, 0.0)
-                ul, ur, dl, dr = max(ul, 0.0), max(ur, 0.0), max(dl, 0.0), max(dr, 0.0)
-            dh = mr - ml
-            dv = dc - uc
-            e1 = dr - ul
-            e2 = dl - ur
+            dh = mid[q + 2] - mid[q]
+            dv = dn[q + 1] - up[q + 1]
+            e1 = dn[q + 2] - up[q]
+            e2 = dn[q] - up[q + 2]
             gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
         if tip_scale > 0:
             for q in range(m):
@@ -233,12 +226,11 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
                 bbuf[q] = min(max(int(s0 + t * (s1 - s0)), 0), n_bins - 1)
         if floor_scalar >= 0:
             f = floor_scalar
-            dark = -dark_scale * math.sqrt(f) if dark_scale > 0 and f > 0 else -np.inf
             for q in range(m):
-                if sbuf[q] < dark:
-                    continue
                 b = bbuf[q]
                 g = gbuf[q]
+                if not g >= 0:          # NaN: the stencil read the dark intruder
+                    continue
                 total += g
                 prof[b] += g
                 flo[b] += f
@@ -247,11 +239,11 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
             fr = floor[int(row) - fo_r]
             fx0 = ja - fo_c
             for q in range(m):
-                f = float(fr[fx0 + q])
-                if dark_scale > 0 and f > 0 and sbuf[q] < -dark_scale * math.sqrt(f):
-                    continue
                 b = bbuf[q]
                 g = gbuf[q]
+                if not g >= 0:          # NaN: the stencil read the dark intruder
+                    continue
+                f = float(fr[fx0 + q])
                 total += g
                 prof[b] += g
                 flo[b] += f
@@ -495,8 +487,7 @@ def region_g2_profile(flat: np.ndarray, region: Region, origin=(0, 0), *,
     a, fl_arr, fl_scalar = _kernel_window(flat, g2_floor, clip_negative)
     total = _profile(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
                      float(tr), float(scale), n_bins, fl_arr,
-                     int(origin[0]), int(origin[1]), fl_scalar, bool(clip_negative),
-                     _dark_scale(clip_negative), prof, flo, flo2)
+                     int(origin[0]), int(origin[1]), fl_scalar, prof, flo, flo2)
     return prof, flo, flo2, float(total)
 
 
@@ -675,7 +666,7 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
 
 @njit(cache=True, nogil=True)
 def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-                  floor_scalar, clip, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  floor_scalar, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                   peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, normals, out):
     """The whole of :func:`region_forces` for one region, compiled.
 
@@ -687,7 +678,7 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
     total = _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_c,
-                     floor_scalar, clip, dark_scale, prof, flo, flo2)
+                     floor_scalar, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
     nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
@@ -701,8 +692,7 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
 
 
 @njit(cache=True, nogil=True)
-def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, clip, dark_scale,
-                var_per_floor2,
+def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_per_floor2,
                 method, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, dead_zone, knots,
                 coeffs, top_slope, linear, g2_high, normals, apex_arc, left_first, tip_half, out):
     """Forces of the nose band, split into left, right and tip patch by patch, compiled.
@@ -720,8 +710,8 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, clip,
     prof = np.zeros(n_bins)
     flo = np.zeros(n_bins)
     flo2 = np.zeros(n_bins)
-    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, floor, fo_r, fo_c, floor_scalar, clip,
-             dark_scale, prof, flo, flo2)
+    _profile(a, r0, c0, spans, 0.0, 0.0, 0.0, n_bins, floor, fo_r, fo_c, floor_scalar, prof,
+             flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
     # the one-patch method: one patch per section (the bins before, in and after the tip
@@ -811,8 +801,8 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         n_bins = nose.arc_normals.shape[0] + 1     # the whole nose's length, as measure_chunk
         res3 = np.zeros((3, 6))
         _nose_force(a, int(origin[0]), int(origin[1]), _f64(nose.spans), n_bins, fl_arr,
-                    int(origin[0]), int(origin[1]), fl_scalar, bool(clip_negative),
-                    _dark_scale(clip_negative), float(var_per_floor2), code, plen,
+                    int(origin[0]), int(origin[1]), fl_scalar, float(var_per_floor2), code,
+                    plen,
                     float(PATCH_SMOOTH_FRACTION * plen), float(PATCH_MIN_PEAK_SEPARATION * plen),
                     float(PATCH_PEAK_LENGTH * plen), float(PATCH_PEAK_SIGMAS),
                     _dead_zone_code(dead_zone_sigmas, low_end), _f64(conv.knots),
@@ -840,8 +830,7 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         normals = _NO_NORMALS if normals is None else _f64(normals)
         _region_force(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
                       float(tr), float(scale), n_bins, fl_arr, int(origin[0]), int(origin[1]),
-                      fl_scalar, bool(clip_negative), _dark_scale(clip_negative),
-                      float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
+                      fl_scalar, float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
                       float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
                       float(PATCH_PEAK_SIGMAS), _dead_zone_code(dead_zone_sigmas, low_end),
                       _f64(conv.knots),
@@ -868,16 +857,53 @@ def _dead_zone_code(dead_zone_sigmas: float, low_end: str) -> float:
 
 
 def _dark_scale(clip_negative: bool) -> float:
-    """The dark test's factor of ``sqrt(floor)`` on a stencil's eight reads (0: no test).
+    """The dark test's factor of ``sqrt(floor)`` on one pixel (0: no test).
 
     A pixel's noise variance is ``floor / G2_PER_NOISE_VARIANCE_CLIPPED`` (uniform
-    variance), so the eight reads' sum has the standard deviation
-    ``sqrt(8 floor / G2_PER_NOISE_VARIANCE_CLIPPED)``; the test is for clipped G^2,
-    whose floor assumes every pixel is bed.
+    variance); the test is for clipped G^2, whose floor assumes every pixel is bed.
     """
     if not clip_negative:
         return 0.0
-    return DARK_SUM_SIGMAS * math.sqrt(8.0 / G2_PER_NOISE_VARIANCE_CLIPPED)
+    return DARK_NOISE_SIGMAS / math.sqrt(G2_PER_NOISE_VARIANCE_CLIPPED)
+
+
+def dark_threshold_map(g2_floor, clip_negative: bool = CLIP_NEGATIVE) -> np.ndarray:
+    """Per pixel, the flattened level below which a pixel is the dark intruder.
+
+    ``-DARK_NOISE_SIGMAS`` noise standard deviations (:func:`_dark_scale`); ``-inf``
+    where there is no floor or without clipping (no pixel is dark).
+
+    Parameters
+    ----------
+    g2_floor : ndarray (H, W)
+        The noise floor map (:func:`g2_floor_map`).
+    clip_negative : bool
+
+    Returns
+    -------
+    ndarray of float32, shape (H, W)
+    """
+    fl = np.asarray(g2_floor, np.float64)
+    k = _dark_scale(clip_negative)
+    thr = -k * np.sqrt(np.maximum(fl, 0.0))
+    thr[~(thr < 0)] = -np.inf
+    return thr.astype(np.float32)
+
+
+_DARK_CACHE: dict = {}
+
+
+def _dark_map_of(floor: np.ndarray, clip_negative: bool) -> np.ndarray:
+    """:func:`dark_threshold_map` of a run's floor map, made once (the last map kept:
+    a run passes the same floor with every chunk)."""
+    # the same memory (the cache holds the map, so its address is not reused) and shape
+    key = (floor.__array_interface__["data"][0], floor.shape, floor.strides,
+           bool(clip_negative))
+    hit = _DARK_CACHE.get("map")
+    if hit is None or hit[0] != key:
+        hit = (key, floor, _read_only(dark_threshold_map(floor, clip_negative)))
+        _DARK_CACHE["map"] = hit
+    return hit[2]
 
 
 def _kernel_window(flat, g2_floor, clip_negative):
@@ -891,7 +917,12 @@ def _kernel_window(flat, g2_floor, clip_negative):
     """
     a = np.array(flat, np.float64, order="C")
     if clip_negative:
-        a = np.nan_to_num(a, nan=0.0, posinf=np.inf, neginf=-np.inf)
+        # the dark intruder's pixels marked NaN for _profile (DARK_NOISE_SIGMAS)
+        dark = a < np.broadcast_to(dark_threshold_map(np.broadcast_to(g2_floor, a.shape)
+                                                      if np.ndim(g2_floor) == 0 else g2_floor),
+                                   a.shape)
+        a = np.where(a > 0, a, 0.0)       # NaN -> 0 as well, as max(v, 0) in the stencil
+        a[dark] = np.nan
     if np.ndim(g2_floor) == 0:
         fl_arr, fl_scalar = _NO_FLOOR, float(g2_floor)
         if fl_scalar < 0:
@@ -1181,7 +1212,8 @@ def _world_normals(body, cos_t, sin_t):
 @njit(cache=True, nogil=True)
 def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th, nbn,
                   apex_arc, left_first, tip_half, npts, nn, na, has_tip, margin, band, clip,
-                  clip_neg, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                  clip_neg, dark, dark_scalar, var_per_floor2, method, patch_len, smooth_len,
+                  min_sep, peak_len,
                   peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high, out):
     """Regions, flattening and forces of a chunk of frames.
 
@@ -1210,24 +1242,31 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
             hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
             w3 = np.empty((1, hh, ww), np.float32)
             _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, w3)
-            # in float64 (NaN read as 0 when clipping, as max(v, 0)); the stencil takes
-            # the positive part at each read and tests its reads for the dark intruder.
-            # Its vectorised loop must read float64: on float32 input the compiler
-            # narrows the differences of widened values to float32.
+            # in float64, with the positive part taken once per pixel rather than by
+            # each of the stencil's eight reads (the same values: both are exact), and
+            # the dark intruder's pixels NaN (below ``dark``, the map aligned with the
+            # floor's, or ``dark_scalar``; a NaN input is read as 0). The stencil's
+            # vectorised loop must read float64: on float32 input the compiler narrows
+            # the differences of widened values to float32.
             win = np.empty((hh, ww))
             for i in range(hh):
                 src = w3[0, i]
                 dst = win[i]
-                if clip_neg:
+                if clip_neg and floor_scalar < 0:
+                    dm = dark[r0 + i - fo_r, c0 - fo_c:c0 - fo_c + ww]
                     for j in range(ww):
                         v = src[j]
-                        dst[j] = v if v == v else 0.0
+                        dst[j] = v if v > 0 else (np.nan if v < dm[j] else 0.0)
+                elif clip_neg:
+                    for j in range(ww):
+                        v = src[j]
+                        dst[j] = v if v > 0 else (np.nan if v < dark_scalar else 0.0)
                 else:
                     for j in range(ww):
                         dst[j] = src[j]
             res3 = np.zeros((3, 6))
             _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, fo_r, fo_c, floor_scalar,
-                        clip_neg, dark_scale, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
+                        var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
                         peak_sigmas, dead_zone, knots, coeffs, top_slope, linear, g2_high,
                         _world_normals(nbn, c, s), apex_arc, left_first, tip_half, res3)
             fz = 0.0
@@ -1316,9 +1355,14 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         if g2_floor is None or np.ndim(g2_floor) == 0:
             fl_arr = _NO_FLOOR
             fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
+            dk_arr = _NO_FLOOR
+            dk_scalar = (-_dark_scale(clip_negative) * math.sqrt(fl_scalar)
+                         if clip_negative and fl_scalar > 0 else -math.inf)
         else:
             fl_arr = _read_only(g2_floor, np.float32)
             fl_scalar = -1.0
+            dk_arr = _dark_map_of(fl_arr, clip_negative)
+            dk_scalar = -math.inf
         top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
         clip = np.array([top, h - 2, 1, w - 2], np.int64)
         nose = tpl.nose
@@ -1330,7 +1374,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             float(tpl.nose_split[0]), float(tpl.nose_split[1]), float(tpl.nose_split[2]),
             _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), bool(tpl.has_tip),
             float(tpl.margin_px), float(tpl.band_px), clip, bool(clip_negative),
-            float(_dark_scale(clip_negative)),
+            dk_arr, float(dk_scalar),
             float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
             int(code), plen, float(PATCH_SMOOTH_FRACTION * plen),
             float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
