@@ -53,13 +53,18 @@ noise is Poisson-Gaussian, its variance linear in the counts
 (:class:`NoiseModel`, fitted by :func:`fit_noise_model` to frames of a still scene),
 so the floor is a map (:func:`g2_floor_map`): higher on the grains than in the
 gaps between them and under the bright part of the light. :func:`region_forces`
-subtracts the floor of every patch, inverts the curve as an odd function (a
-noise-only patch then averages to zero force) and sets to zero the patches whose
-G^2 is within ``dead_zone_sigmas`` standard deviations of the noise (the summed
-G^2 of white noise over N pixels has variance ``5.125 s^4 N``, from the stencil's
-kernel autocorrelation; about twice that, relative to its mean, when the negative
-values are clipped), which at ~F^4 near zero load would otherwise turn noise into
-force.
+subtracts the floor of every patch and inverts the curve as an odd function. The
+patches whose G^2 is within ``dead_zone_sigmas`` standard deviations of the noise
+(the summed G^2 of white noise over N pixels has variance ``5.125 s^4 N``, from
+the stencil's kernel autocorrelation; about twice that, relative to its mean, when
+the negative values are clipped) are read on the secant from zero to the curve at
+the dead zone's edge (:data:`DEFAULT_LOW_END`): the curve itself, steep at ~F^4
+near zero load, would turn the skewed noise into force, and dropping them would
+lose the weakest chains. The secant is linear in G^2, so the noise's zero mean
+becomes a zero-mean force, provided the floor is right: a stencil that reads the
+dark intruder, whose clipped pixels carry no noise, is left out with its floor
+(:data:`DARK_NOISE_SIGMAS`), and the force band starts 3 px from the outline and
+keeps to the bed (:data:`photoimpact.regions.FORCE_MARGIN_PX`).
 """
 
 from __future__ import annotations
@@ -96,15 +101,13 @@ G2_SUM_VAR_PER_FLOOR2 = G2_SUM_VAR_PER_PX / G2_PER_NOISE_VARIANCE ** 2
 #: to 4.6 (40 x 40 px) (2.0 and 2.2 unclipped, against the formula's 2.28).
 G2_SUM_VAR_PER_FLOOR2_CLIPPED = 4.6
 #: Patches whose floor-subtracted G^2 is within this many noise standard deviations
-#: of zero count as unloaded. The summed G^2 of noise is skewed (a sum of squares):
-#: at 2 sigma, 5 % of noise-only patches lie above and 2.4 % below on the synthetic
-#: bed, a net positive force (+0.08 N per frame on an unloaded 0.5 mm/px bed); at 3
-#: sigma the excess is a tenth of that. Without a dead zone the odd inverse curve,
-#: concave above zero, turns the skewed zero-mean noise into a net negative force.
-#: The price is the weakest chains: a grain under ~0.3 N gives a patch G^2 of ~3
-#: sigma at 0.75 mm/px, so the s = 3 sides (0.2-1 N per chain) read 0.85-0.91 of the
-#: truth at 3 sigma, 0.95-0.97 at 2 sigma (nose band, true pose, frames with every
-#: chain under 6 N; the s = 0.5 sides 1.02-1.07 and 1.03-1.08).
+#: of zero are read by the low end (:data:`DEFAULT_LOW_END`), not by the curve. The
+#: summed G^2 of noise is skewed (a sum of squares), and the odd inverse curve, concave
+#: above zero, turns that zero-mean noise into a net negative force; dropping the
+#: patches instead (the ``"zero"`` low end) leaves, at 2 sigma, +0.08 N per frame on
+#: an unloaded 0.5 mm/px bed (5 % of noise-only patches above, 2.4 % below), at 3 sigma
+#: a tenth of that, but loses a grain under ~0.3 N (a patch G^2 of ~3 sigma at
+#: 0.75 mm/px).
 DEFAULT_DEAD_ZONE_SIGMAS = 3.0
 #: A flattened pixel more than this many of its noise standard deviations below the
 #: unloaded bed is the dark intruder (or its blurred edge): clipped to zero it carries no
