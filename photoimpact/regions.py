@@ -103,6 +103,12 @@ CLUSTER_DEPTH_HALF_WIDTHS = 1.5
 #: outline is offset; sharper corners get a fan of normals (a round join). A miter
 #: of 5 deg overshoots the true offset by 0.1 % of the offset distance.
 MAX_MITER_TURN_RAD = math.radians(5.0)
+#: A strip offset no further than a known distance may join coarser: its turns up to
+#: the angle whose miter (or fan chord) overshoots by this much at that distance [px]
+#: are mitred. The force band (~10-13 px out) then joins turns up to ~15 deg: the
+#: rounded tips' vertices (5-10 deg apart) need no fan, the s = 1.5 band has 19
+#: vertices instead of 49, and the force kernel takes ~6 us (9 %) less per frame.
+MITER_TOLERANCE_PX = 0.12
 #: Chord tolerance [px] when the drawn outline is thinned for the strips (the
 #: outline's sub-pixel vertices are far denser than needed for scan conversion).
 STRIP_TOLERANCE_PX = 0.02
@@ -462,12 +468,24 @@ def _thin(poly: np.ndarray) -> np.ndarray:
     return poly[idx]
 
 
-def _with_round_joins(poly: np.ndarray):
+def _miter_turn_for(offset_px: float) -> float:
+    """Largest turn [rad] mitred for a strip offset up to ``offset_px`` (at least the default).
+
+    A miter of a turn ``a`` overshoots the offset ``d`` by ``d (1 / cos(a / 2) - 1)``,
+    kept within :data:`MITER_TOLERANCE_PX`.
+    """
+    d = max(float(offset_px), 1e-9)
+    turn = 2.0 * math.acos(1.0 / (1.0 + MITER_TOLERANCE_PX / d))
+    return max(MAX_MITER_TURN_RAD, turn)
+
+
+def _with_round_joins(poly: np.ndarray, max_turn_rad: float = MAX_MITER_TURN_RAD):
     """Polyline vertices, per-vertex offset directions and arc lengths, round at sharp turns.
 
     Each vertex gets the miter of its two segments' normals (scaled so the offset
     keeps its distance from both segments); the ends get their segment's normal.
-    Where the normal turns by more than :data:`MAX_MITER_TURN_RAD` the vertex is
+    Where the normal turns by more than ``max_turn_rad`` (default
+    :data:`MAX_MITER_TURN_RAD`) the vertex is
     repeated with unit normals fanning between the two segments' (zero-length
     segments), so large offsets stay round instead of mitred.
 
@@ -482,8 +500,8 @@ def _with_round_joins(poly: np.ndarray):
     for i in range(1, len(poly) - 1):
         a, b = nrm[i - 1], nrm[i]
         turn = math.atan2(a[0] * b[1] - a[1] * b[0], float(a @ b))
-        if abs(turn) > MAX_MITER_TURN_RAD:
-            n_fan = int(math.ceil(abs(turn) / MAX_MITER_TURN_RAD))
+        if abs(turn) > max_turn_rad:
+            n_fan = int(math.ceil(abs(turn) / max_turn_rad))
             ang0 = math.atan2(a[1], a[0])
             for k in range(n_fan + 1):
                 ang = ang0 + turn * k / n_fan
@@ -502,9 +520,9 @@ def _with_round_joins(poly: np.ndarray):
 class _Strip:
     """A piece of the outline (body frame, px) with vertex offset directions."""
 
-    def __init__(self, poly_px: np.ndarray):
+    def __init__(self, poly_px: np.ndarray, max_turn_rad: float = MAX_MITER_TURN_RAD):
         poly_px = _thin(poly_px)
-        pts, normals, arc = _with_round_joins(poly_px)
+        pts, normals, arc = _with_round_joins(poly_px, max_turn_rad)
         self.pts = np.ascontiguousarray(pts, float)
         self.normals = np.ascontiguousarray(normals, float)
         self.arc = np.ascontiguousarray(arc, float)
@@ -695,6 +713,9 @@ class RegionTemplate:
         sec = geom.outline_section
         n_nose = int(np.flatnonzero(sec == SECTION_TAIL)[0])   # the nose segments come first
         self.nose = _Strip(outline[:n_nose + 1])
+        # the force band, offset no further than margin + band: coarser joins
+        self.band = _Strip(outline[:n_nose + 1],
+                           _miter_turn_for(self.margin_px + self.band_px))
         self.sides = {}
         for name, code in (("left", SECTION_LEFT), ("right", SECTION_RIGHT)):
             seg = np.flatnonzero(sec[:n_nose] == code)
@@ -773,9 +794,9 @@ class RegionTemplate:
                 out[name] = Region(name, *res, tip_uv=(tu, tr, TIP_ARC_RADIUS_FRACTION
                                                          * self.tip_radius_px))
             elif name == NOSE_REGION:
-                res = self.nose.spans(*frame, m, m + self.band_px, (0.0, 0.0, 0.0, CIRCLE_NONE),
+                res = self.band.spans(*frame, m, m + self.band_px, (0.0, 0.0, 0.0, CIRCLE_NONE),
                                       clip)
-                out[name] = Region(name, *res, arc_normals=(self.nose.bin_normals, cos_t, sin_t),
+                out[name] = Region(name, *res, arc_normals=(self.band.bin_normals, cos_t, sin_t),
                                    split=self.nose_split)
             elif name in ZONE_REGIONS:
                 depth = self.edge_px if name == "edge" else self.cluster_px

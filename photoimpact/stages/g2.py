@@ -1368,7 +1368,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             dk_scalar = -math.inf
         top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
         clip = np.array([top, h - 2, 1, w - 2], np.int64)
-        nose = tpl.nose
+        nose = tpl.band                  # the force band's strip (its own joins)
         out = np.empty((n, len(keys)))
         _chunk_kernel(
             frames, np.ascontiguousarray(background.static, np.float32),
