@@ -237,3 +237,19 @@ def test_zone_polygon_scan_keeps_exactly_the_quads_pixels(paper_triangle, paper_
         centre_side = np.sum(st.normals * -st.pts, axis=1)      # > 0: towards the centre
         assert st.convex == bool(np.all(centre_side < 0))
     assert strips[0].convex != strips[1].convex
+
+
+def test_force_band_joins_are_coarser_within_the_tolerance(paper_triangle):
+    """The force band's strip mitres the rounded tip's turns (its offset is small), the
+    zones' strip keeps its fans; both stay within the miter tolerance at their offsets."""
+    import math
+    from photoimpact.regions import (MAX_MITER_TURN_RAD, MITER_TOLERANCE_PX, _miter_turn_for,
+                                     region_template)
+    geom = paper_triangle(1.5)
+    tpl = region_template(geom, M_PER_PX, GRAIN_M, 3.0)
+    band_out = tpl.margin_px + tpl.band_px
+    turn = _miter_turn_for(band_out)
+    assert band_out * (1.0 / math.cos(turn / 2.0) - 1.0) == pytest.approx(MITER_TOLERANCE_PX)
+    assert turn > MAX_MITER_TURN_RAD and _miter_turn_for(150.0) == MAX_MITER_TURN_RAD
+    assert len(tpl.band.pts) < len(tpl.nose.pts)
+    np.testing.assert_allclose(tpl.band.arc[-1], tpl.nose.arc[-1])      # the same outline
