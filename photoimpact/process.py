@@ -75,6 +75,8 @@ from .geometry import IntruderGeometry
 from .kinematics import differentiate
 from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local
 from .plan import KINEMATICS_COLUMNS, POSE_COLUMNS, Plan, make_plan
+# the force sections, in the order of the G2 kernel's out-of-range bits (1 << j)
+from .regions import FORCE_REGIONS
 from .scene import Scene
 from .stages import flatten as flatten_stage
 from .stages import pose as pose_stage
@@ -284,10 +286,6 @@ class _Timer:
         for name, b in busy.items():
             part = wall_s * b / total if total > 0 else wall_s / len(busy)
             self.seconds[name] = self.seconds.get(name, 0.0) + part
-
-
-#: The force sections, in the order of the out-of-range bits (``1 << j``).
-SECTIONS = ("left", "right", "tip")
 
 
 def frame_ranges(flags: np.ndarray) -> list[list[int]]:
@@ -620,7 +618,7 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "settings": settings.describe(),
         **({"force_out_of_range_frames": {
             name: frame_ranges(out_of_range & (1 << j) != 0)
-            for j, name in enumerate(SECTIONS) if name in plan.regions}}
+            for j, name in enumerate(FORCE_REGIONS) if name in plan.regions}}
            if regions and plan.runs("forces") else {}),
         "workers": workers,
         "notes": plan.notes,
@@ -864,7 +862,7 @@ class _RegionMeasure:
                         out[j, k] = res[name].force_N
                 if res:
                     out[3, k] = sum(v.fz_up_N for v in res.values())
-                    oor[k] = sum(1 << j for j, name in enumerate(SECTIONS)
+                    oor[k] = sum(1 << j for j, name in enumerate(FORCE_REGIONS)
                                  if name in res and res[name].out_of_range)
             tb = time.perf_counter()
             if self.clusters:
@@ -944,7 +942,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     Only the pixels of the regions placed from each frame's pose are flattened
     and differentiated. Columns are NaN on the frames outside the range or
     without a pose. Also returns, per frame, the sections in which a grain patch lay
-    above the calibrated G2 range (int: bit ``1 << j`` for ``SECTIONS[j]``), and
+    above the calibrated G2 range (int: bit ``1 << j`` for ``FORCE_REGIONS[j]``), and
     with ``text_columns`` (names among the columns, in ``trajectory.csv``'s order)
     those columns as a :class:`JoinedColumns`, formatted by the workers piece by
     piece (None with ``region_stride`` > 1, whose interpolation comes after them).

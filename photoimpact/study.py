@@ -487,19 +487,30 @@ def _reading_by_level(group, truths: dict, columns) -> list:
             for a, b, n in zip(meas, true, count)]
 
 
-def _force_law_of_truth(res, params, truths: dict):
-    """The group's force law fitted to its runs' true depth, speed and acceleration."""
+def _group_with_truth(group, truths: dict, keys=None):
+    """The group with its runs' columns ``keys`` (all, by default) taken from their truth.
+
+    Each run keeps its own frames, stop and other columns; runs without a truth (or
+    without one of ``keys``) are left out. None when no run is left.
+    """
     from dataclasses import replace
 
+    runs = []
+    for run in group.runs:
+        cols = truths.get(run.name)
+        if cols is None or (keys is not None and any(k not in cols for k in keys)):
+            continue
+        taken = cols if keys is None else {k: cols[k] for k in keys}
+        runs.append(replace(run, columns={**run.columns, **taken}))
+    return replace(group, runs=runs) if runs else None
+
+
+def _force_law_of_truth(res, params, truths: dict):
+    """The group's force law fitted to its runs' true depth, speed and acceleration."""
     from .fit.compare import group_force_law
 
-    kin = ("z_m", "vz_m_s", "az_m_s2")
-    runs = [replace(run, columns={**run.columns, **{k: truths[run.name][k] for k in kin}})
-            for run in res.group.runs
-            if run.name in truths and all(k in truths[run.name] for k in kin)]
-    if not runs:
-        return None
-    return group_force_law(replace(res.group, runs=runs), params)
+    group = _group_with_truth(res.group, truths, ("z_m", "vz_m_s", "az_m_s2"))
+    return None if group is None else group_force_law(group, params)
 
 
 def _f_check(law, truths: dict) -> tuple[float, float, int, int, int]:
@@ -566,18 +577,14 @@ def _truths_of_runs(out: Path, group) -> dict:
 
 def _photo_drag_of_truth(res, params, truths: dict) -> tuple[float, float]:
     """Sides' and tip's photoelastic drag of a group fitted to its true chain forces."""
-    from dataclasses import replace
-
     from .fit.compare import group_photo_drag
     from .fit.photodrag import photo_drag_group
 
     # the run's own frames and stop, the truth's forces and motion
-    runs = [replace(run, columns={**run.columns, **truths[run.name]})
-            for run in res.group.runs if run.name in truths]
-    if not runs:
+    group = _group_with_truth(res.group, truths)
+    if group is None:
         return float("nan"), float("nan")
-    photo = photo_drag_group(list(group_photo_drag(replace(res.group, runs=runs), params,
-                                                   res.force_law).values()))
+    photo = photo_drag_group(list(group_photo_drag(group, params, res.force_law).values()))
     return photo.h_side_kg_m, photo.h_tip_kg_m
 
 
@@ -722,8 +729,8 @@ def truth_table(checks: list[TruthCheck]) -> str:
     lines += ["", "The photoelastic reading by true force level: measured over true force of "
               "one section (left and right pooled as the sides), summed over the frames whose "
               "true force falls in the bin (number of section-frames in brackets; frames after "
-              "impact, v > 1 m/s). Weak sections read low (patches near the noise fall in the "
-              "3σ dead zone; G² grows as ~F³ there), saturated ones too."]
+              "impact, v > 1 m/s). Weak sections read low (G² grows as ~F³ near the noise, "
+              "which hides the weakest grains), saturated ones too."]
     lines += ["", "λ+ realised: the same fit applied to each measured trajectory's true tilt "
               "and depth (`truth.csv`), averaged like the measured one (number of trajectories "
               "in brackets). The world's static force grows to several m g late in a run, the "

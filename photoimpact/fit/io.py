@@ -29,6 +29,7 @@ import pandas as pd
 
 from ..errors import InputError
 from ..geometry import IntruderGeometry
+from ..regions import FORCE_REGIONS
 from ..scene import Intruder, Scene, scene_from_dict
 
 TRAJECTORY_FILE = "trajectory.csv"
@@ -88,7 +89,7 @@ class Run:
         """True when every column in ``names`` is present and not all NaN."""
         return all(n in self.columns and np.isfinite(self.columns[n]).any() for n in names)
 
-    def out_of_range(self, sections=("left", "right", "tip")) -> np.ndarray:
+    def out_of_range(self, sections=FORCE_REGIONS) -> np.ndarray:
         """Mask of rows on which a force section was above the calibrated G2 range.
 
         From ``run.json``'s ``force_out_of_range_frames`` (per section, the

@@ -226,7 +226,8 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                    min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S,
                    lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ,
                    min_points: int = DEFAULT_PHOTO_MIN_POINTS, side_out_of_range=None,
-                   tip_out_of_range=None, max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
+                   tip_out_of_range=None,
+                   max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
                    range_window_s: float = OUT_OF_RANGE_WINDOW_S) -> PhotoDragRun:
     """Photoelastic drag coefficients of one trajectory.
 
@@ -325,13 +326,12 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     if tip is not None:
         if not has_tip:
             out.h_tip_kg_m, out.h_tip_err_kg_m = 0.0, 0.0
-        elif int(w_tip.sum()) >= min_points:
-            out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
-            out.tip_max_speed_m_s = float(vz[w_tip].max())
-            out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(vz[w_tip] ** 2,
-                                                                      tip[w_tip])
         else:
             out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
+            if out.tip_n_points >= min_points:
+                out.tip_max_speed_m_s = float(vz[w_tip].max())
+                out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(vz[w_tip] ** 2,
+                                                                          tip[w_tip])
     if side is not None and tip is not None:
         # the whole nose of the upright intruder: the two parts' sum
         out.h_total_kg_m = out.h_side_kg_m + out.h_tip_kg_m

@@ -609,9 +609,9 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
     force as vertical). A patch within ``|dead_zone|`` noise standard deviations of
     zero gives no force when ``dead_zone`` > 0, and the secant's when it is < 0 (the
     line from zero to the curve at the dead zone's edge; :data:`DEFAULT_LOW_END`;
-    :func:`_dead_zone_code` makes the code). Writes ``out[q]``: force, upward component, raw G^2 of the
-    patches, number of patches, out-of-range flag, largest patch G^2 (-inf without a
-    patch).
+    :func:`_dead_zone_code` makes the code). Writes ``out[q]``: force, upward
+    component, raw G^2 of the patches, number of patches, out-of-range flag, largest
+    patch G^2 (-inf without a patch).
     """
     for q in range(out.shape[0]):
         out[q, 0] = 0.0
@@ -833,7 +833,8 @@ def region_forces(flat: np.ndarray, regions: dict, calibration, *, origin=(0, 0)
         normals = _NO_NORMALS if normals is None else _f64(normals)
         _region_force(a, int(origin[0]), int(origin[1]), _f64(region.spans), float(tu),
                       float(tr), float(scale), n_bins, fl_arr, int(origin[0]), int(origin[1]),
-                      fl_scalar, float(var_per_floor2), code, plen, float(PATCH_SMOOTH_FRACTION * plen),
+                      fl_scalar, float(var_per_floor2), code, plen,
+                      float(PATCH_SMOOTH_FRACTION * plen),
                       float(PATCH_MIN_PEAK_SEPARATION * plen), float(PATCH_PEAK_LENGTH * plen),
                       float(PATCH_PEAK_SIGMAS), _dead_zone_code(dead_zone_sigmas, low_end),
                       _f64(conv.knots),
@@ -878,17 +879,17 @@ def dark_threshold_map(g2_floor, clip_negative: bool = CLIP_NEGATIVE) -> np.ndar
 
     Parameters
     ----------
-    g2_floor : ndarray (H, W)
-        The noise floor map (:func:`g2_floor_map`).
+    g2_floor : float or ndarray (H, W)
+        The noise floor, uniform or a map (:func:`g2_floor_map`).
     clip_negative : bool
 
     Returns
     -------
-    ndarray of float32, shape (H, W)
+    ndarray of float32, the shape of ``g2_floor``
     """
     fl = np.asarray(g2_floor, np.float64)
     k = _dark_scale(clip_negative)
-    thr = -k * np.sqrt(np.maximum(fl, 0.0))
+    thr = np.asarray(-k * np.sqrt(np.maximum(fl, 0.0)))
     thr[~(thr < 0)] = -np.inf
     return thr.astype(np.float32)
 
@@ -912,18 +913,15 @@ def _dark_map_of(floor: np.ndarray, clip_negative: bool) -> np.ndarray:
 def _kernel_window(flat, g2_floor, clip_negative):
     """The flattened window, floor array and uniform floor for the kernels.
 
-    The window as a float64 copy (NaN read as 0 with ``clip_negative``, as
-    ``max(v, 0)``): float64 is exact for every input, and the stencil's vectorised
-    loop, given float32, narrows the differences of the widened values to float32.
-    The kernels take the positive part at each read. The floor map is taken as
-    float32 (:func:`g2_floor_map`'s dtype).
+    The window as a float64 copy, its positive part with ``clip_negative`` and the
+    dark intruder's pixels NaN (:func:`dark_threshold_map`): float64 is exact for
+    every input, and the stencil's vectorised loop, given float32, narrows the
+    differences of the widened values to float32. The floor map is taken as float32
+    (:func:`g2_floor_map`'s dtype).
     """
     a = np.array(flat, np.float64, order="C")
     if clip_negative:
-        # the dark intruder's pixels marked NaN for _profile (DARK_NOISE_SIGMAS)
-        dark = a < np.broadcast_to(dark_threshold_map(np.broadcast_to(g2_floor, a.shape)
-                                                      if np.ndim(g2_floor) == 0 else g2_floor),
-                                   a.shape)
+        dark = a < dark_threshold_map(g2_floor)            # a scalar floor broadcasts
         a = np.where(a > 0, a, 0.0)       # NaN -> 0 as well, as max(v, 0) in the stencil
         a[dark] = np.nan
     if np.ndim(g2_floor) == 0:
@@ -1181,8 +1179,8 @@ def frame_forces(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     g2_floor : ndarray (H, W) or float, optional
         Noise floor map (:func:`g2_floor_map`); default 0.
     margin_px : float, optional
-        Gap between outline and regions; default
-        :func:`photoimpact.regions.default_margin_px` of the intruder's appearance.
+        Gap between outline and force band; default
+        :func:`photoimpact.regions.default_force_margin_px` of the intruder's appearance.
     method, dead_zone_sigmas, low_end, clip_negative
         See :func:`region_forces`.
     surface_row : float, optional
@@ -1359,8 +1357,7 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             fl_arr = _NO_FLOOR
             fl_scalar = 0.0 if g2_floor is None else float(g2_floor)
             dk_arr = _NO_FLOOR
-            dk_scalar = (-_dark_scale(clip_negative) * math.sqrt(fl_scalar)
-                         if clip_negative and fl_scalar > 0 else -math.inf)
+            dk_scalar = float(dark_threshold_map(fl_scalar, clip_negative))
         else:
             fl_arr = _read_only(g2_floor, np.float32)
             fl_scalar = -1.0
