@@ -26,7 +26,8 @@ Default cutoff
 which the white position noise (measured from the high-frequency residual by
 :func:`estimate_noise`), differentiated twice through the filter, has an RMS of
 :data:`DEFAULT_ACCEL_NOISE_FRACTION` of the signal's acceleration scale (the
-largest smoothed acceleration). Because the noise power of the second
+largest acceleration of the series smoothed well below the cutoff, so that it is the
+motion's and not the noise's). Because the noise power of the second
 derivative grows as ``f_c^5``, the cutoff depends only on the fifth root of the
 noise and the scale: a factor 2 error in the noise moves it by 15 %. For
 0.1 px of pose noise at 0.5 mm/px, 40 kHz and a peak deceleration of 150 m/s^2
@@ -90,6 +91,11 @@ MIN_END_SAMPLES = 8
 #: Iterations of the cutoff <-> acceleration-scale fixed point (converges fast:
 #: the cutoff moves with the fifth root of the scale).
 CUTOFF_ITERATIONS = 3
+#: The fixed point stops once a step moves the cutoff by less than this fraction.
+#: Each step shrinks the next one ~10x (measured on tracked depths at 40 kHz:
+#: 200 -> 248 -> 239.4 -> 239.3 Hz), so a step under 5 % leaves the cutoff within
+#: ~0.5 % of the fixed point, where the acceleration noise (~f_c^2.5) moves ~1 %.
+CUTOFF_TOLERANCE = 0.05
 #: Normal-consistent MAD factor (1 / Phi^-1(3/4)).
 MAD_TO_SIGMA = 1.482602218505602
 #: Band noise (:func:`band_noise`): smoothing cutoff of the reference, as a fraction
@@ -102,6 +108,11 @@ BAND_LOW_FRACTION = 0.5
 BAND_SEGMENT_PERIODS = 16.0
 #: Band noise: fewest spectral bins across the band for a piece to count.
 BAND_MIN_BINS = 2
+#: Band noise: the band estimate replaces the white one only when it exceeds it by
+#: more than this many of its own standard errors (Welch's mean over m independent
+#: spectral values has a relative error 1/sqrt(m) in power, half that in amplitude;
+#: on white noise the band estimate would otherwise lift the noise by its scatter).
+BAND_EXCESS_SIGMAS = 3.0
 #: Sum of squares of the third-difference stencil (1, -3, 3, -1): var(D^3 e) = 20 var(e).
 THIRD_DIFF_VAR = 20.0
 
@@ -598,7 +609,7 @@ def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     """Filter every piece; returns the smoothed series, derivatives and the end window."""
     sos = _filter(order, cutoff_hz, fps)
     period = fps / cutoff_hz
-    n_fit = max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * period)))
+    n_fit = _end_samples(fps, cutoff_hz)
     n_knot = max(MIN_END_SAMPLES, int(round(KNOT_WINDOW_PERIODS * period)))
     n_pad = max(n_fit, int(math.ceil(PAD_PERIODS * period)))
     n = len(y)
@@ -641,26 +652,49 @@ def band_noise(y, dt, fps, cutoff_hz, runs, order, noise_white) -> float:
         Noise standard deviation (units of y); ``noise_white`` when no piece is long
         enough for the spectrum.
     """
-    from scipy.signal import welch
-
     smooth, _, _, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * cutoff_hz, runs, order,
                              noise_white)
+    band = _band_noise_of(y, smooth, fps, cutoff_hz, runs, noise_white)
+    return band if math.isfinite(band) else noise_white
+
+
+def _band_noise_of(y, smooth, fps, cutoff_hz, runs, noise_white) -> float:
+    """:func:`band_noise` from the series already smoothed at ``BAND_SMOOTH_FRACTION *
+    cutoff_hz``: ``noise_white`` where the band does not exceed it beyond its scatter,
+    NaN when no piece resolves the band."""
+    from scipy.signal import welch
+
     want = int(2 ** math.ceil(math.log2(BAND_SEGMENT_PERIODS * fps / cutoff_hz)))
     num = den = 0.0
+    m = 0          # independent spectral values averaged (bins x disjoint segments)
     for a, b, _ in runs:
         res = (y[a:b] - smooth[a:b])
         res = res[np.isfinite(res)]
-        nper = min(want, int(2 ** math.floor(math.log2(max(len(res), 2) / 2))))
+        # segments as long as the piece allows (down to one): a piece too short for
+        # BAND_SEGMENT_PERIODS still resolves the band with fewer, noisier segments,
+        # and falling back to the white estimate there would drop the noise ~10x at
+        # one cutoff and not the next (measured: the fixed point then jumps 150 -> 430 Hz)
+        nper = min(want, int(2 ** math.floor(math.log2(max(len(res), 2)))))
         if fps / nper > (1.0 - BAND_LOW_FRACTION) * cutoff_hz / BAND_MIN_BINS:
             continue  # too short to resolve the band
         f, p = welch(res, fs=fps, nperseg=nper)
         band = (f >= BAND_LOW_FRACTION * cutoff_hz) & (f <= cutoff_hz)
-        if band.any():
+        if band.sum() >= BAND_MIN_BINS:
             num += float(np.mean(p[band])) * len(res)
             den += len(res)
+            m += int(band.sum()) * max(1, len(res) // nper)
     if den == 0:
+        return float("nan")
+    band_sigma = math.sqrt(num / den * fps / 2.0)
+    if (math.isfinite(noise_white)
+            and band_sigma <= noise_white * (1.0 + BAND_EXCESS_SIGMAS * 0.5 / math.sqrt(m))):
         return noise_white
-    return math.sqrt(num / den * fps / 2.0)
+    return band_sigma
+
+
+def _end_samples(fps: float, cutoff_hz: float) -> int:
+    """Samples in each end fit of a piece filtered at ``cutoff_hz`` (:func:`_apply`)."""
+    return max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * fps / cutoff_hz)))
 
 
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
@@ -752,20 +786,28 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         fc = PILOT_CUTOFF_FRACTION * fps
         scale = float("nan")
         for _ in range(CUTOFF_ITERATIONS):
-            _, _, a2, n_fit = _apply(y, dt, fps, fc, runs, order, noise)
+            # one smoothing serves both: the band noise's reference and the scale, the
+            # largest acceleration of the series smoothed at BAND_SMOOTH_FRACTION * fc
+            # (its noise is 4^2.5 = 32x weaker than at fc, so the scale is the motion's
+            # and does not grow with the noise a higher cutoff lets in)
+            smooth, _, a2, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * fc, runs, order,
+                                      noise)
             interior = np.zeros(n, bool)
+            h = _end_samples(fps, fc) // 2
             for a, b, _ in runs:
-                h = n_fit // 2
                 if b - a > 2 * h + 1:
                     interior[a + h:b - h] = True
                 else:
                     interior[a:b] = True
             vals = np.abs(a2[interior & np.isfinite(a2)])
             scale = float(vals.max()) if len(vals) else float("nan")
-            noise = max(noise_white, band_noise(y, dt, fps, fc, runs, order, noise_white))
+            # where no piece resolves this band, the last band that was resolved (not
+            # the white estimate, which misses the correlated errors the band sees)
+            band = _band_noise_of(y, smooth, fps, fc, runs, noise_white)
+            noise = max(noise_white, band if math.isfinite(band) else noise)
             fc_new = default_cutoff_hz(fps, noise, scale,
                                        accel_noise_fraction=accel_noise_fraction, order=order)
-            if abs(fc_new - fc) <= 0.01 * fc:
+            if abs(fc_new - fc) <= CUTOFF_TOLERANCE * fc:
                 fc = fc_new
                 break
             fc = fc_new

@@ -40,7 +40,8 @@ writes byte for byte what a run on two writes.
 The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s``,
 ``z_stop_m``, ``stages``, ``timings_s``, ``scene``, ``version``) and, for the
 record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
-placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass),
+placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass, one
+cutoff for x, z and theta, chosen on z),
 ``partly_out_frames`` (frames showing the intruder partly out of the frame),
 ``force_out_of_range_frames`` (per force section, ``left``, ``right`` and
 ``tip``: the ``[first, stop)`` runs of frames on which a grain patch of that
@@ -545,10 +546,13 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         z_m = (track.r_px - r_imp) * m_per_px
         breaks = [impact_frame] + ([stop_frame] if stop_frame is not None and
                                    np.isfinite(stop_frame) else [])
-        _, vx, _ = differentiate(t_s, x_m, fps, settings.cutoff_hz, breaks=breaks)
+        # one low-pass for the whole pose, chosen on the depth (the series whose second
+        # derivative the force law reads): vx, vz, az and omega resolve the same times,
+        # and run.json's cutoff_hz describes every derivative column
         _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
                                         return_info=True)
-        _, omega, _ = differentiate(t_s, track.theta_rad, fps, settings.cutoff_hz,
+        _, vx, _ = differentiate(t_s, x_m, fps, info["cutoff_hz"], breaks=breaks)
+        _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["cutoff_hz"],
                                     breaks=breaks)
         z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None
                   and np.isfinite(stop_frame) else float("nan"))
