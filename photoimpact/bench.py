@@ -25,8 +25,16 @@ What one run does
    world's values (``world.json``). The *combined error* is the RMS of each error
    over its target (:data:`TARGETS`, the process and fit issues): 1 means "on
    target on average".
-5. **Pareto front** of (seconds per 1,000 frames, combined error), marked ``*``;
-   the table goes to ``bench.csv``, the plot to ``bench.png``.
+5. **Pareto front** of (seconds per 1,000 frames, combined error), marked ``*``,
+   among the settings that measure every frame. Those that measure the forces and
+   cluster sizes on every n-th frame only (``region_stride``) are marked ``s`` and
+   kept off the front: ``trajectory.csv`` promises a measurement per frame, and
+   theirs interpolates three frames in four. The bench cannot see what that
+   loses, because the synthetic chain forces change smoothly (on the bench stacks
+   0.09 N RMS from frame to frame, against 0.36 N of per-frame measurement noise,
+   so interpolating even lowers the per-frame error), while a real bed's force
+   pulses can rise within a frame. The table goes to ``bench.csv``, the plot to
+   ``bench.png``.
 
 Example
 -------
@@ -255,6 +263,17 @@ def pareto_front(times, errors) -> np.ndarray:
     return front
 
 
+def mark_front(rows) -> None:
+    """Set ``pareto`` on the rows of the front among those that measure every frame
+    (module docstring, step 5); subsampled rows are never on it."""
+    every = [r for r in rows if not r.subsampled]
+    front = pareto_front([r.s_per_kframe() for r in every], [r.combined for r in every])
+    for r in rows:
+        r.pareto = False
+    for r, p in zip(every, front):
+        r.pareto = bool(p)
+
+
 # --------------------------------------------------------------------------- child processes
 
 def _child(job: dict) -> dict:
@@ -425,6 +444,11 @@ class Row:
     pareto: bool = False
     error: str = ""
 
+    @property
+    def subsampled(self) -> bool:
+        """Forces and cluster sizes measured on every n-th frame only (off the front)."""
+        return int(self.settings.get("region_stride", 1)) > 1
+
     def s_per_kframe(self, stage: str | None = None) -> float:
         s = self.wall_s if stage is None else self.seconds.get(stage, float("nan"))
         return 1000.0 * s / self.frames if self.frames else float("nan")
@@ -549,8 +573,12 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
     e = np.array([r.combined for r in rows])
     fig, ax = plt.subplots(figsize=(8.0, 5.5))
     front = np.array([r.pareto for r in rows])
-    ax.scatter(t[~front], e[~front], color="0.55", label="setting")
-    ax.scatter(t[front], e[front], color="C3", label="Pareto front")
+    sub = np.array([r.subsampled for r in rows])
+    ax.scatter(t[~front & ~sub], e[~front & ~sub], color="0.55", label="setting")
+    if sub.any():
+        ax.scatter(t[sub], e[sub], color="0.55", marker="x",
+                   label="forces on every n-th frame (off the front)")
+    ax.scatter(t[front], e[front], color="C3", label="Pareto front (every frame measured)")
     order = np.argsort(t[front])
     ax.plot(t[front][order], e[front][order], color="C3", lw=1)
     for r, ti, ei in zip(rows, t, e):
@@ -610,12 +638,13 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
                 f"{f(e.get('cluster_err_pct'), '5.1f')}")
         if extra:
             line += f" {f(e.get('h0_err_pct'), '5.1f')} {f(e.get('lambda_err_pct'), '5.1f')}"
-        line += f" {f(r.combined, '5.2f')}  {'*' if r.pareto else ''}"
+        line += f" {f(r.combined, '5.2f')}  {'*' if r.pareto else 's' if r.subsampled else ''}"
         lines.append(line)
     lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
                  "from run.json, overlapping ones each counted); cpu: CPU seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
-                 "comb: RMS of error / target; P: Pareto front")
+                 "comb: RMS of error / target; P: Pareto front (*) of the settings that "
+                 "measure every frame; s: forces on every n-th frame only, off the front")
     return "\n".join(lines)
 
 
@@ -728,9 +757,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
-    front = pareto_front([r.s_per_kframe() for r in rows], [r.combined for r in rows])
-    for r, p in zip(rows, front):
-        r.pareto = bool(p)
+    mark_front(rows)
     default = next(r for r in rows if r.name == "default")
     if default.error:
         raise InputError(f"the default setting failed: {default.error}")

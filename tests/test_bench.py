@@ -18,3 +18,23 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, where):
     code = main(["bench", "--out", str(tmp_path / "b"), "--cache", str(tmp_path / "c"), *args])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and where in err[0]
+
+
+def test_front_among_settings_that_measure_every_frame():
+    """A faster row of equal error dominates; a subsampled one is never on the front
+    and does not push the others off it."""
+    from photoimpact.bench import Row, mark_front, pareto_front
+
+    def row(name, wall_s, comb, **settings):
+        r = Row(name, settings, frames=1000, wall_s=wall_s)
+        r.combined = comb
+        return r
+
+    rows = [row("default", 0.10, 0.50), row("slow same", 0.12, 0.50),
+            row("fast worse", 0.08, 0.90), row("every 4th", 0.07, 0.49, region_stride=4),
+            row("slow better", 0.20, 0.30)]
+    mark_front(rows)
+    assert [r.name for r in rows if r.pareto] == ["default", "fast worse", "slow better"]
+    assert rows[3].subsampled and not rows[3].pareto
+    # without the rule, the subsampled row would dominate the default
+    assert not pareto_front([r.wall_s for r in rows], [r.combined for r in rows])[0]
