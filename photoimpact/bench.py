@@ -32,9 +32,10 @@ What one run does
    theirs interpolates three frames in four. The bench cannot see what that
    loses, because the synthetic chain forces change smoothly (on the bench stacks
    0.09 N RMS from frame to frame, against 0.36 N of per-frame measurement noise,
-   so interpolating even lowers the per-frame error), while a real bed's force
-   pulses can rise within a frame. The table goes to ``bench.csv``, the plot to
-   ``bench.png``.
+   so interpolating even lowers the per-frame error), while in a real bed "the force
+   is spatio-temporally highly fluctuating due to intermittent emission of acoustic
+   energy" along the chains (Clark, Petersen & Behringer, Sec. I). The table goes to
+   ``bench.csv``, the plot to ``bench.png``.
 
 Example
 -------
