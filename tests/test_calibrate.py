@@ -168,6 +168,32 @@ def test_bad_input_is_one_line(calibration_set, tmp_path, capsys):
                         m_per_px=M_PER_PX, surface_row=SURFACE_ROW)
 
 
+def test_noise_free_frames_calibrate_like_noisy_ones(calibration_set):
+    """Calibration frames rendered without noise (``synth --no-noise``): the noise model is
+    zero (its fit used to fail on them), and the curve agrees with the noisy frames' over
+    the chains' loads, 0.75-5 N per grain (the grain-to-grain scatter of the 25 grains,
+    ~29 %, is the same on both: same grains and load axes)."""
+    import dataclasses
+    c = calibration_set
+    ren = c["renderer"]
+    quiet = Renderer(H, W, ren.packing, SURFACE_ROW, dataclasses.replace(c["optics"], noise=False),
+                     "dark", seed=5)
+    per_grain = [0.0, 0.0] + list(CALIBRATION_FORCES_N)
+    rng = np.random.default_rng(3)
+    frames = np.stack([quiet.render_calibration(f, rng, c["idx"]) for f in per_grain])
+    photo, rep = fit_calibration(frames, np.array(per_grain) * len(c["idx"]),
+                                 grain_diameter_m=GRAIN_M, m_per_px=M_PER_PX,
+                                 surface_row=SURFACE_ROW)
+    noisy, _ = fit_calibration(c["frames"], c["forces"], grain_diameter_m=GRAIN_M,
+                               m_per_px=M_PER_PX, surface_row=SURFACE_ROW)
+    assert rep.noise.gain == 0.0 and rep.noise.read_var < 0.2
+    assert photo.curve_force_N[0] <= noisy.curve_force_N[0]      # no noise hides the low end
+    for f in (0.7536, 1.1943, 1.8929, 3.0, 4.7547):
+        g_q = photo.curve_g2[photo.curve_force_N.index(f)]
+        g_n = noisy.curve_g2[noisy.curve_force_N.index(f)]
+        assert g_q == pytest.approx(g_n, rel=0.1), f
+
+
 def test_curve_stops_where_g2_stops_rising():
     """A saturated top step (7.5 -> 19 N adding 1.4 % of G2, from a synthetic stack at
     0.5 mm/px) and a noise-level bottom step are left out of the curve; the inverse then

@@ -124,6 +124,22 @@ def test_inverse_calibration_curve():
 
 # ---------------------------------------------------------------------------- noise
 
+def test_noise_model_of_nearly_noise_free_frames():
+    """Frames whose noise is below the counts' step (a noise-free render, quantised): most
+    level bins have a median absolute difference of 0; the model is fitted to the others
+    (it raised a linear-algebra error on their infinite weights) and stays at about the
+    quantisation's variance."""
+    rng = np.random.default_rng(2)
+    base = np.linspace(100.0, 3000.0, 64 * 64).reshape(64, 64)
+    sigma = 0.2                                              # counts, below the step of 1
+    model = fit_noise_model(np.round(base + rng.normal(0.0, sigma, (3, 64, 64))))
+    quantised = sigma ** 2 + 1.0 / 12.0                      # + the rounding's variance
+    assert model.gain == pytest.approx(0.0, abs=1e-3)
+    assert 0.5 * quantised < model.variance(base).mean() < 1.5 * quantised
+    exact = fit_noise_model(np.repeat(base[None], 3, axis=0))   # no noise at all
+    assert (exact.read_var, exact.gain) == (0.0, 0.0)
+
+
 def test_noise_model_and_floor_map():
     """Poisson-Gaussian frames: the model, the floor map and the patch-sum variance."""
     rng = np.random.default_rng(4)

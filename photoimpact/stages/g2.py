@@ -995,9 +995,14 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
         xs.append(float(lv[idx == b].mean()))
         ys.append(float((1.4826 * mad) ** 2 / 2.0))
         ws.append(d.size)
-    if len(xs) < 2:
-        return NoiseModel(float(np.var(dv) / 2.0), 0.0)
     x, y, w = np.array(xs), np.array(ys), np.array(ws, float)
+    # a bin whose median absolute difference is 0 has its noise below the counts' step
+    # (nearly noise-free frames): its relative weight 1/y^2 would be infinite, so it is
+    # left out of the fit (with fewer than two bins left, the plain variance is used)
+    keep = y > 0
+    x, y, w = x[keep], y[keep], w[keep]
+    if len(x) < 2:
+        return NoiseModel(float(np.var(dv) / 2.0), 0.0)
     if np.ptp(x) <= 1e-12 * max(abs(x).max(), 1.0):
         return NoiseModel(float(np.average(y, weights=w)), 0.0)
     # weighted least squares in relative terms (each bin's variance has ~sqrt(2/n) error)
