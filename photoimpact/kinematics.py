@@ -23,8 +23,10 @@ and slope at both ends, so that it does not start up on a slope.
 Default cutoff
 --------------
 :func:`default_cutoff_hz` balances noise against signal: it is the cutoff at
-which the white position noise (measured from the high-frequency residual by
-:func:`estimate_noise`), differentiated twice through the filter, has an RMS of
+which the position noise (the larger of the white estimate of
+:func:`estimate_noise` and the noise at the filter's pass-band edge,
+:func:`band_noise`, where the pose's correlated errors are), differentiated
+twice through the filter, has an RMS of
 :data:`DEFAULT_ACCEL_NOISE_FRACTION` of the signal's acceleration scale (the
 largest acceleration of the series smoothed well below the cutoff, so that it is the
 motion's and not the noise's). Because the noise power of the second
@@ -58,8 +60,12 @@ from scipy import signal
 #: degree-7 polynomials, -80 dB per decade).
 BUTTER_ORDER = 4
 #: Target RMS of the noise part of the second derivative, as a fraction of the
-#: signal's acceleration scale (choice: 2 %, well inside the 5 % az target of issue 4).
-DEFAULT_ACCEL_NOISE_FRACTION = 0.02
+#: signal's acceleration scale. Chosen on synthetic impacts with truth, noise against
+#: the filter's bias: on the bench's four 40 kHz, 0.5 mm/px stacks the az error is
+#: 1.5-2.9 % of the peak at 2 %, 0.5-1.1 % at 1 % and 0.3-0.9 % at 0.5 %, but at 0.5 %
+#: the impact speed of tests/test_kinematics.py's stiff exact trajectory misses its
+#: 0.25 % (the knot windows grow with the cutoff's period).
+DEFAULT_ACCEL_NOISE_FRACTION = 0.01
 #: Lowest cutoff, as a fraction of the frame rate (keeps the filter design well
 #: conditioned for series that are pure noise).
 MIN_CUTOFF_FRACTION = 2.0e-4
@@ -785,7 +791,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         noise_white = noise = estimate_noise(y, breaks)
         fc = PILOT_CUTOFF_FRACTION * fps
         scale = float("nan")
-        for _ in range(CUTOFF_ITERATIONS):
+        for it in range(CUTOFF_ITERATIONS):
             # one smoothing serves both: the band noise's reference and the scale, the
             # largest acceleration of the series smoothed at BAND_SMOOTH_FRACTION * fc
             # (its noise is 4^2.5 = 32x weaker than at fc, so the scale is the motion's
@@ -801,10 +807,15 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                     interior[a:b] = True
             vals = np.abs(a2[interior & np.isfinite(a2)])
             scale = float(vals.max()) if len(vals) else float("nan")
-            # where no piece resolves this band, the last band that was resolved (not
-            # the white estimate, which misses the correlated errors the band sees)
+            # the band noise can only be overestimated: the motion leaks into the
+            # residual, the more the lower the band (at 40 kHz the leak doubles the
+            # pose's true band noise at 200 Hz and makes it ~10x at 100-150 Hz), so the
+            # estimate is the least of the bands measured. Taking each step's afresh
+            # fed the leak back (a lower cutoff, a leakier band, a lower cutoff: the
+            # fixed point did not converge, and gave 90-320 Hz for one intruder).
             band = _band_noise_of(y, smooth, fps, fc, runs, noise_white)
-            noise = max(noise_white, band if math.isfinite(band) else noise)
+            if math.isfinite(band):
+                noise = max(noise_white, band if it == 0 else min(noise, band))
             fc_new = default_cutoff_hz(fps, noise, scale,
                                        accel_noise_fraction=accel_noise_fraction, order=order)
             if abs(fc_new - fc) <= CUTOFF_TOLERANCE * fc:

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from photoimpact.kinematics import (BUTTER_ORDER, default_cutoff_hz, derivative_noise,
-                                    differentiate, estimate_noise)
+from photoimpact.kinematics import (BUTTER_ORDER, DEFAULT_ACCEL_NOISE_FRACTION,
+                                    default_cutoff_hz, derivative_noise, differentiate,
+                                    estimate_noise)
 
 FPS = 40000.0
 M_PER_PX = 5.0e-4
@@ -128,9 +129,10 @@ def test_noise_estimate_and_default_cutoff():
     for sigma in (1e-6, 1e-4):
         est = estimate_noise(y + rng.normal(0, sigma, len(t)))
         assert est == pytest.approx(sigma, rel=0.05)
-    # the documented rule: noise part of a = 2 % of the scale at the default cutoff
+    # the documented rule: the noise part of a is the set fraction of the scale
     fc = default_cutoff_hz(FPS, 5e-5, 200.0)
-    assert derivative_noise(5e-5, fc, FPS, 2, BUTTER_ORDER) == pytest.approx(4.0, rel=1e-6)
+    assert derivative_noise(5e-5, fc, FPS, 2, BUTTER_ORDER) == pytest.approx(
+        DEFAULT_ACCEL_NOISE_FRACTION * 200.0, rel=1e-6)
     assert 100.0 < fc < 400.0
     # measured: the noise of the second derivative of pure noise matches the formula
     noise = rng.normal(0, 1e-4, 40000)

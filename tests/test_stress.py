@@ -98,7 +98,7 @@ def test_millions_of_frames_almost_exact(long_run):
     # the errors are the filtered noise, as predicted, and nothing else
     assert np.sqrt(np.mean(ev[inner] ** 2)) == pytest.approx(sig_v, rel=0.05)
     assert np.sqrt(np.mean(ea[inner] ** 2)) == pytest.approx(sig_a, rel=0.05)
-    # ... which is the default's promise: 2 % of the acceleration scale
+    # ... which is the default's promise: its fraction of the acceleration scale
     a_max = V0_M_S / TAU_S
     assert sig_a == pytest.approx(DEFAULT_ACCEL_NOISE_FRACTION * info["accel_scale"], rel=0.02)
     assert a_max <= info["accel_scale"] <= a_max + MAX_SIGMAS * sig_a
@@ -165,7 +165,7 @@ def test_float32_input_agrees_to_its_quantisation(long_run):
         assert np.abs(d[inner]).max() <= worst
         assert np.abs(d).max() <= 2 * worst                  # the end fits
     # with the default cutoff, the quantisation is measured as noise and beaten down to
-    # the documented 2 % of the acceleration scale
+    # the documented fraction of the acceleration scale
     zs, vs, acc, info = differentiate(r["t"], z32, FPS, return_info=True)
     assert info["noise"] == pytest.approx(q, rel=0.3)
     sig_a = derivative_noise(info["noise"], info["cutoff_hz"], FPS, 2)
