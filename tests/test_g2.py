@@ -444,3 +444,17 @@ def test_stencils_reading_the_dark_intruder_are_left_out(paper_triangle):
     mask_cols = np.nonzero(reg.mask)[1] + reg.cols.start
     reads_dark = int(np.count_nonzero(mask_cols - 1 < c_mid))      # a read left of it is dark
     assert flo_d.sum() == pytest.approx(floor * (reg.n_px - reads_dark))
+
+
+def test_noise_model_counted_medians_are_numpys():
+    """Integer frames take the histogram medians: the same model as np.median's on the
+    same values as floats, bit for bit (odd and even counts, skewed levels)."""
+    from photoimpact.stages.g2 import fit_noise_model
+    rng = np.random.default_rng(11)
+    for n_frames, shape in ((2, (40, 50)), (5, (60, 33)), (16, (90, 64))):
+        level = rng.uniform(50, 3000, shape)
+        frames = rng.poisson(level, (n_frames, *shape)).astype(np.uint16)
+        a = fit_noise_model(frames)
+        b = fit_noise_model(frames.astype(np.float64))
+        assert a == b
+        assert a.gain == pytest.approx(1.0, rel=0.1)     # Poisson: variance = counts

@@ -959,6 +959,62 @@ class NoiseModel:
         return np.maximum(self.read_var + self.gain * np.asarray(counts, float), 0.0)
 
 
+#: Widest span of integer frame differences whose per-bin medians are counted
+#: (:func:`_integer_bin_mads`); wider spans take ``np.median``.
+MAX_COUNTED_SPAN = 1 << 16
+
+
+@njit(cache=True, nogil=True)
+def _bin_histograms(dv, idx, lo, med2, hist):  # pragma: no cover - compiled
+    """Per level bin, the histogram of ``dv - lo`` (``med2`` None) or of ``|2 dv -
+    med2[bin]|`` into ``hist`` (n_bins, span)."""
+    for i in range(dv.shape[0]):
+        for j in range(dv.shape[1]):
+            b = idx[j]
+            if med2.shape[0] == 0:
+                hist[b, dv[i, j] - lo] += 1
+            else:
+                hist[b, abs(2 * dv[i, j] - med2[b])] += 1
+
+
+def _hist_medians(hist: np.ndarray) -> np.ndarray:
+    """Median of each row's counted integers (0, 1, ... span - 1), as ``np.median``
+    gives it (an even count: the mean of the two middle values); NaN for none."""
+    cum = np.cumsum(hist, axis=1)
+    n = cum[:, -1]
+    out = np.full(hist.shape[0], np.nan)
+    for b in np.flatnonzero(n > 0):
+        lo = int(np.searchsorted(cum[b], (n[b] - 1) // 2, side="right"))
+        hi = int(np.searchsorted(cum[b], n[b] // 2, side="right"))
+        out[b] = 0.5 * (lo + hi)
+    return out
+
+
+def _integer_bin_mads(dv: np.ndarray, idx: np.ndarray, n_bins: int) -> np.ndarray | None:
+    """Median absolute deviation of each level bin's integer differences.
+
+    The same numbers as ``np.median(np.abs(d - np.median(d)))`` per bin, from two
+    histograms instead of two partial sorts per bin (written out: numpy has no
+    grouped median). Medians of integers are integers or half-integers, so
+    ``2 |d - m|`` is an integer and the second median is counted exactly too.
+    None when the differences span more than :data:`MAX_COUNTED_SPAN`.
+    """
+    if dv.size == 0:
+        return np.full(n_bins, np.nan)
+    lo, hi = int(dv.min()), int(dv.max())
+    span = hi - lo + 1
+    if 2 * span > MAX_COUNTED_SPAN:
+        return None
+    idx = np.ascontiguousarray(idx, np.int64)
+    hist = np.zeros((n_bins, span), np.int64)
+    _bin_histograms(dv, idx, lo, np.zeros(0, np.int64), hist)
+    med = _hist_medians(hist) + lo
+    med2 = np.rint(2.0 * np.nan_to_num(med)).astype(np.int64)   # exact: 2 m is an integer
+    hist2 = np.zeros((n_bins, 2 * span), np.int64)
+    _bin_histograms(dv, idx, lo, med2, hist2)
+    return _hist_medians(hist2) / 2.0
+
+
 def fit_noise_model(frames, mask=None) -> NoiseModel:
     """Fit the noise variance against the counts from frames of a still scene.
 
@@ -976,25 +1032,35 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
     -------
     NoiseModel
     """
-    a = np.asarray(frames, dtype=np.float64)
+    raw = np.asarray(frames)
+    a = raw.astype(np.float64)
     if a.ndim != 3 or len(a) < 2:
         raise ValueError("fit_noise_model needs at least two frames")
     level = a.mean(axis=0)
-    diffs = a[1:] - a[:-1]
     sel = np.ones(level.shape, bool) if mask is None else np.asarray(mask, bool)
     lv = level[sel]
-    dv = diffs[:, sel]
     edges = np.unique(np.quantile(lv, np.linspace(0, 1, NOISE_FIT_BINS + 1)))
     idx = np.clip(np.searchsorted(edges, lv, side="right") - 1, 0, len(edges) - 2)
+    n_bins = len(edges) - 1
+    if raw.dtype.kind in "iu" and raw.dtype.itemsize <= 4:
+        dv = np.ascontiguousarray(np.diff(raw.astype(np.int64), axis=0)[:, sel])
+        mads = _integer_bin_mads(dv, idx, n_bins)
+    else:
+        dv = (a[1:] - a[:-1])[:, sel]
+        mads = None
+    counts = np.bincount(idx, minlength=n_bins) * dv.shape[0]
     xs, ys, ws = [], [], []
-    for b in range(len(edges) - 1):
-        d = dv[:, idx == b].ravel()
-        if d.size < 50:
+    for b in range(n_bins):
+        if counts[b] < 50:
             continue
-        mad = np.median(np.abs(d - np.median(d)))
+        if mads is None:
+            d = dv[:, idx == b].ravel()
+            mad = np.median(np.abs(d - np.median(d)))
+        else:
+            mad = mads[b]
         xs.append(float(lv[idx == b].mean()))
         ys.append(float((1.4826 * mad) ** 2 / 2.0))
-        ws.append(d.size)
+        ws.append(int(counts[b]))
     x, y, w = np.array(xs), np.array(ys), np.array(ws, float)
     # a bin whose median absolute difference is 0 has its noise below the counts' step
     # (nearly noise-free frames): its relative weight 1/y^2 would be infinite, so it is
@@ -1002,7 +1068,7 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
     keep = y > 0
     x, y, w = x[keep], y[keep], w[keep]
     if len(x) < 2:
-        return NoiseModel(float(np.var(dv) / 2.0), 0.0)
+        return NoiseModel(float(np.var(dv.astype(np.float64)) / 2.0), 0.0)
     if np.ptp(x) <= 1e-12 * max(abs(x).max(), 1.0):
         return NoiseModel(float(np.average(y, weights=w)), 0.0)
     # weighted least squares in relative terms (each bin's variance has ~sqrt(2/n) error)
