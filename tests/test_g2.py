@@ -458,3 +458,10 @@ def test_noise_model_counted_medians_are_numpys():
         b = fit_noise_model(frames.astype(np.float64))
         assert a == b
         assert a.gain == pytest.approx(1.0, rel=0.1)     # Poisson: variance = counts
+
+
+def test_noise_model_of_constant_frames():
+    """No level bin at all (every pixel alike): the plain variance, nothing counted."""
+    from photoimpact.stages.g2 import fit_noise_model
+    model = fit_noise_model(np.full((4, 20, 30), 1000, np.uint16))
+    assert model.read_var == 0.0 and model.gain == 0.0

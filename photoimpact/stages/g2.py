@@ -999,8 +999,10 @@ def _integer_bin_mads(dv: np.ndarray, idx: np.ndarray, n_bins: int) -> np.ndarra
     ``2 |d - m|`` is an integer and the second median is counted exactly too.
     None when the differences span more than :data:`MAX_COUNTED_SPAN`.
     """
-    if dv.size == 0:
-        return np.full(n_bins, np.nan)
+    if dv.size == 0 or n_bins < 1:
+        return np.full(max(n_bins, 0), np.nan)
+    if idx.min() < 0 or idx.max() >= n_bins:     # the compiled loop does not check
+        raise ValueError("level bin index out of range")
     lo, hi = int(dv.min()), int(dv.max())
     span = hi - lo + 1
     if 2 * span > MAX_COUNTED_SPAN:
@@ -1042,13 +1044,14 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
     edges = np.unique(np.quantile(lv, np.linspace(0, 1, NOISE_FIT_BINS + 1)))
     idx = np.clip(np.searchsorted(edges, lv, side="right") - 1, 0, len(edges) - 2)
     n_bins = len(edges) - 1
-    if raw.dtype.kind in "iu" and raw.dtype.itemsize <= 4:
+    if raw.dtype.kind in "iu" and raw.dtype.itemsize <= 4 and n_bins > 0:
         dv = np.ascontiguousarray(np.diff(raw.astype(np.int64), axis=0)[:, sel])
         mads = _integer_bin_mads(dv, idx, n_bins)
     else:
         dv = (a[1:] - a[:-1])[:, sel]
         mads = None
-    counts = np.bincount(idx, minlength=n_bins) * dv.shape[0]
+    counts = (np.bincount(idx, minlength=n_bins) * dv.shape[0] if n_bins > 0
+              else np.zeros(0, np.int64))
     xs, ys, ws = [], [], []
     for b in range(n_bins):
         if counts[b] < 50:
