@@ -1,9 +1,11 @@
 """Calibration of G^2 against force from frames of grains under known loads.
 
 Input: a stack whose first frame(s) show the bed unloaded (force 0) and whose
-other frames each show the same ``n`` isolated grains all under one diametral
-load ``F``; the loads (``force_N = n F`` per frame) are given in a CSV
-(SPEC.md, ``photoimpact calibrate``).
+other frames each show the same ``n`` grains all carrying one load ``F``: isolated
+grains under a diametral load, or short force chains of grains in contact in the
+bed, each grain loaded along its chain (the lab calibrates in situ); the loads
+(``force_N = n F`` per frame) are given in a CSV (SPEC.md, ``photoimpact
+calibrate``).
 
 Method
 ------
@@ -11,12 +13,17 @@ Method
    the unloaded scene the mean of the unloaded frames and the illumination
    fitted to them (:func:`photoimpact.stages.flatten.estimate_background`), so
    G^2 has the same units here and in the impact frames.
-2. **Grains.** The loaded grains are the blobs of the per-pixel maximum over the
-   loaded frames of the smoothed flattened signal (the unloaded bed gives zero
-   plus noise there), kept when their area is that of a grain (the scene's
-   ``grain_diameter_m``) within a factor :data:`GRAIN_AREA_RANGE`; ``n`` is their
-   number, and each gets a disk patch of its radius plus :data:`PATCH_HALO_PX`
-   (the optics' blur and the stencil).
+2. **Grains.** The loaded grains are in the blobs of the per-pixel maximum over
+   the loaded frames of the smoothed flattened signal (the unloaded bed gives zero
+   plus noise there). A blob holds one grain, or a chain of grains in contact:
+   its grains are found in the unloaded frame (dim disks on darker gaps), as the
+   maxima of the distance to the gaps (:func:`grain_centres`), and each grain
+   takes the blob's pixels of least power distance to its centre (cut at the
+   contacts: one grain per patch, as the force band's patches). A blob is kept when its area
+   per grain is that of a grain (the scene's ``grain_diameter_m``) within a factor
+   :data:`GRAIN_AREA_RANGE`; ``n`` is the number of grains, and each gets a patch
+   of its radius plus :data:`PATCH_HALO_PX` (the optics' blur and the stencil),
+   shared with its chain neighbours at the nearer centre.
 3. **Noise floor.** A Poisson-Gaussian noise model (variance linear in the
    counts, :func:`photoimpact.stages.g2.fit_noise_model`) fitted to the
    frame-to-frame differences away from the grains gives the G^2 floor map of the
@@ -60,6 +67,35 @@ DETECT_NOISE_SIGMAS = 6.0
 DETECT_PEAK_FRACTION = 0.15
 #: A blob is a grain when its area is within this factor of a mean grain's.
 GRAIN_AREA_RANGE = (0.25, 2.5)
+#: Grain centres are found on the unloaded frame upsampled (bicubic) by the smallest
+#: integer factor that gives at least this many pixels per grain diameter: at 5-7 px
+#: per grain the necks between grains in contact are a pixel or less and the distance
+#: map merges them (synthetic calibration chains of 3 grains: 82 of 87 grains found at
+#: 1 mm/px and 99 of 99 at 0.75 mm/px, against 75 and 96 without).
+STATIC_UPSAMPLE_GRAIN_PX = 16.0
+#: Grain centres: the distance to the gaps in the unloaded frame is smoothed by a
+#: Gaussian of this sigma [px] (it breaks ties between pixels at the same distance) ...
+STATIC_SMOOTH_PX = 1.0
+#: ... and its maxima are the highest points within this many grain diameters ...
+STATIC_PEAK_RADIUS_GRAINS = 0.35
+#: ... and maxima closer than this many grain diameters are one grain's (the higher is
+#: kept): the centres of two small grains in contact are 0.79 of a mean diameter apart
+#: (4.3 mm grains in a bed of mean 5.2 mm, 5 % overlap at most, photoimpact.synth.bed).
+STATIC_MIN_SEPARATION_GRAINS = 0.6
+#: A connected part of a chain's blob larger than this fraction of a grain's area that
+#: lies farther than :data:`UNCOVERED_RIM_PX` beyond the rim of every grain found in it
+#: is a grain whose centre was not found (two grains in contact with one maximum), and
+#: is counted as one (with it: 86 of 87 at 1 mm/px, none counted twice) ...
+UNCOVERED_MAX_GRAINS = 0.3
+#: ... the blob's reach beyond a grain's rim [px]: the detection's smoothing and the
+#: optics' blur ...
+UNCOVERED_RIM_PX = 1.5
+#: ... a grain's rim for this test at least this many mean diameters from its centre
+#: (the distance map of a grain whose rim blurs into a neighbour's can fall short of
+#: its radius; the small grains are 0.83 of the mean diameter) ...
+MIN_RADIUS_GRAINS = 0.4
+#: ... and at most this many grains added per blob.
+MAX_ADDED_GRAINS = 4
 #: Patch radius beyond the grain's radius [px]: the optics' blur (~0.6 px sigma,
 #: 3 sigma) and the stencil's one-pixel reach.
 PATCH_HALO_PX = 2.5
@@ -198,9 +234,90 @@ def _trim_flat_ends(curve_g: np.ndarray, curve_f: np.ndarray):
     return curve_g[lo:hi + 1], curve_f[lo:hi + 1], len(curve_g) - 1 - hi, lo
 
 
+def grain_centres(static_flat: np.ndarray, mask: np.ndarray, grain_px: float,
+                  surface_row: float | None = None):
+    """Centres of the bed's grains inside a mask, from the unloaded frame.
+
+    Unloaded grains are dim disks on darker gaps. The grains are the pixels above
+    Otsu's threshold between the two levels (over the bed below the surface), and
+    each grain's centre is a maximum of their distance to the nearest gap: it does
+    not depend on the grain's own level (grains leak different amounts of light),
+    and grains in contact touch over a neck much narrower than a grain. The
+    distance map is smoothed by :data:`STATIC_SMOOTH_PX` (ties between pixels at
+    the same distance) and its maxima are the points that are the highest within
+    :data:`STATIC_PEAK_RADIUS_GRAINS` diameters (and :data:`STATIC_MIN_SEPARATION_GRAINS`
+    from a higher maximum). Frames with fewer than
+    :data:`STATIC_UPSAMPLE_GRAIN_PX` pixels per grain are upsampled first.
+
+    Parameters
+    ----------
+    static_flat : ndarray, shape (H, W)
+        Unloaded frame above the black level, divided by the illumination.
+    mask : ndarray of bool, shape (H, W)
+        Where to look.
+    grain_px : float
+        Mean grain diameter [px].
+    surface_row : float, optional
+        Bed surface row: the threshold is found below it.
+
+    Returns
+    -------
+    centres : ndarray (n, 2)
+        (u, r) of each centre [px].
+    radii : ndarray (n,)
+        Distance from each centre to the nearest gap [px], about the grain's radius
+        (the threshold halfway between the levels puts the blurred rim where it is).
+    """
+    import cv2
+
+    f = max(1, int(math.ceil(STATIC_UPSAMPLE_GRAIN_PX / grain_px - 1e-9)))
+    if f > 1:
+        # the same on the frame upsampled f times (bicubic), back to frame pixels
+        # (pixel centres at integers: x = (x_up + 1/2) / f - 1/2)
+        h, w = static_flat.shape
+        up = cv2.resize(np.asarray(static_flat, np.float32), (w * f, h * f),
+                        interpolation=cv2.INTER_CUBIC)
+        m_up = cv2.resize(np.asarray(mask, np.uint8), (w * f, h * f),
+                          interpolation=cv2.INTER_NEAREST) > 0
+        c, r = _grain_centres(up, m_up, grain_px * f,
+                              None if surface_row is None else (surface_row + 0.5) * f - 0.5)
+        return (c + 0.5) / f - 0.5, r / f
+    return _grain_centres(static_flat, mask, grain_px, surface_row)
+
+
+def _grain_centres(static_flat, mask, grain_px, surface_row):
+    """:func:`grain_centres` at the frame's own resolution."""
+    from skimage.filters import threshold_otsu
+
+    bed = static_flat[int(math.ceil(surface_row)) + 1:] if surface_row is not None \
+        else static_flat
+    grains = static_flat > threshold_otsu(bed[np.isfinite(bed)])
+    edt = ndimage.distance_transform_edt(grains)
+    dist = ndimage.gaussian_filter(edt, STATIC_SMOOTH_PX)
+    rad = max(STATIC_PEAK_RADIUS_GRAINS * grain_px, 1.0)
+    k = int(math.floor(rad))
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    peak = (dist == ndimage.maximum_filter(dist, footprint=(yy * yy + xx * xx <= rad * rad)))
+    lab, n = ndimage.label(peak & mask & grains)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    idx = np.arange(1, n + 1)
+    uv = np.array(ndimage.center_of_mass(np.ones_like(dist), lab, idx)).reshape(-1, 2)[:, ::-1]
+    top = np.asarray(ndimage.maximum(dist, lab, idx), float)
+    # two maxima closer than two grains in contact can be are one grain: the higher stays
+    sep = STATIC_MIN_SEPARATION_GRAINS * grain_px
+    kept: list[int] = []
+    for i in np.argsort(-top, kind="stable"):
+        if not kept or np.min(np.hypot(*(uv[kept] - uv[i]).T)) >= sep:
+            kept.append(int(i))
+    kept = np.sort(np.array(kept, np.int64))
+    return uv[kept].copy(), np.asarray(ndimage.maximum(edt, lab, idx[kept]), float)
+
+
 def find_loaded_grains(flat_loaded: np.ndarray, grain_px: float, noise_sigma: float,
-                       surface_row: float | None = None):
-    """Blobs of loaded grains in flattened calibration frames.
+                       surface_row: float | None = None,
+                       static_flat: np.ndarray | None = None):
+    """Loaded grains (isolated, or in short chains) in flattened calibration frames.
 
     Parameters
     ----------
@@ -212,13 +329,16 @@ def find_loaded_grains(flat_loaded: np.ndarray, grain_px: float, noise_sigma: fl
         Noise standard deviation of one flattened frame.
     surface_row : float, optional
         Blobs above the bed surface are ignored.
+    static_flat : ndarray, shape (H, W), optional
+        Unloaded frame divided by the illumination: the grains of a blob are its
+        maxima (:func:`grain_centres`). Without it every blob is one grain.
 
     Returns
     -------
     centres : ndarray (n, 2)
         (u, r) of each grain [px].
     radii : ndarray (n,)
-        Radius from the blob's area [px].
+        Radius from the grain's share of its blob's area [px].
     """
     sig = max(DETECT_SMOOTH_GRAINS * grain_px, 0.5)
     peak = np.max([ndimage.gaussian_filter(f.astype(np.float64), sig) for f in flat_loaded],
@@ -229,18 +349,70 @@ def find_loaded_grains(flat_loaded: np.ndarray, grain_px: float, noise_sigma: fl
     lab, n = ndimage.label(peak > thr)
     if n == 0:
         return np.zeros((0, 2)), np.zeros(0)
-    idx = np.arange(1, n + 1)
-    area = ndimage.sum(np.ones_like(peak), lab, idx)
-    com = np.array(ndimage.center_of_mass(np.clip(peak, 0, None), lab, idx))  # (row, col)
     grain_area = math.pi * (grain_px / 2.0) ** 2
-    ok = (area >= GRAIN_AREA_RANGE[0] * grain_area) & (area <= GRAIN_AREA_RANGE[1] * grain_area)
     h, w = peak.shape
-    r_eq = np.sqrt(area / math.pi)
-    ok &= (com[:, 0] - r_eq > 2) & (com[:, 0] + r_eq < h - 3) & (com[:, 1] - r_eq > 2) \
-        & (com[:, 1] + r_eq < w - 3)
-    if surface_row is not None:
-        ok &= com[:, 0] > surface_row
-    return com[ok][:, ::-1].copy(), r_eq[ok]
+    tops, top_r = (grain_centres(static_flat, lab > 0, grain_px, surface_row)
+                   if static_flat is not None else (np.zeros((0, 2)), np.zeros(0)))
+    top_lab = (lab[np.round(tops[:, 1]).astype(int), np.round(tops[:, 0]).astype(int)]
+               if len(tops) else np.zeros(0, np.int64))
+    centres, radii = [], []
+    for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+        blob = lab[sl] == k
+        area = float(blob.sum())
+        rr, cc = np.nonzero(blob)
+        rr = rr + sl[0].start
+        cc = cc + sl[1].start
+        mine = tops[top_lab == k]
+        if len(mine) == 0:      # one grain: the blob's light-weighted centre
+            wts = np.clip(peak[rr, cc], 0, None)
+            mine = np.array([[np.sum(wts * cc) / wts.sum(), np.sum(wts * rr) / wts.sum()]])
+            r_eq = np.array([math.sqrt(area / math.pi)])
+        else:
+            r_top = top_r[top_lab == k]
+            # blob pixels beyond the rim of every grain found (plus the blob's own
+            # blur) belong to a grain whose centre was not found (at a few px per
+            # grain, two grains in contact can show one maximum): each such patch of
+            # more than UNCOVERED_MAX_GRAINS of a grain adds a grain at its centroid
+            for _ in range(MAX_ADDED_GRAINS):
+                dist = np.hypot(cc[:, None] - mine[None, :, 0], rr[:, None] - mine[None, :, 1])
+                rim = np.maximum(r_top, MIN_RADIUS_GRAINS * grain_px) + UNCOVERED_RIM_PX
+                far = np.all(dist > rim[None, :], axis=1)
+                if far.sum() <= UNCOVERED_MAX_GRAINS * grain_area:
+                    break
+                img = np.zeros(blob.shape, bool)
+                img[rr[far] - sl[0].start, cc[far] - sl[1].start] = True
+                flab, _ = ndimage.label(img)
+                sizes = np.bincount(flab.ravel())[1:]
+                big = int(np.argmax(sizes)) + 1
+                if sizes[big - 1] <= UNCOVERED_MAX_GRAINS * grain_area:
+                    break
+                fr_, fc_ = np.nonzero(flab == big)
+                mine = np.vstack([mine, [[fc_.mean() + sl[1].start, fr_.mean() + sl[0].start]]])
+                r_top = np.append(r_top, 0.5 * grain_px)
+            # each grain's share of the blob: the pixels of least power distance
+            # d^2 - r^2 (r from the unloaded frame), cut at the contacts
+            d2 = ((cc[:, None] - mine[None, :, 0]) ** 2 + (rr[:, None] - mine[None, :, 1]) ** 2
+                  - r_top[None, :] ** 2)
+            near = np.argmin(d2, axis=1)
+            share = np.bincount(near, minlength=len(mine)).astype(float)
+            if np.any(share == 0):
+                continue
+            r_eq = np.sqrt(share / math.pi)
+        per = area / len(mine)
+        if not (GRAIN_AREA_RANGE[0] * grain_area <= per <= GRAIN_AREA_RANGE[1] * grain_area):
+            continue
+        u, r = mine[:, 0], mine[:, 1]
+        inside = np.all((r - r_eq > 2) & (r + r_eq < h - 3) & (u - r_eq > 2)
+                        & (u + r_eq < w - 3))
+        if surface_row is not None:
+            inside &= bool(np.all(r > surface_row))
+        if not inside:
+            continue
+        centres.append(mine)
+        radii.append(r_eq)
+    if not centres:
+        return np.zeros((0, 2)), np.zeros(0)
+    return np.concatenate(centres), np.concatenate(radii)
 
 
 def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: float,
@@ -309,23 +481,27 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
     # (the loaded grains are a small fraction of the pixels)
     d = np.diff(flats[0], axis=1)
     noise = float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
-    centres, radii = find_loaded_grains(flats, grain_px, noise, surface_row)
+    centres, radii = find_loaded_grains(flats, grain_px, noise, surface_row,
+                                        static_flat=(static - bg.black_level) * inv)
     if len(radii) == 0:
         raise InputError(f"{source}: no loaded grain found in the calibration frames")
     h, w = static.shape
     rr, cc = np.mgrid[0:h, 0:w]
     patch_r = radii + PATCH_HALO_PX
     # one label image: each pixel to its grain's patch (patches of isolated grains
-    # do not overlap; where they would, the nearer centre wins)
+    # do not overlap; those of grains in contact along a chain do, and the pixel goes
+    # to the patch of least power distance d^2 - radius^2: the patches are cut at the
+    # contacts also between a small and a large grain)
     dist = np.full((h, w), np.inf)
     label = np.full((h, w), -1, np.int64)
     for i, ((u, r), pr) in enumerate(zip(centres, patch_r)):
         r0, r1 = max(int(r - pr) - 1, 0), min(int(r + pr) + 2, h)
         c0, c1 = max(int(u - pr) - 1, 0), min(int(u + pr) + 2, w)
         dd = np.hypot(rr[r0:r1, c0:c1] - r, cc[r0:r1, c0:c1] - u)
+        power = dd * dd - pr * pr
         sub_d, sub_l = dist[r0:r1, c0:c1], label[r0:r1, c0:c1]
-        take = (dd <= pr) & (dd < sub_d)
-        sub_d[take] = dd[take]
+        take = (dd <= pr) & (power < sub_d)
+        sub_d[take] = power[take]
         sub_l[take] = i
     clear = np.ones((h, w), bool)
     for (u, r), pr in zip(centres, patch_r):

@@ -26,12 +26,13 @@ H, W = 240, 256
 
 @pytest.fixture(scope="module")
 def calibration_set(tmp_path_factory):
-    """Calibration frames as the synth driver makes them (2 unloaded, 16 loads)."""
+    """Calibration frames as the synth driver makes them (2 unloaded, 16 loads; short
+    force chains in the bed)."""
     rng = np.random.default_rng(11)
     packing = make_packing(W, H, SURFACE_ROW, M_PER_PX, rng)
     optics = Optics.for_scale(M_PER_PX)
     ren = Renderer(H, W, packing, SURFACE_ROW, optics, "dark", seed=5)
-    idx = ren.calibration_grains()
+    idx = ren.calibration_chains()
     per_grain = [0.0, 0.0] + list(CALIBRATION_FORCES_N)
     frames = np.stack([ren.render_calibration(f, rng, idx) for f in per_grain])
     forces = np.array(per_grain) * len(idx)
@@ -70,7 +71,7 @@ def test_curve_recovers_the_renderers_grain_response(calibration_set):
     photo, rep = fit_calibration(c["frames"], c["forces"], grain_diameter_m=GRAIN_M,
                                  m_per_px=M_PER_PX, surface_row=SURFACE_ROW)
     assert rep.n_grains == len(c["idx"])
-    radii = c["renderer"].packing.radii_px[c["idx"]]
+    radii = c["renderer"].packing.radii_px[c["idx"].grain_idx]
     assert np.allclose(np.sort(rep.grain_radius_px), np.sort(radii), atol=1.0)
     # the curve: increasing, saturating, over the impact's range
     g, f = np.array(photo.curve_g2), np.array(photo.curve_force_N)
@@ -83,7 +84,7 @@ def test_curve_recovers_the_renderers_grain_response(calibration_set):
     o = c["optics"]
     ref = 0.5 * (photo_only_curve(o, 4.3, f, o.grain_dn) + photo_only_curve(o, 6.0, f, o.grain_dn))
     bg = estimate_background(c["frames"][:2], surface_row=SURFACE_ROW, min_pre_frames=1)
-    cu, cr = np.round(c["renderer"].packing.centers_px[c["idx"]]).astype(int).T
+    cu, cr = np.round(c["renderer"].packing.centers_px[c["idx"].grain_idx]).astype(int).T
     units = np.mean((o.grain_dn * c["renderer"].illumination[cr, cu]
                      / bg.illumination[cr, cu]) ** 2)
     ratio = g / (ref * units)
@@ -171,8 +172,8 @@ def test_bad_input_is_one_line(calibration_set, tmp_path, capsys):
 def test_noise_free_frames_calibrate_like_noisy_ones(calibration_set):
     """Calibration frames rendered without noise (``synth --no-noise``): the noise model is
     zero (its fit used to fail on them), and the curve agrees with the noisy frames' over
-    the chains' loads, 0.75-5 N per grain (the grain-to-grain scatter of the 25 grains,
-    ~29 %, is the same on both: same grains and load axes)."""
+    the chains' loads, 0.75-5 N per grain (the grain-to-grain scatter of the 39 grains
+    of the 13 calibration chains is the same on both: same grains and load axes)."""
     import dataclasses
     c = calibration_set
     ren = c["renderer"]
@@ -189,8 +190,10 @@ def test_noise_free_frames_calibrate_like_noisy_ones(calibration_set):
     assert rep.noise.gain == 0.0 and rep.noise.read_var < 0.2
     assert photo.curve_force_N[0] <= noisy.curve_force_N[0]      # no noise hides the low end
     for f in (0.7536, 1.1943, 1.8929, 3.0, 4.7547):
-        g_q = photo.curve_g2[photo.curve_force_N.index(f)]
-        g_n = noisy.curve_g2[noisy.curve_force_N.index(f)]
+        assert np.min(np.abs(np.array(photo.curve_force_N) - f)) < 1e-9
+        assert np.min(np.abs(np.array(noisy.curve_force_N) - f)) < 1e-9
+        g_q = photo.curve_g2[int(np.argmin(np.abs(np.array(photo.curve_force_N) - f)))]
+        g_n = noisy.curve_g2[int(np.argmin(np.abs(np.array(noisy.curve_force_N) - f)))]
         assert g_q == pytest.approx(g_n, rel=0.1), f
 
 
@@ -213,3 +216,23 @@ def test_curve_stops_where_g2_stops_rising():
     assert 7.536 < conv.force(767.2) < 8.0
     # a curve rising everywhere is kept whole
     assert _trim_flat_ends(cg, cf)[2:] == (0, 0)
+
+
+@pytest.mark.parametrize("m_per_px", [7.5e-4, 1.0e-3])
+def test_grains_of_calibration_chains_counted_at_coarse_scales(m_per_px):
+    """At 5-7 px per grain the grains of a chain touch over necks of a pixel or less; the
+    per-grain load (the frame's total over the grains counted) must still be the load
+    each grain carries: a miscounted chain is left out rather than kept (on these frames
+    at most one grain in ~60 is miscounted, 2 %; without the checks 6 % at 1 mm/px)."""
+    h, w, surface = 200, 200, 20.0
+    rng = np.random.default_rng(17)
+    packing = make_packing(w, h, surface, m_per_px, rng)
+    ren = Renderer(h, w, packing, surface, Optics.for_scale(m_per_px), "dark", seed=8)
+    chains = ren.calibration_chains()
+    per_grain = [0.0, 0.0] + list(CALIBRATION_FORCES_N)
+    frames = np.stack([ren.render_calibration(f, rng, chains) for f in per_grain])
+    photo, rep = fit_calibration(frames, np.array(per_grain) * len(chains),
+                                 grain_diameter_m=GRAIN_M, m_per_px=m_per_px,
+                                 surface_row=surface)
+    assert rep.n_grains >= 0.6 * len(chains)
+    np.testing.assert_allclose(rep.force_per_grain_N, CALIBRATION_FORCES_N, rtol=0.02)

@@ -358,18 +358,36 @@ def test_illumination_uneven_and_smooth():
 # ---------------------------------------------------------------------------
 # calibration frames and TIFF stacks
 
-def test_calibration_grains_isolated_both_sizes_and_loaded():
+def test_calibration_chains_straight_separated_both_sizes_and_loaded():
+    """Calibration loads are carried by short straight chains of grains in contact, every
+    grain loaded along the chain (end grains too, as inside a longer chain), the chains
+    apart from each other, and the light only on their grains."""
+    from photoimpact.synth.render import CALIBRATION_CHAIN_GRAINS, CALIBRATION_CHAIN_MIN_COS
     packing = make_packing(584, 256, 60.0, M_PER_PX, np.random.default_rng(2))
     optics = Optics(noise=False)
     renderer = Renderer(256, 584, packing, 60.0, optics, "dark", seed=5)
-    idx = renderer.calibration_grains()
+    ch = renderer.calibration_chains()
+    idx = ch.grain_idx
     c, r = packing.centers_px[idx], packing.radii_px[idx]
-    assert len(idx) >= 20
+    n_chains = ch.chain.max() + 1
+    assert n_chains >= 12 and len(idx) == CALIBRATION_CHAIN_GRAINS * n_chains
+    assert len(np.unique(idx)) == len(idx)
     small = r < r.mean()
-    assert 0.35 < small.mean() < 0.65
+    assert 0.3 < small.mean() < 0.7
+    for k in range(n_chains):
+        g = idx[ch.chain == k]
+        a = ch.load_angle_rad[ch.chain == k]
+        for i, j in zip(g[:-1], g[1:]):
+            assert j in packing.neighbours(i)                   # grains in contact
+        step = np.diff(packing.centers_px[g], axis=0)
+        step /= np.hypot(*step.T)[:, None]
+        axis = step.mean(axis=0) / np.hypot(*step.mean(axis=0))
+        assert np.all(step @ axis >= CALIBRATION_CHAIN_MIN_COS)  # straight
+        # every load axis along the chain (within 35 deg), the end grains' included
+        assert np.all(np.abs(np.cos(a) * axis[0] + np.sin(a) * axis[1]) > math.cos(0.61))
+    other = ch.chain[:, None] != ch.chain[None]
     gaps = np.hypot(*(c[:, None] - c[None]).transpose(2, 0, 1)) - r[:, None] - r[None]
-    np.fill_diagonal(gaps, np.inf)
-    assert gaps.min() >= 2.0 * 2 * packing.radii_px.max() - 1e-9
+    assert gaps[other].min() >= 2.0 * 2 * packing.radii_px.max() - 1e-9
     assert np.all(c[:, 1] - r > 60.0)
     unloaded = renderer.render_calibration(0.0, np.random.default_rng(1)).astype(float)
     loaded = renderer.render_calibration(3.0, np.random.default_rng(1)).astype(float)

@@ -236,6 +236,49 @@ def _chain_kernel(indptr, indices, centers, hidden, candidates, cu, cr, nu, nr, 
     return grains, angles, n
 
 
+def walk_chain(packing: Packing, start: int, axis, n_grains: int, hidden: np.ndarray,
+               min_cos: float, kappa: float, uniforms: np.ndarray):
+    """A chain of grains in contact from a given grain along an axis (the bed's walk).
+
+    The same walk and load axes as the impact's chains (:func:`_chain_kernel`),
+    started at ``start`` as if pushed from a contact one grain diameter behind it
+    along ``-axis`` (the centre of a previous grain), so that the first grain is
+    loaded along the chain like a grain inside a longer one.
+
+    Parameters
+    ----------
+    packing : Packing
+    start : int
+        First grain.
+    axis : array_like, shape (2,)
+        Unit direction of the walk (u, r).
+    n_grains : int
+        Grains wanted (fewer when the packing gives no way on).
+    hidden : ndarray of bool
+        Grains that may not be used.
+    min_cos, kappa : float
+        Neighbours within ``arccos(min_cos)`` of the axis, weighted ``exp(kappa cos)``.
+    uniforms : ndarray, shape (n_grains,)
+        Uniform random numbers of the choices.
+
+    Returns
+    -------
+    grains : ndarray of int
+    angles : ndarray
+        Load axes [rad] in [0, pi).
+    """
+    axis = np.asarray(axis, float)
+    c = packing.centers_px[int(start)]
+    r = float(packing.radii_px[int(start)])
+    back = c - 2.0 * r * axis
+    grains, angles, n = _chain_kernel(
+        packing.contact_indptr, packing.contact_indices, packing.centers_px, hidden,
+        np.array([int(start)], np.int64), float(back[0]), float(back[1]), float(axis[0]),
+        float(axis[1]), 2.0 * r + 1.0, int(n_grains), np.ascontiguousarray(uniforms, float),
+        float(min_cos), float(kappa))
+    return grains[:n].copy(), angles[:n].copy()
+
+
 class ChainWorld:
     """Collisions and force chains along one trajectory, frame after frame.
 

@@ -9,8 +9,9 @@ This module runs them frame by frame and writes, into ``DIR``:
 * ``truth.csv`` - the columns of SPEC's ``trajectory.csv`` with true values, plus
   extra columns after them (:data:`EXTRA_COLUMNS`);
 * ``scene.toml`` - the scene used, with the command line's overrides;
-* ``calibration.tif`` and ``calibration.csv`` - frames of isolated grains under
-  known loads (``frame,force_N``, the frame's total load);
+* ``calibration.tif`` and ``calibration.csv`` - frames of short force chains in the
+  bed under known loads (``frame,force_N``, the frame's total load: the sum over
+  the loaded grains of the load each carries);
 * ``world.json`` - every world parameter and the derived constants (for tests and
   benchmarks; the pipeline never reads it).
 
@@ -350,24 +351,85 @@ def _render_into(tmp: Path, scene: Scene, v0_m_s: float, seed: int, height_px: i
     (tmp / "scene.toml").write_text(
         "# Scene of a synthetic impact rendered by photoimpact synth\n" + dumps_scene(scene))
 
-    # calibration: unloaded frames, then isolated grains under known loads
-    cal_rng = np.random.default_rng(seeds["calibration"])
-    cal_grains = renderer.calibration_grains()
-    cal_forces = [0.0] * CALIBRATION_ZERO_FRAMES + list(CALIBRATION_FORCES_N)
-    write_tiff_stack(tmp / "calibration.tif",
-                     (renderer.render_calibration(f, cal_rng, cal_grains) for f in cal_forces),
-                     n_frames=len(cal_forces), description="photoimpact calibration")
-    write_csv(tmp / "calibration.csv",
-              {"frame": np.arange(len(cal_forces)),
-               "force_N": np.array(cal_forces) * len(cal_grains)}, ("frame", "force_N"))
+    cal_chains, cal_forces = write_calibration_frames(tmp, renderer, seeds["calibration"],
+                                                      write_tiff_stack)
 
     impact_frame = int(np.searchsorted(fr["t_s"], 0.0, side="left"))
     info = _world_info(scene, geom, traj, world, seed, v0_m_s, height_px, width_px, packing,
-                       com0_px, impact_frame, cal_grains, cal_forces, noise)
+                       com0_px, impact_frame, cal_chains, cal_forces, noise)
     (tmp / "world.json").write_text(json.dumps(info, indent=2, sort_keys=False) + "\n")
     return SynthResult(out_dir=tmp, n_frames=n, impact_frame=impact_frame,
                        t_stop_s=traj.t_stop_s, z_stop_m=traj.z_stop_m,
                        theta_end_rad=float(fr["theta_rad"][-1]))
+
+
+def write_calibration_frames(folder: Path, renderer, seed_seq, write_tiff_stack):
+    """Write ``calibration.tif`` and ``calibration.csv`` of a renderer's bed into ``folder``.
+
+    :data:`CALIBRATION_ZERO_FRAMES` unloaded frames, then one frame per load of
+    :data:`CALIBRATION_FORCES_N`, every grain of the renderer's calibration chains
+    (:meth:`~photoimpact.synth.render.Renderer.calibration_chains`) carrying it;
+    ``force_N`` is the frame's total, the load times the number of loaded grains.
+
+    Returns
+    -------
+    chains : CalibrationChains
+    forces_per_grain : list of float
+    """
+    cal_rng = np.random.default_rng(seed_seq)
+    chains = renderer.calibration_chains()
+    cal_forces = [0.0] * CALIBRATION_ZERO_FRAMES + list(CALIBRATION_FORCES_N)
+    write_tiff_stack(folder / "calibration.tif",
+                     (renderer.render_calibration(f, cal_rng, chains) for f in cal_forces),
+                     n_frames=len(cal_forces), description="photoimpact calibration")
+    write_csv(folder / "calibration.csv",
+              {"frame": np.arange(len(cal_forces)),
+               "force_N": np.array(cal_forces) * len(chains)}, ("frame", "force_N"))
+    return chains, cal_forces
+
+
+def synthesize_calibration(scene: Scene, seed: int, out_dir, *,
+                           height_px: int = DEFAULT_HEIGHT_PX,
+                           width_px: int = DEFAULT_WIDTH_PX, noise: bool = True,
+                           optics=None) -> int:
+    """Render only the calibration frames of ``synthesize`` (same seed, same files).
+
+    The bed, light field and calibration chains depend on the seed, the scene's
+    camera and bed and the frame size only, not on the impact, so the frames are
+    those :func:`synthesize` writes for the same arguments.
+
+    Parameters
+    ----------
+    scene : Scene
+    seed : int
+    out_dir : str or Path
+        Folder for ``calibration.tif`` and ``calibration.csv`` (created).
+    height_px, width_px : int
+    noise : bool
+    optics : Optics or None
+
+    Returns
+    -------
+    int
+        Number of loaded grains per loaded frame.
+    """
+    from .render import Optics, Renderer, write_tiff_stack
+
+    mpp = scene.camera.m_per_px
+    seeds = _seeds(seed)
+    packing = make_packing(width_px, height_px, scene.bed.surface_row, mpp,
+                           np.random.default_rng(seeds["packing"]))
+    if optics is None:
+        optics = Optics.for_scale(mpp)
+    if not noise:
+        optics = dataclasses.replace(optics, noise=False)
+    renderer = Renderer(height_px, width_px, packing, scene.bed.surface_row, optics,
+                        scene.intruder.appearance, int(seeds["renderer"].generate_state(1)[0]))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    chains, _ = write_calibration_frames(out_dir, renderer, seeds["calibration"],
+                                         write_tiff_stack)
+    return len(chains)
 
 
 def _finite(value):
@@ -376,7 +438,7 @@ def _finite(value):
 
 
 def _world_info(scene, geom, traj, world, seed, v0, height_px, width_px, packing: Packing,
-                com0_px, impact_frame, cal_grains, cal_forces, noise) -> dict:
+                com0_px, impact_frame, cal_chains, cal_forces, noise) -> dict:
     law = traj.law
     pred = predict(geom, ModelParameters(b0_kg_m2=world.b0_kg_m2, tip=world.tip_law))
     radii = packing.radii_px
@@ -415,6 +477,8 @@ def _world_info(scene, geom, traj, world, seed, v0, height_px, width_px, packing
         "packing": {"n_grains": int(len(radii)),
                     "n_large": int((radii >= split).sum()) if len(radii) else 0,
                     "mean_contacts": float(packing.coordination.mean()) if len(radii) else 0.0},
-        "calibration": {"grains": [int(i) for i in cal_grains],
+        "calibration": {"grains": [int(i) for i in cal_chains.grain_idx],
+                        "chain": [int(i) for i in cal_chains.chain],
+                        "load_angle_rad": [float(a) for a in cal_chains.load_angle_rad],
                         "force_per_grain_N": [float(f) for f in cal_forces]},
     }

@@ -638,7 +638,8 @@ def grain_g2_curve(optics, radius_px: float, forces_N, *, patch_px: int | None =
     contrast there): about 0.4-0.7 of this curve below 1 N and 0.85-0.92 above
     2 N with the default optics. The calibration frames of
     :meth:`~photoimpact.synth.render.Renderer.render_calibration` load grains inside
-    the bed for that reason.
+    the bed for that reason, in short chains of grains in contact
+    (:data:`~photoimpact.synth.render.CALIBRATION_CHAIN_GRAINS`).
 
     Parameters
     ----------

@@ -55,8 +55,8 @@ from scipy.spatial import cKDTree
 from .photoelastic import (F_SIGMA_N, REFERENCE_M_PER_PX, FringeSprites, draw_disks,
                            f_sigma_for_scale, grain_g2_curve)
 
-__all__ = ["Optics", "Renderer", "polygon_coverage", "write_tiff_stack", "grain_g2_curve",
-           "illumination_field"]
+__all__ = ["Optics", "Renderer", "CalibrationChains", "polygon_coverage", "write_tiff_stack",
+           "grain_g2_curve", "illumination_field"]
 
 #: Largest value of a 12-bit camera [DN] (the Photron SA5 records 12 bits).
 MAX_DN_12BIT = 4095
@@ -434,12 +434,51 @@ def _camera(radiance, illum, offset, inv_e_per_dn, read_var, max_dn, raw, table,
 # ---------------------------------------------------------------------------
 # the renderer
 
-#: Calibration grains: smallest distance between the rims of two loaded grains, in
-#: large-grain diameters (their fringes and blur must not touch).
+#: Calibration chains: smallest distance between the rims of two grains of different
+#: chains, in large-grain diameters (their fringes and blur must not touch).
 CALIBRATION_SEPARATION_DIAMETERS = 2.0
 #: Calibration grains keep this many large diameters from the frame's edges and
 #: below the bed surface.
 CALIBRATION_MARGIN_DIAMETERS = 1.0
+#: Grains per calibration chain. A grain of a force chain in the bed is loaded
+#: through contacts with *loaded* neighbours, so its light goes on across the
+#: contact; an isolated loaded grain's light ends at its rim in a bright-to-dark
+#: edge against unloaded neighbours, which holds a good share of its G^2 (noise-free
+#: bed chains at 0.5-0.75 mm/px show 0.90-0.92 of the G^2 of their grains each
+#: loaded alone). The lab calibrates in situ, G^2 against the measured local
+#: pressure in the bed (Clark, Petersen & Behringer, Sec. III C), so the
+#: calibration loads are carried by short straight chains of grains in contact.
+CALIBRATION_CHAIN_GRAINS = 3
+#: The calibration chains' walk: neighbours within ``arccos`` of this of the chain's
+#: axis ...
+CALIBRATION_CHAIN_MIN_COS = 0.85
+#: ... chosen with weight ``exp(kappa cos)``: nearly always the straightest.
+CALIBRATION_CHAIN_KAPPA = 30.0
+#: Chain starts tried per chain kept, before the choice stops.
+CALIBRATION_CHAIN_TRIES = 4
+
+
+@dataclass(frozen=True)
+class CalibrationChains:
+    """Short straight force chains of the calibration frames.
+
+    Attributes
+    ----------
+    grain_idx : ndarray of int
+        Loaded grains (indices into the packing), chain after chain.
+    load_angle_rad : ndarray
+        Load axis of each grain [rad, from +u towards +r]: along the chain, as a
+        bed chain's grains are loaded (:func:`photoimpact.synth.chains.walk_chain`).
+    chain : ndarray of int
+        Chain of each grain (0, 1, ...).
+    """
+
+    grain_idx: np.ndarray
+    load_angle_rad: np.ndarray
+    chain: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.grain_idx)
 
 
 class Renderer:
@@ -607,29 +646,41 @@ class Renderer:
         return self.camera(img, rng)
 
     # ------------------------------------------------------------------ calibration
-    def calibration_grains(self, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Grains of the bed chosen for calibration frames: isolated, both sizes.
+    def calibration_chains(self, rng: np.random.Generator | None = None,
+                           n_grains: int = CALIBRATION_CHAIN_GRAINS) -> CalibrationChains:
+        """Short straight chains of bed grains for the calibration frames.
 
         Grains below the surface and away from the frame edges are taken in random
-        order, each kept when its rim is at least
-        ``CALIBRATION_SEPARATION_DIAMETERS`` large diameters from every grain kept
-        before, alternating small and large so both sizes come in about equal
-        numbers.
+        order as chain starts, alternating small and large; from each, a chain of
+        ``n_grains`` grains in contact is walked over the packing's contact graph
+        along a random axis by the bed's own chain walk
+        (:func:`photoimpact.synth.chains.walk_chain`, held straight by
+        :data:`CALIBRATION_CHAIN_MIN_COS` and :data:`CALIBRATION_CHAIN_KAPPA`). Its
+        first grain is loaded from a contact one grain further back, so both end
+        grains carry the load at both of their contacts, like grains inside a longer
+        chain. A chain is kept when all its grains stay within the margins and their
+        rims are at least ``CALIBRATION_SEPARATION_DIAMETERS`` large diameters from
+        every grain of the chains kept before.
 
         Parameters
         ----------
         rng : numpy.random.Generator, optional
-            Order of the choice; default from the renderer's seed.
+            Order of the choice and the chains' axes; default from the renderer's
+            seed.
+        n_grains : int
+            Grains per chain (1: isolated grains).
 
         Returns
         -------
-        ndarray of int
-            Indices into the packing.
+        CalibrationChains
         """
+        from .chains import walk_chain
+
         rng = rng if rng is not None else np.random.default_rng(self.seed + 1)
         c, rad = self._centers, self._radii
+        empty = CalibrationChains(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64))
         if len(rad) == 0:
-            return np.zeros(0, np.int64)
+            return empty
         d_large = 2.0 * float(rad.max())
         m = CALIBRATION_MARGIN_DIAMETERS * d_large
         ok = ((c[:, 0] - rad > m) & (c[:, 0] + rad < self.width_px - 1 - m)
@@ -646,54 +697,64 @@ class Renderer:
             if k < len(large):
                 order.append(large[k])
         sep = CALIBRATION_SEPARATION_DIAMETERS * d_large
-        kept: list[int] = []
+        hidden = np.zeros(len(rad), bool)
+        kept_g: list[int] = []
+        grains, angles, chain = [], [], []
         for i in order:
-            if kept:
-                dist = np.hypot(*(c[kept] - c[i]).T) - rad[kept] - rad[i]
+            if kept_g:
+                dist = np.hypot(*(c[kept_g] - c[i]).T) - rad[kept_g] - rad[i]
                 if dist.min() < sep:
                     continue
-            kept.append(int(i))
-        return np.array(sorted(kept), dtype=np.int64)
-
-    def calibration_load_angles(self, grain_idx) -> np.ndarray:
-        """Load axis of each calibration grain: towards its first contact neighbour.
-
-        A grain in the bed is loaded through its contacts, so the axis runs along the
-        line of centres to a neighbour (the +u axis for a grain without contacts).
-        """
-        out = np.zeros(len(grain_idx))
-        for k, i in enumerate(np.asarray(grain_idx, dtype=np.int64)):
-            nb = self.packing.neighbours(int(i)) if hasattr(self.packing, "neighbours") else []
-            if len(nb):
-                d = self._centers[nb[0]] - self._centers[i]
-                out[k] = math.atan2(d[1], d[0])
-        return out
+            for _ in range(CALIBRATION_CHAIN_TRIES):
+                phi = rng.uniform(0.0, 2.0 * math.pi)
+                axis = np.array([math.cos(phi), math.sin(phi)])
+                g, a = walk_chain(self.packing, int(i), axis, n_grains, hidden,
+                                  CALIBRATION_CHAIN_MIN_COS, CALIBRATION_CHAIN_KAPPA,
+                                  rng.random(n_grains))
+                if len(g) == n_grains and np.all(ok[g]):
+                    break
+            else:
+                continue
+            if kept_g:
+                dist = (np.hypot(*(c[kept_g][:, None] - c[g][None]).transpose(2, 0, 1))
+                        - rad[kept_g][:, None] - rad[g][None])
+                if dist.min() < sep:
+                    continue
+            kept_g.extend(int(v) for v in g)
+            grains.append(g)
+            angles.append(a)
+            chain.append(np.full(len(g), len(grains) - 1, np.int64))
+        if not grains:
+            return empty
+        return CalibrationChains(np.concatenate(grains).astype(np.int64),
+                                 np.concatenate(angles), np.concatenate(chain))
 
     def render_calibration(self, force_per_grain_N: float, rng: np.random.Generator,
-                           grain_idx=None) -> np.ndarray:
-        """A calibration frame: isolated bed grains all under the same diametral load.
+                           chains: CalibrationChains | None = None) -> np.ndarray:
+        """A calibration frame: short force chains in the bed, every grain under one load.
 
-        The grains are drawn in the bed, as in an impact frame, so that a frame
+        The chains are drawn in the bed, as in an impact frame, so that a frame
         flattened with the unloaded calibration frame (``force_per_grain_N = 0``) has
         the same background as the impact frames; no intruder.
 
         Parameters
         ----------
         force_per_grain_N : float
-            Load on each grain [N] (0: the unloaded frame). The frame's total load
-            (``calibration.csv``'s ``force_N``) is ``len(grain_idx) * force_per_grain_N``.
+            Load carried by each grain along its chain [N] (0: the unloaded frame).
+            The frame's total load (``calibration.csv``'s ``force_N``) is
+            ``len(chains) * force_per_grain_N``.
         rng : numpy.random.Generator
             Source of the camera noise.
-        grain_idx : ndarray of int, optional
-            Grains to load; default :meth:`calibration_grains`.
+        chains : CalibrationChains, optional
+            Chains to load; default :meth:`calibration_chains`.
 
         Returns
         -------
         ndarray of uint16, shape (H, W)
         """
-        idx = self.calibration_grains() if grain_idx is None else np.asarray(grain_idx)
-        idx = np.asarray(idx, dtype=np.int64)
-        angles = self.calibration_load_angles(idx)
+        ch = self.calibration_chains() if chains is None else chains
+        idx = np.asarray(ch.grain_idx, dtype=np.int64)
+        angles = np.asarray(ch.load_angle_rad, dtype=np.float64)
         forces = np.full(len(idx), float(force_per_grain_N))
         if force_per_grain_N <= 0:
             idx, forces, angles = idx[:0], forces[:0], angles[:0]
