@@ -224,7 +224,7 @@ def test_grains_of_calibration_chains_counted_at_coarse_scales(m_per_px):
     per-grain load (the frame's total over the grains counted) must still be the load
     each grain carries: a miscounted chain is left out rather than kept (on these frames
     at most one grain in ~60 is miscounted, 2 %; without the checks 6 % at 1 mm/px)."""
-    h, w, surface = 200, 200, 20.0
+    h, w, surface = 240, 200, 50.0
     rng = np.random.default_rng(17)
     packing = make_packing(w, h, surface, m_per_px, rng)
     ren = Renderer(h, w, packing, surface, Optics.for_scale(m_per_px), "dark", seed=8)
