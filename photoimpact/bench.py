@@ -146,8 +146,16 @@ class Stack:
 
 
 def _complete(d: Path) -> bool:
-    return all((d / f).is_file() for f in ("frames.tif", "scene.toml", "truth.csv",
-                                             "calibration.toml", "world.json"))
+    """A cached stack is complete, and its calibration frames are the present
+    renderer's (grains loaded in chains: ``world.json`` records each one's chain)."""
+    if not all((d / f).is_file() for f in ("frames.tif", "scene.toml", "truth.csv",
+                                            "calibration.toml", "world.json")):
+        return False
+    try:
+        world = json.loads((d / "world.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return "chain" in world.get("calibration", {})
 
 
 def render_stacks(cache: Path, scene_path: Path, specs, *, quick: bool,

@@ -146,8 +146,9 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     nose's to 30 % (the benchmark at the paper's 0.5 mm/px is the accuracy reference,
     README). Measured: triangle +1.6 %, ellipse +27.7 % with calibration frames of
     grains in chains (+6.6 % and +24.8 % with isolated calibration grains; the smooth
-    nose reads 1.15-1.27 of its truth at 1-8 N per section at this scale, for a reason
-    not in the calibration).
+    nose reads 1.15-1.27 of its truth at 1-8 N per section at this scale: at 5 px per
+    grain the band's peak patching splits one chain's light into several patches, and
+    the inverse curve, concave, reads the pieces as more than the whole).
     """
     _, out = tiny_study
     from photoimpact.fit import fit_runs, load_runs
