@@ -296,7 +296,11 @@ def test_synth_unloaded_bed_is_flat(synth_run):
 
 def test_synth_loaded_grains_are_equally_bright_everywhere(synth_run):
     """Calibration grains all carry the same load, scattered over the unevenly lit bed:
-    flattened, each grain's summed brightness is the same; unflattened it follows the light."""
+    flattened, each chain's summed brightness is the same; unflattened it follows the light.
+
+    Each bright blob is a calibration chain of three grains of two sizes, so the blobs
+    fall into area classes by their make-up (small ones only, ..., large ones only;
+    areas ~5-15 % apart); chains of one class are compared."""
     from photoimpact.frames import open_frames
     out, scene = synth_run
     world = json.loads((out / "world.json").read_text())
@@ -317,9 +321,12 @@ def test_synth_loaded_grains_are_equally_bright_everywhere(synth_run):
         ids = ids[area > 30]
         area = area[ids - 1]
         flat_sum, raw_sum = ndi.sum(flat, labels, ids), ndi.sum(raw, labels, ids)
-        large = area > 0.5 * (area.min() + area.max())     # the two grain sizes
-        for size in (large, ~large):
-            assert size.sum() >= 5
+        order = np.argsort(area)
+        # the classes: sorted areas split where one is more than 5 % above the last
+        cuts = np.flatnonzero(area[order][1:] > 1.05 * area[order][:-1]) + 1
+        classes = [c for c in np.split(order, cuts) if len(c) >= 4]
+        assert len(classes) >= 2
+        for size in classes:
             cv_flat = flat_sum[size].std() / flat_sum[size].mean()
             cv_raw = raw_sum[size].std() / raw_sum[size].mean()
             assert cv_flat < 0.03
