@@ -17,6 +17,10 @@ What one run does
    second run (compiled kernels loaded, page cache warm): wall seconds per 1,000
    frames and frames/s of each stage (``run.json`` ``timings_s``) and of the whole,
    and the peak resident memory (the process's own and its workers' largest).
+   The sweep is passed ``rounds`` times, every other pass backwards (a machine
+   whose speed drifts through the sweep then favours neither end of it), and the
+   floor is timed again next to the default in every pass; each setting and the
+   floor keep their fastest.
 4. **Errors** of the SPEC quantities against ``truth.csv`` (the pipeline never
    reads it): x, z and theta RMS over the moving frames, v0, vz and az (away from
    the first and last 2 ms), the slope of the low-passed F_z against the truth's
@@ -521,6 +525,13 @@ class Floor:
         return 1000.0 * self.pepe_s / self.pepe_frames if self.pepe_frames else float("nan")
 
 
+def _faster_floor(a: Floor, b: Floor) -> Floor:
+    """The floor with each of its two timings the faster of ``a``'s and ``b``'s."""
+    read = b if b.read_s_per_kframe < a.read_s_per_kframe else a
+    pepe = b if b.pepe_s_per_kframe < a.pepe_s_per_kframe else a
+    return Floor(read.frames, read.read_s, pepe.pepe, pepe.pepe_s, pepe.pepe_frames)
+
+
 def measure_floor(stack: Stack, pepe_frames: int | None = None) -> Floor:
     """Step 2 of the module docstring, in a fresh process."""
     warm_page_cache(stack.frames)
@@ -754,7 +765,15 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             rows.append(Row(name, settings[name], error=str(exc)))
     for k in range(1, max(1, int(rounds))):
         say(f"  timing pass {k + 1} of {rounds} ...")
-        for i, name in enumerate(chosen):
+        # every other pass backwards, so that a machine that speeds up or slows down
+        # through the sweep favours no end of it; the floor again next to the default
+        # (first forwards, last backwards), each keeping its fastest
+        order = list(enumerate(chosen))
+        if k % 2:
+            order.reverse()
+        for i, name in order:
+            if name == "default" and not k % 2:
+                floor = _faster_floor(floor, measure_floor(stacks[0]))
             if rows[i].error:
                 continue
             try:
@@ -766,6 +785,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
+            if name == "default" and k % 2:
+                floor = _faster_floor(floor, measure_floor(stacks[0]))
     mark_front(rows)
     default = next(r for r in rows if r.name == "default")
     if default.error:
