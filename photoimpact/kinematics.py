@@ -493,8 +493,9 @@ class _Sos:
 #: Pilot cutoff of the default cutoff's fixed point, as a fraction of the frame rate
 #: (200 Hz at 40 kHz).
 PILOT_CUTOFF_FRACTION = 0.005
-#: Filter designs kept (:func:`_sos_design`): the pilot's and its band's (every series
-#: of every trajectory starts from them) for a few frame rates.
+#: Filter designs kept (:func:`_sos_design`): the first smoothing of the default
+#: cutoff's fixed point (every series of every trajectory starts with it), for a few
+#: frame rates.
 SOS_CACHE_SIZE = 16
 
 
@@ -506,12 +507,11 @@ def _sos_design(order: int, cutoff_hz: float, fps: float) -> _Sos:
 
 
 def _filter(order: int, cutoff_hz: float, fps: float) -> _Sos:
-    """The low-pass of :func:`_apply`: the pilot's and its band's from the cache (they
-    recur in every series), any other cutoff designed afresh (the fixed point's
-    cutoffs are those of one series)."""
+    """The low-pass of :func:`_apply`: the fixed point's first smoothing (at
+    ``BAND_SMOOTH_FRACTION`` of the pilot, in every series) from the cache, any other
+    cutoff designed afresh (the fixed point's later ones are those of one series)."""
     key = (int(order), float(cutoff_hz), float(fps))
-    pilot = PILOT_CUTOFF_FRACTION * key[2]
-    if key[1] == pilot or key[1] == BAND_SMOOTH_FRACTION * pilot:
+    if key[1] == BAND_SMOOTH_FRACTION * PILOT_CUTOFF_FRACTION * key[2]:
         return _sos_design(*key)
     return _Sos(*key)
 
@@ -639,35 +639,27 @@ def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
     return ys, d1, d2, n_fit
 
 
-def band_noise(y, dt, fps, cutoff_hz, runs, order, noise_white) -> float:
+def band_noise(y, smooth, fps, cutoff_hz, runs, noise_white) -> float:
     """White-noise equivalent of the noise just below ``cutoff_hz``.
 
     Pose errors are not white: the grain texture that an edge probe sees changes
     slowly as the intruder moves, so the errors are correlated over many frames and
     their spectral density below ~1 kHz exceeds what the third differences (which
     weigh the highest frequencies) report; it is that band, the filter's pass-band
-    edge, whose noise reaches the acceleration. The series is smoothed at
-    ``BAND_SMOOTH_FRACTION * cutoff_hz`` (far below the cutoff the smooth motion has
-    no power left), the residual's one-sided spectral density ``P`` is averaged over
+    edge, whose noise reaches the acceleration. ``smooth`` is the series smoothed at
+    ``BAND_SMOOTH_FRACTION * cutoff_hz`` (:func:`_apply`; well below the cutoff the
+    motion has little power left, though some leaks into the residual); the
+    residual's one-sided spectral density ``P`` is averaged over
     ``[BAND_LOW_FRACTION, 1] * cutoff_hz`` (Welch, scipy.signal), and the white
     noise of the same density, ``sqrt(P fps / 2)``, is returned.
 
     Returns
     -------
     float
-        Noise standard deviation (units of y); ``noise_white`` when no piece is long
-        enough for the spectrum.
+        Noise standard deviation (units of y): ``noise_white`` where the band does
+        not exceed it beyond its own scatter (:data:`BAND_EXCESS_SIGMAS`), NaN when
+        no piece is long enough to resolve the band.
     """
-    smooth, _, _, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * cutoff_hz, runs, order,
-                             noise_white)
-    band = _band_noise_of(y, smooth, fps, cutoff_hz, runs, noise_white)
-    return band if math.isfinite(band) else noise_white
-
-
-def _band_noise_of(y, smooth, fps, cutoff_hz, runs, noise_white) -> float:
-    """:func:`band_noise` from the series already smoothed at ``BAND_SMOOTH_FRACTION *
-    cutoff_hz``: ``noise_white`` where the band does not exceed it beyond its scatter,
-    NaN when no piece resolves the band."""
     from scipy.signal import welch
 
     want = int(2 ** math.ceil(math.log2(BAND_SEGMENT_PERIODS * fps / cutoff_hz)))
@@ -721,9 +713,9 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         Sampling rate [Hz]; default ``1 / median(diff(t_s))``.
     cutoff_hz : float, optional
         Low-pass cutoff [Hz]; default :func:`default_cutoff_hz` from the noise
-        (the larger of the white estimate of :func:`estimate_noise` and the
-        pass-band-edge estimate of :func:`band_noise`) and the acceleration scale of
-        the series, iterated to a fixed point.
+        (the larger of the white estimate of :func:`estimate_noise` and the least of
+        the pass-band-edge estimates of :func:`band_noise` met on the way) and the
+        acceleration scale of the series, iterated to a fixed point.
     breaks : array_like of float, optional
         Sample positions (fractional indices) where the derivative or second
         derivative may jump, e.g. the impact frame and the stop frame: the series is
@@ -813,7 +805,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
             # estimate is the least of the bands measured. Taking each step's afresh
             # fed the leak back (a lower cutoff, a leakier band, a lower cutoff: the
             # fixed point did not converge, and gave 90-320 Hz for one intruder).
-            band = _band_noise_of(y, smooth, fps, fc, runs, noise_white)
+            band = band_noise(y, smooth, fps, fc, runs, noise_white)
             if math.isfinite(band):
                 noise = max(noise_white, band if it == 0 else min(noise, band))
             fc_new = default_cutoff_hz(fps, noise, scale,
