@@ -966,7 +966,7 @@ MAX_COUNTED_SPAN = 1 << 16
 
 @njit(cache=True, nogil=True)
 def _bin_histograms(dv, idx, lo, med2, hist):  # pragma: no cover - compiled
-    """Per level bin, the histogram of ``dv - lo`` (``med2`` None) or of ``|2 dv -
+    """Per level bin, the histogram of ``dv - lo`` (``med2`` empty) or of ``|2 dv -
     med2[bin]|`` into ``hist`` (n_bins, span)."""
     for i in range(dv.shape[0]):
         for j in range(dv.shape[1]):

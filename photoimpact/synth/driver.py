@@ -388,50 +388,6 @@ def write_calibration_frames(folder: Path, renderer, seed_seq, write_tiff_stack)
     return chains, cal_forces
 
 
-def synthesize_calibration(scene: Scene, seed: int, out_dir, *,
-                           height_px: int = DEFAULT_HEIGHT_PX,
-                           width_px: int = DEFAULT_WIDTH_PX, noise: bool = True,
-                           optics=None) -> int:
-    """Render only the calibration frames of ``synthesize`` (same seed, same files).
-
-    The bed, light field and calibration chains depend on the seed, the scene's
-    camera and bed and the frame size only, not on the impact, so the frames are
-    those :func:`synthesize` writes for the same arguments.
-
-    Parameters
-    ----------
-    scene : Scene
-    seed : int
-    out_dir : str or Path
-        Folder for ``calibration.tif`` and ``calibration.csv`` (created).
-    height_px, width_px : int
-    noise : bool
-    optics : Optics or None
-
-    Returns
-    -------
-    int
-        Number of loaded grains per loaded frame.
-    """
-    from .render import Optics, Renderer, write_tiff_stack
-
-    mpp = scene.camera.m_per_px
-    seeds = _seeds(seed)
-    packing = make_packing(width_px, height_px, scene.bed.surface_row, mpp,
-                           np.random.default_rng(seeds["packing"]))
-    if optics is None:
-        optics = Optics.for_scale(mpp)
-    if not noise:
-        optics = dataclasses.replace(optics, noise=False)
-    renderer = Renderer(height_px, width_px, packing, scene.bed.surface_row, optics,
-                        scene.intruder.appearance, int(seeds["renderer"].generate_state(1)[0]))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    chains, _ = write_calibration_frames(out_dir, renderer, seeds["calibration"],
-                                         write_tiff_stack)
-    return len(chains)
-
-
 def _finite(value):
     value = float(value)
     return value if math.isfinite(value) else None
