@@ -128,7 +128,7 @@ def bench_stack(d: Path) -> dict:
     rest = truth.at_rest.to_numpy() > 0
     stop = int(np.argmax(rest)) if rest.any() else len(truth)
     pre = np.asarray(frames[:impact - 1])
-    bg = estimate_background(pre, surface_row=scene.bed.surface_row)
+    bg = estimate_background(pre, surface_row=scene.bed.surface_row, grain_px=grain / mpp)
     floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(pre),
                          static_variance_factor=MEDIAN_VARIANCE_FACTOR / len(pre))
     sel = slice(impact, stop)

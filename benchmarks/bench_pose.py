@@ -80,6 +80,7 @@ def _background(frames: np.ndarray, pre: int, scene, how: str):
         n_open = min(len(frames), flatten.MAX_BACKGROUND_FRAMES)
         sub = frames[process._evenly_spaced(0, n_open, process.DEFAULT_BACKGROUND_FRAMES)]
     return estimate_background(sub, surface_row=scene.bed.surface_row,
+                               grain_px=scene.bed.grain_diameter_m / scene.camera.m_per_px,
                                appearance=scene.intruder.appearance)
 
 

@@ -468,7 +468,12 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
     grain_px = grain_diameter_m / m_per_px
     unloaded = np.asarray(frames[np.flatnonzero(zero)], dtype=np.float64)
     try:
-        bg = estimate_background(unloaded, surface_row=surface_row, min_pre_frames=1)
+        # the same blocks as ``process`` (grain-sized): the illumination's unit, the
+        # grain-gap contrast of the blocks, depends on their size, and G^2 on its
+        # square (default blocks here put the calibration's unit 2-12 % off the
+        # impact frames' on the default study's s = 0.5 stack, 0.98-1.03 with these)
+        bg = estimate_background(unloaded, surface_row=surface_row, min_pre_frames=1,
+                                 grain_px=grain_px)
     except ValueError as exc:
         raise InputError(f"{source}: cannot fit the illumination of the unloaded frames "
                          f"({exc})") from None

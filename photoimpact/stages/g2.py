@@ -133,6 +133,11 @@ LOW_ENDS = ("zero", "secant")
 MEDIAN_VARIANCE_FACTOR = math.pi / 2.0
 #: Level bins of the noise-model fit.
 NOISE_FIT_BINS = 24
+#: Frames whose noise is below the counts' step (the median absolute difference of
+#: consecutive frames 0 in all but one level bin) get the variance of their frame
+#: differences within this many counts: the rounding and any sub-count noise, not
+#: the motion of the scene [counts].
+NOISE_FALLBACK_MAX_DIFF = 3.0
 #: G^2 is taken of the positive part of the flattened frame: between crossed
 #: polarisers the photoelastic light only ever brightens a grain, so negative values
 #: are noise, the (dark) intruder and its blurred edge, or grains it displaced. On
@@ -1071,7 +1076,12 @@ def fit_noise_model(frames, mask=None) -> NoiseModel:
     keep = y > 0
     x, y, w = x[keep], y[keep], w[keep]
     if len(x) < 2:
-        return NoiseModel(float(np.var(dv.astype(np.float64)) / 2.0), 0.0)
+        # the noise is below the counts' step nearly everywhere: the variance of the
+        # small differences only (a moving intruder in the frames differs by far more,
+        # and the plain variance took it for noise: 207 counts^2 on noise-free frames)
+        d = dv.astype(np.float64).ravel()
+        small = d[np.abs(d) <= NOISE_FALLBACK_MAX_DIFF]
+        return NoiseModel(float(np.mean(small ** 2) / 2.0) if small.size else 0.0, 0.0)
     if np.ptp(x) <= 1e-12 * max(abs(x).max(), 1.0):
         return NoiseModel(float(np.average(y, weights=w)), 0.0)
     # weighted least squares in relative terms (each bin's variance has ~sqrt(2/n) error)
