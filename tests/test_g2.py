@@ -140,6 +140,22 @@ def test_noise_model_of_nearly_noise_free_frames():
     assert (exact.read_var, exact.gain) == (0.0, 0.0)
 
 
+
+def test_noise_model_of_noise_free_frames_with_a_moving_intruder():
+    """Noise-free frames of a falling dark disk: every level bin has a median absolute
+    difference of 0, and the disk's edge differs by hundreds of counts from frame to
+    frame. The model is the small differences' variance (0 here), not the disk's
+    (the plain variance of all differences gave ~200 counts^2 on a synthetic stack)."""
+    rr, cc = np.mgrid[0:96, 0:96]
+    frames = []
+    for k in range(6):
+        img = np.full((96, 96), 2000.0)
+        img[np.hypot(rr - (20.0 + 7.0 * k), cc - 48.0) < 12.0] = 100.0
+        frames.append(np.round(img).astype(np.uint16))
+    model = fit_noise_model(np.stack(frames))
+    assert model.gain == 0.0
+    assert model.read_var == pytest.approx(0.0, abs=1.0 / 12.0)
+
 def test_noise_model_and_floor_map():
     """Poisson-Gaussian frames: the model, the floor map and the patch-sum variance."""
     rng = np.random.default_rng(4)
