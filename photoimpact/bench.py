@@ -38,8 +38,13 @@ What one run does
    0.09 N RMS from frame to frame, against 0.36 N of per-frame measurement noise,
    so interpolating even lowers the per-frame error), while in a real bed "the force
    is spatio-temporally highly fluctuating due to intermittent emission of acoustic
-   energy" along the chains (Clark, Petersen & Behringer, Sec. I). The table goes to
-   ``bench.csv``, the plot to ``bench.png``.
+   energy" along the chains (Clark, Petersen & Behringer, Sec. I). A setting beats
+   another only by more than the run's resolution: times within the *timing
+   resolution* (:func:`timing_resolution`: the median spread of each setting's
+   passes, printed) and combined errors within :data:`COMBINED_ERROR_RESOLUTION`
+   count as equal. A machine whose speed drifts by tens of per cent through a sweep
+   otherwise puts a setting doing the same work as another on or off the front by
+   chance. The table goes to ``bench.csv``, the plot to ``bench.png``.
 
 Example
 -------
@@ -83,6 +88,9 @@ QUICK_SIZE_PX = (288, 128)
 TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct": 0.5,
            "vz_rms_pct": 1.0, "az_rms_pct": 5.0, "fz_slope_err_pct": 5.0,
            "cluster_err_pct": 15.0, "h0_err_pct": 10.0, "lambda_err_pct": 10.0}
+#: Combined errors closer than this count as equal on the Pareto front: the table's
+#: precision, 1 % of the targets' scale (1 = on target on average).
+COMBINED_ERROR_RESOLUTION = 0.01
 #: Frames dropped at both ends of the motion for the az error [s] (process issue).
 AZ_END_S = 2.0e-3
 #: Low-pass of the F_z comparison (the tests' 2nd-order Butterworth at 100 Hz).
@@ -263,24 +271,57 @@ def combined_error(errors: dict) -> float:
     return float(np.sqrt(np.mean(np.square(terms)))) if terms else float("nan")
 
 
-def pareto_front(times, errors) -> np.ndarray:
-    """True for the points no other point beats in both time and error."""
+def pareto_front(times, errors, time_tol: float = 0.0, error_tol: float = 0.0) -> np.ndarray:
+    """True for the points no other point beats in time and error.
+
+    Point ``j`` beats point ``i`` when it is no worse in either, each within its
+    resolution (``t_j <= t_i (1 + time_tol)``, ``e_j <= e_i + error_tol``), and
+    better in one beyond it (``t_j < t_i (1 - time_tol)`` or ``e_j < e_i -
+    error_tol``). With both tolerances 0 this is the plain front.
+
+    Parameters
+    ----------
+    times, errors : array_like
+        Each point's time and error (non-finite: never on the front).
+    time_tol : float
+        Relative resolution of the times (:func:`timing_resolution`).
+    error_tol : float
+        Absolute resolution of the errors.
+    """
     t = np.asarray(times, float)
     e = np.asarray(errors, float)
     front = np.zeros(len(t), bool)
     for i in range(len(t)):
         if not (np.isfinite(t[i]) and np.isfinite(e[i])):
             continue
-        dominated = (t <= t[i]) & (e <= e[i]) & ((t < t[i]) | (e < e[i]))
-        front[i] = not dominated.any()
+        no_worse = (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + error_tol)
+        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - error_tol)
+        front[i] = not (no_worse & better).any()
     return front
 
 
-def mark_front(rows) -> None:
+def timing_resolution(rows) -> float:
+    """Relative resolution of the table's times: the median over the settings timed in
+    more than one pass of the spread of their passes, ``(slowest - fastest) /
+    fastest`` (0 when no setting was timed twice: the plain front).
+
+    The same setting timed in two passes of a sweep differs by the machine's drift
+    and the other load on it; a setting that is faster than another by less than
+    that is not measurably faster.
+    """
+    spreads = [(max(r.walls) - min(r.walls)) / min(r.walls) for r in rows
+               if not r.error and len(r.walls) > 1 and min(r.walls) > 0]
+    return float(np.median(spreads)) if spreads else 0.0
+
+
+def mark_front(rows, time_tol: float = 0.0) -> None:
     """Set ``pareto`` on the rows of the front among those that measure every frame
-    (module docstring, step 5); subsampled rows are never on it."""
+    (module docstring, step 5), times within ``time_tol`` (relative) and combined
+    errors within :data:`COMBINED_ERROR_RESOLUTION` counting as equal; subsampled
+    rows are never on it."""
     every = [r for r in rows if not r.subsampled]
-    front = pareto_front([r.s_per_kframe() for r in every], [r.combined for r in every])
+    front = pareto_front([r.s_per_kframe() for r in every], [r.combined for r in every],
+                         time_tol, COMBINED_ERROR_RESOLUTION)
     for r in rows:
         r.pareto = False
     for r, p in zip(every, front):
@@ -456,6 +497,7 @@ class Row:
     combined: float = float("nan")
     pareto: bool = False
     error: str = ""
+    walls: list = field(default_factory=list)       # wall s of each timing pass
 
     @property
     def subsampled(self) -> bool:
@@ -484,6 +526,7 @@ def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
                   "repeats": repeats})
     row.frames = sum(r["frames"] for r in res["runs"])
     row.wall_s = sum(r["wall_s"] for r in res["runs"])
+    row.walls = [row.wall_s]
     row.cpu_s = sum(r["cpu_s"] for r in res["runs"])
     row.cold_wall_s = sum(r["cold_wall_s"] for r in res["runs"])
     for r in res["runs"]:
@@ -781,13 +824,15 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             except (RuntimeError, OSError, ValueError) as exc:
                 say(f"    {name} failed: {exc}")
                 continue
+            rows[i].walls.append(again.wall_s)
             if again.wall_s < rows[i].wall_s:
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
             if name == "default" and k % 2:
                 floor = _faster_floor(floor, measure_floor(stacks[0]))
-    mark_front(rows)
+    tol = timing_resolution(rows)
+    mark_front(rows, tol)
     default = next(r for r in rows if r.name == "default")
     if default.error:
         raise InputError(f"the default setting failed: {default.error}")
@@ -795,6 +840,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say(format_table(rows, floor))
     say("")
     say(format_floor(floor, default))
+    say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
+        f"{max(1, int(rounds))} passes); the front counts times within it, and combined errors "
+        f"within {COMBINED_ERROR_RESOLUTION:g}, as equal")
     say(f"default on the Pareto front: {'yes' if default.pareto else 'NO'}; one-off start-up "
         f"of a fresh process: imports {default.import_s:.2f} s, first run "
         f"{default.cold_wall_s - default.wall_s:+.2f} s (kernels loaded from the cache)")

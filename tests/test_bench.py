@@ -38,3 +38,26 @@ def test_front_among_settings_that_measure_every_frame():
     assert rows[3].subsampled and not rows[3].pareto
     # without the rule, the subsampled row would dominate the default
     assert not pareto_front([r.wall_s for r in rows], [r.combined for r in rows])[0]
+
+
+def test_pareto_front_counts_differences_within_the_resolution_as_equal():
+    """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
+    spread by 15 %: neither beats the other; one faster beyond the spread does."""
+    from photoimpact.bench import Row, pareto_front, timing_resolution
+
+    times, errors = [0.143, 0.130, 0.100], [0.35, 0.35, 0.36]
+    assert list(pareto_front(times[:2], errors[:2])) == [False, True]
+    assert list(pareto_front(times[:2], errors[:2], 0.15, 0.01)) == [True, True]
+    # 0.100 is faster beyond the resolution with an error within it: it beats both
+    assert list(pareto_front(times, errors, 0.15, 0.01)) == [False, False, True]
+    # a clearly better error within the same time beats the other
+    assert list(pareto_front([0.14, 0.15], [0.50, 0.30], 0.15, 0.01)) == [False, True]
+
+    def row(walls, error=""):
+        r = Row("x", {}, frames=1000, wall_s=min(walls), error=error)
+        r.walls = list(walls)
+        return r
+
+    rows = [row([1.0, 1.1]), row([2.0, 2.6]), row([1.0, 1.2]), row([1.0]), row([1.0, 9.0], "x")]
+    assert timing_resolution(rows) == pytest.approx(0.2)
+    assert timing_resolution([row([1.0])]) == 0.0
