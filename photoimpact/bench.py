@@ -172,7 +172,7 @@ def _complete(d: Path) -> bool:
 
 def render_stacks(cache: Path, scene_path: Path, specs, *, quick: bool,
                   duration_s: float | None = None, say=print) -> list[Stack]:
-    """Render (if not cached) and calibrate one stack per ``(v0, seed)``."""
+    """Render (if not cached) and calibrate (always) one stack per ``(v0, seed)``."""
     from .calibration import calibrate_files
     from .scene import load_scene
     from .synth.driver import scene_with_overrides, synthesize
@@ -192,8 +192,10 @@ def render_stacks(cache: Path, scene_path: Path, specs, *, quick: bool,
         if not _complete(d):
             say(f"rendering {d} ...")
             synthesize(scene, v0, seed, d, progress=False, duration_s=duration_s, **kw)
-            calibrate_files(d / "calibration.tif", d / "calibration.csv", d / "scene.toml",
-                            d / "calibration.toml", log=None)
+        # calibrated on every run, cached or not: the calibration is the code under test
+        # (a cached one would carry an older version's curve)
+        calibrate_files(d / "calibration.tif", d / "calibration.csv", d / "scene.toml",
+                        d / "calibration.toml", log=None)
         out.append(Stack(d))
     return out
 
