@@ -49,6 +49,7 @@ import csv
 import math
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -472,8 +473,10 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
         # grain-gap contrast of the blocks, depends on their size, and G^2 on its
         # square (default blocks here put the calibration's unit 2-12 % off the
         # impact frames' on the default study's s = 0.5 stack, 0.98-1.03 with these)
-        bg = estimate_background(unloaded, surface_row=surface_row, min_pre_frames=1,
-                                 grain_px=grain_px)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            bg = estimate_background(unloaded, surface_row=surface_row, min_pre_frames=1,
+                                     grain_px=grain_px)
     except ValueError as exc:
         raise InputError(f"{source}: cannot fit the illumination of the unloaded frames "
                          f"({exc})") from None
@@ -545,7 +548,9 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
     g_large = g2_grain[:, ~small].mean(axis=1) if (~small).any() else g_mean
 
     # the curve: up to the largest G2, then strictly increasing
-    notes = []
+    # the background's warnings (e.g. a black level the unloaded frames leave open) go
+    # into the report's notes, with the rest of what the fit did
+    notes = [str(w.message).removeprefix("background: ") for w in caught]
     k_top = int(np.argmax(g_mean))
     saturation = float(f_grain[k_top]) if k_top < len(loaded) - 1 else None
     sem = g_std / math.sqrt(max(n_g, 1))

@@ -142,13 +142,11 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     forces (``truth.csv``): the report's check of the force stage at fit level.
 
     At 1 mm/px (5 px per grain, the coarsest the stage supports) and 3.5–5.5 m/s the
-    measured side drag of these two noses is held to 25 % of the truth's, the smooth
-    nose's to 30 % (the benchmark at the paper's 0.5 mm/px is the accuracy reference,
-    README). Measured: triangle +1.6 %, ellipse +27.7 % with calibration frames of
-    grains in chains (+6.6 % and +24.8 % with isolated calibration grains; the smooth
-    nose reads 1.15-1.27 of its truth at 1-8 N per section at this scale: at 5 px per
-    grain the band's peak patching splits one chain's light into several patches, and
-    the inverse curve, concave, reads the pieces as more than the whole).
+    measured side drag of both noses is held to 15 % of the truth's (the benchmark at
+    the paper's 0.5 mm/px is the accuracy reference, README). Measured: triangle
+    -2.1 %, ellipse +8.4 % (+1.6 % and +27.7 % while the calibration flattened its
+    frames on other illumination blocks than ``process``: its G^2 unit was off the
+    impact frames').
     """
     _, out = tiny_study
     from photoimpact.fit import fit_runs, load_runs
@@ -158,8 +156,7 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     tri, circ = checks["triangle s=2"], checks["ellipse L=48.2mm"]
     for c in (tri, circ):
         assert c.h_side_truth_kg_m > 0
-        rel = 0.25 if c is tri else 0.30
-        assert c.h_side_photo_kg_m == pytest.approx(c.h_side_truth_kg_m, rel=rel), c.group
+        assert c.h_side_photo_kg_m == pytest.approx(c.h_side_truth_kg_m, rel=0.15), c.group
     assert tri.h_tip_truth_kg_m > 0 and circ.h_tip_truth_kg_m == 0
     assert tri.h_tip_photo_kg_m == pytest.approx(tri.h_tip_truth_kg_m, rel=0.25)
     assert "h_side truth (same fit)" in (out / "report.md").read_text()
@@ -178,7 +175,7 @@ def test_study_reports_where_the_reading_and_f_of_z_fall_short(tiny_study):
         assert len(c.reading_sides) == len(READING_BINS_N) - 1
         middle = [r for (r, n), lo in zip(c.reading_sides, READING_BINS_N) if n > 50
                   and 1.0 <= lo < 8.0]
-        assert middle and all(0.7 < r < 1.3 for r in middle), (c.group, c.reading_sides)
+        assert middle and all(0.8 < r < 1.2 for r in middle), (c.group, c.reading_sides)
         weakest, n_weak = c.reading_sides[0]
         assert n_weak == 0 or weakest < 0.8               # below the 3 sigma dead zone
         if c.f_bins_true_kin:
