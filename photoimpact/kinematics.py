@@ -35,6 +35,23 @@ noise and the scale: a factor 2 error in the noise moves it by 15 %. For
 0.1 px of pose noise at 0.5 mm/px, 40 kHz and a peak deceleration of 150 m/s^2
 this gives about 200 Hz.
 
+Local cutoff
+------------
+That cutoff is set by the *peak* deceleration (at the entry), but an impact's
+deceleration falls by a factor 3-5 within a few centimetres, and there the same
+noise is a 3-5 times larger fraction of the signal. :func:`local_cutoffs` applies the
+same rule to the local scale (the largest deceleration within a cutoff period),
+``f_c (A(t) / A_peak)^(2/5)``, down to :data:`LOCAL_MIN_FRACTION` of the base, and
+keeps the base cutoff at the peak and at the breaks (the impact speed is the knot's
+at the base cutoff). The output is interpolated, sample by sample, between the
+outputs of a bank of fixed cutoffs (:data:`LOCAL_STEPS_PER_OCTAVE` per octave), each
+filtered exactly as above. On the default study's tracked impacts the acceleration
+error where the misses of f(z) were came from the pose (its errors against the bed's
+grains while the intruder's top is out of the frame, 0.03 px in the filter's band),
+not from the filter's rounding of the entry: applied to the *true* depth with each
+run's cutoff, the same filter gives 131 of 135 f(z) bins within 10 %; the local
+cutoff takes the tracked depth's from 120 to 124.
+
 Examples
 --------
 >>> import numpy as np
@@ -121,6 +138,30 @@ BAND_MIN_BINS = 2
 BAND_EXCESS_SIGMAS = 3.0
 #: Sum of squares of the third-difference stencil (1, -3, 3, -1): var(D^3 e) = 20 var(e).
 THIRD_DIFF_VAR = 20.0
+#: Local cutoff (:func:`local_cutoffs`): exponent of the local-to-peak acceleration ratio.
+#: The cutoff of :func:`default_cutoff_hz` grows as the acceleration scale to the power
+#: 2/5 (the noise power of the second derivative grows as ``f_c^5``), so this keeps the
+#: acceleration noise the same fraction of the local deceleration as the base cutoff
+#: keeps it of the peak.
+LOCAL_SCALE_EXPONENT = 0.4
+#: Local cutoff: lowest local cutoff, as a fraction of the base (peak) cutoff: a guard
+#: for series whose acceleration nearly vanishes away from the peak. On the default
+#: study's tracked impacts the rule itself stays above it (local over base cutoff: at
+#: least 0.54, the flat nose's; 0.9-1 for the noses whose deceleration hardly falls),
+#: so floors of 0.125-0.5 give the same f(z).
+LOCAL_MIN_FRACTION = 0.25
+#: Local cutoff: the local acceleration scale is the largest ``|a|`` of the base
+#: smoothing within this many base cutoff periods on either side (the filter's memory:
+#: a sample's smoothed value draws on about one period of the series around it).
+LOCAL_SCALE_WINDOW_PERIODS = 1.0
+#: Local cutoff: the octaves of the local cutoff are averaged over this many base
+#: periods, so that the blended filter changes slowly against its own memory.
+LOCAL_SMOOTH_PERIODS = 1.0
+#: Local cutoff: the bank of fixed cutoffs between which the output is interpolated
+#: has this many members per octave (neighbours 19 % apart: their outputs differ by
+#: a small fraction of either's smoothing, so the interpolation is close to a filter of
+#: the intermediate cutoff).
+LOCAL_STEPS_PER_OCTAVE = 4
 
 
 def _runs(finite: np.ndarray, breaks) -> list[tuple[int, int, float]]:
@@ -695,9 +736,105 @@ def _end_samples(fps: float, cutoff_hz: float) -> int:
     return max(MIN_END_SAMPLES, int(round(END_WINDOW_PERIODS * fps / cutoff_hz)))
 
 
+def _interior(n: int, runs, fps: float, cutoff_hz: float) -> np.ndarray:
+    """Samples more than half an end window from the ends of their piece (all of a
+    piece too short for that)."""
+    interior = np.zeros(n, bool)
+    h = _end_samples(fps, cutoff_hz) // 2
+    for a, b, _ in runs:
+        if b - a > 2 * h + 1:
+            interior[a + h:b - h] = True
+        else:
+            interior[a:b] = True
+    return interior
+
+
+def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
+                  min_fraction: float = LOCAL_MIN_FRACTION) -> np.ndarray:
+    """Per-sample cutoffs that follow the local acceleration scale.
+
+    The base cutoff ``cutoff_hz`` (:func:`default_cutoff_hz`) makes the noise of the
+    second derivative a fixed fraction of the *peak* acceleration; where the
+    acceleration is smaller (an impact's deceleration decays by a factor 3-5 within
+    a few centimetres of the entry), the same rule applied to the local scale ``A(t)``
+    gives the lower cutoff ``f_c (A(t) / A_peak)^(2/5)``, and the smoothed
+    acceleration keeps the same *relative* accuracy along the whole trajectory
+    instead of carrying the noise that the peak allowed.
+
+    Parameters
+    ----------
+    d2 : ndarray, shape (n,)
+        Second derivative smoothed at ``cutoff_hz`` (NaN where missing).
+    fps, cutoff_hz : float
+        Frame rate and base cutoff [Hz].
+    runs : list
+        The pieces of :func:`differentiate`.
+    min_fraction : float
+        Lowest local cutoff as a fraction of ``cutoff_hz``.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Local cutoffs [Hz], within ``[min_fraction, 1] * cutoff_hz`` (and not below
+        :data:`MIN_CUTOFF_FRACTION` of the frame rate).
+    """
+    from scipy.ndimage import maximum_filter1d, uniform_filter1d
+
+    n = len(d2)
+    period = fps / cutoff_hz
+    mag = np.abs(np.where(np.isfinite(d2), d2, 0.0))
+    # the peak over every sample, the pieces' ends too: an impact's deceleration peaks
+    # right after the break, where the knot's polynomial carries the piece
+    peak = float(mag.max(initial=0.0))
+    floor = max(min_fraction, MIN_CUTOFF_FRACTION * fps / cutoff_hz)
+    if not peak > 0 or floor >= 1.0:
+        return np.full(n, float(cutoff_hz))
+    half = max(1, int(round(LOCAL_SCALE_WINDOW_PERIODS * period)))
+    # at a break (impact, stop) the acceleration jumps: the jump is the scale there, and
+    # the knot's speed at the break keeps the base cutoff's windows (measured on the
+    # 40 kHz bench stacks: a lower cutoff there moved one impact speed by 0.6 %)
+    for j in range(1, len(runs)):
+        if runs[j - 1][1] == runs[j][0]:
+            a = runs[j][0]
+            mag[max(0, a - half):min(n, a + half)] = peak
+    scale = maximum_filter1d(mag, 2 * half + 1, mode="nearest")
+    octaves = LOCAL_SCALE_EXPONENT * np.log2(np.clip(scale / peak, floor ** (1.0 / LOCAL_SCALE_EXPONENT),
+                                                     1.0))
+    width = max(1, int(round(LOCAL_SMOOTH_PERIODS * period)))
+    octaves = uniform_filter1d(octaves, width, mode="nearest")
+    return float(cutoff_hz) * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
+
+
+def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
+    """Filter with per-sample cutoffs: the outputs of a bank of fixed cutoffs,
+    :data:`LOCAL_STEPS_PER_OCTAVE` to the octave down from ``base_hz`` (whose
+    output ``base_out`` is given), interpolated sample by sample in the octave of
+    the cutoff."""
+    q = LOCAL_STEPS_PER_OCTAVE * np.log2(np.where(np.isfinite(cutoffs) & (cutoffs > 0),
+                                                  cutoffs, base_hz) / base_hz)
+    q = np.minimum(q, 0.0)
+    lowest = int(math.floor(q.min()))
+    if lowest >= 0:
+        return base_out
+    members = []
+    for j in range(lowest, 0):
+        fc = max(base_hz * 2.0 ** (j / LOCAL_STEPS_PER_OCTAVE), MIN_CUTOFF_FRACTION * fps)
+        members.append(_apply(y, dt, fps, fc, runs, order, noise)[:3])
+    members.append(base_out)
+    j0 = np.clip(np.floor(q).astype(int) - lowest, 0, len(members) - 1)
+    j1 = np.minimum(j0 + 1, len(members) - 1)
+    frac = q - (j0 + lowest)
+    idx = np.arange(len(q))
+    out = []
+    for c in range(3):
+        bank = np.stack([m[c] for m in members])
+        out.append((1.0 - frac) * bank[j0, idx] + frac * bank[j1, idx])
+    return tuple(out)
+
+
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                   accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
-                  order=BUTTER_ORDER, return_info=False):
+                  order=BUTTER_ORDER, local_cutoff=True, return_info=False):
     """Smoothed series and its first two time derivatives, zero-phase low-passed.
 
     Parameters
@@ -711,11 +848,15 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         outputs are NaN where ``y`` is.
     fps : float, optional
         Sampling rate [Hz]; default ``1 / median(diff(t_s))``.
-    cutoff_hz : float, optional
+    cutoff_hz : float or array_like of shape (n,), optional
         Low-pass cutoff [Hz]; default :func:`default_cutoff_hz` from the noise
         (the larger of the white estimate of :func:`estimate_noise` and the least of
         the pass-band-edge estimates of :func:`band_noise` met on the way) and the
-        acceleration scale of the series, iterated to a fixed point.
+        acceleration scale of the series, iterated to a fixed point (then lowered
+        where the acceleration is smaller than its peak, see ``local_cutoff``). An
+        array gives each sample its own cutoff (e.g. ``info["local_cutoff_hz"]`` of
+        another series, so that both resolve the same times; NaN entries take the
+        largest).
     breaks : array_like of float, optional
         Sample positions (fractional indices) where the derivative or second
         derivative may jump, e.g. the impact frame and the stop frame: the series is
@@ -725,9 +866,16 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         See :func:`default_cutoff_hz`.
     order : int
         Butterworth order (the zero-phase response is of order 2N).
+    local_cutoff : bool
+        With the default cutoff only: give each sample the cutoff of
+        :func:`local_cutoffs` (the default cutoff where the acceleration peaks,
+        lower where it is smaller), so that the acceleration's noise stays the same
+        fraction of the local deceleration (see the module's *Local cutoff*).
     return_info : bool
-        Also return a dict with ``cutoff_hz``, ``noise`` (white noise std of y),
-        ``accel_scale`` and ``end_window`` (samples in each end fit).
+        Also return a dict with ``cutoff_hz`` (the base cutoff, where the
+        acceleration peaks), ``local_cutoff_hz`` (each sample's, shape (n,)),
+        ``noise`` (white noise std of y), ``accel_scale`` and ``end_window``
+        (samples in each end fit of the base cutoff).
 
     Returns
     -------
@@ -774,8 +922,17 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         # precision: filter deviations from an offset, not large absolute values
         offset = float(np.median(y[np.isfinite(y)]))
         y = y - offset
-    info = {"cutoff_hz": None, "noise": float("nan"), "accel_scale": float("nan"),
-            "end_window": 0}
+    info = {"cutoff_hz": None, "local_cutoff_hz": np.full(n, np.nan), "noise": float("nan"),
+            "accel_scale": float("nan"), "end_window": 0}
+    auto = cutoff_hz is None
+    cutoffs = None
+    if not auto and np.ndim(cutoff_hz) == 1:
+        cutoffs = np.asarray(cutoff_hz, dtype=float)
+        if cutoffs.shape != (n,):
+            raise ValueError(f"per-sample cutoff_hz must have the shape of y {(n,)}, got "
+                             f"{cutoffs.shape}")
+        fin = np.isfinite(cutoffs)
+        cutoff_hz = float(cutoffs[fin].max()) if fin.any() else float("nan")
     if n == 0 or not runs:
         out = (np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan))
         return (*out, info) if return_info else out
@@ -790,13 +947,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
             # and does not grow with the noise a higher cutoff lets in)
             smooth, _, a2, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * fc, runs, order,
                                       noise)
-            interior = np.zeros(n, bool)
-            h = _end_samples(fps, fc) // 2
-            for a, b, _ in runs:
-                if b - a > 2 * h + 1:
-                    interior[a + h:b - h] = True
-                else:
-                    interior[a:b] = True
+            interior = _interior(n, runs, fps, fc)
             vals = np.abs(a2[interior & np.isfinite(a2)])
             scale = float(vals.max()) if len(vals) else float("nan")
             # the band noise can only be overestimated: the motion leaks into the
@@ -823,6 +974,16 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     if not np.isfinite(info["noise"]) and breaks is not None:
         info["noise"] = estimate_noise(y, breaks)
     ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, info["noise"])
+    if auto and local_cutoff:
+        cutoffs = local_cutoffs(d2, fps, cutoff_hz, runs)
+    if cutoffs is not None:
+        if np.any(cutoffs[np.isfinite(cutoffs)] <= 0):
+            raise ValueError("per-sample cutoff_hz must be > 0")
+        ys, d1, d2 = _apply_local(y, dt, fps, cutoffs, cutoff_hz, runs, order, info["noise"],
+                                  (ys, d1, d2))
+        info["local_cutoff_hz"] = np.where(np.isfinite(cutoffs), cutoffs, cutoff_hz)
+    else:
+        info["local_cutoff_hz"] = np.full(n, cutoff_hz)
     ys += offset
     info["cutoff_hz"] = cutoff_hz
     info["end_window"] = n_fit

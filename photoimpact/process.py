@@ -547,12 +547,13 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         breaks = [impact_frame] + ([stop_frame] if stop_frame is not None and
                                    np.isfinite(stop_frame) else [])
         # one low-pass for the whole pose, chosen on the depth (the series whose second
-        # derivative the force law reads): vx, vz, az and omega resolve the same times,
-        # and run.json's cutoff_hz describes every derivative column
+        # derivative the force law reads): vx, vz, az and omega resolve the same times
+        # (each frame's cutoff, lowered where the deceleration is below its peak), and
+        # run.json's cutoff_hz (the cutoff at the peak) describes every derivative column
         _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
                                         return_info=True)
-        _, vx, _ = differentiate(t_s, x_m, fps, info["cutoff_hz"], breaks=breaks)
-        _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["cutoff_hz"],
+        _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks)
+        _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["local_cutoff_hz"],
                                     breaks=breaks)
         z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None
                   and np.isfinite(stop_frame) else float("nan"))
