@@ -49,8 +49,9 @@ filtered exactly as above. On the default study's tracked impacts the accelerati
 error where the misses of f(z) were came from the pose (its errors against the bed's
 grains while the intruder's top is out of the frame, 0.03 px in the filter's band),
 not from the filter's rounding of the entry: applied to the *true* depth with each
-run's cutoff, the same filter gives 131 of 135 f(z) bins within 10 %; the local
-cutoff takes the tracked depth's from 120 to 124.
+run's cutoff, the same filter gives 129-131 of 135 f(z) bins within 10 %, the
+tracked depth 120. The local cutoff, and the white noise estimate for the knots'
+window rule (:func:`differentiate`), take the tracked depth's to 128.
 
 Examples
 --------
@@ -973,13 +974,21 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         raise ValueError(f"cutoff_hz must be in (0, fps/2), got {cutoff_hz:g}")
     if not np.isfinite(info["noise"]) and breaks is not None:
         info["noise"] = estimate_noise(y, breaks)
-    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, info["noise"])
+    # the knots' Lepski rule takes the white estimate: the standard error it compares
+    # the windows' slopes with is least squares' for independent samples, which is what
+    # the white estimate measures; the band estimate (a white equivalent at the
+    # cutoff, which the motion's leak inflates: 50-200 um against the 10-20 um of the
+    # tracked depth's true error on four of the default study's runs) made the rule
+    # keep windows that an entry transient had already bent (f(z) bins within 10 % of
+    # the truth there: 120 with it, 124 with the white estimate, at the fixed cutoff)
+    knot_noise = noise_white if auto else info["noise"]
+    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, knot_noise)
     if auto and local_cutoff:
         cutoffs = local_cutoffs(d2, fps, cutoff_hz, runs)
     if cutoffs is not None:
         if np.any(cutoffs[np.isfinite(cutoffs)] <= 0):
             raise ValueError("per-sample cutoff_hz must be > 0")
-        ys, d1, d2 = _apply_local(y, dt, fps, cutoffs, cutoff_hz, runs, order, info["noise"],
+        ys, d1, d2 = _apply_local(y, dt, fps, cutoffs, cutoff_hz, runs, order, knot_noise,
                                   (ys, d1, d2))
         info["local_cutoff_hz"] = np.where(np.isfinite(cutoffs), cutoffs, cutoff_hz)
     else:
