@@ -40,7 +40,8 @@ Local cutoff
 That cutoff is set by the *peak* deceleration (at the entry), but an impact's
 deceleration falls by a factor 3-5 within a few centimetres, and there the same
 noise is a 3-5 times larger fraction of the signal. :func:`local_cutoffs` applies the
-same rule to the local scale (the largest deceleration within a cutoff period),
+same rule to the local scale (the largest deceleration within a cutoff period;
+``differentiate(..., local_cutoff=True)``, which ``photoimpact process`` uses),
 ``f_c (A(t) / A_peak)^(2/5)``, down to :data:`LOCAL_MIN_FRACTION` of the base, and
 keeps the base cutoff at the peak and at the breaks (the impact speed is the knot's
 at the base cutoff). The output is interpolated, sample by sample, between the
@@ -799,8 +800,8 @@ def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
             a = runs[j][0]
             mag[max(0, a - half):min(n, a + half)] = peak
     scale = maximum_filter1d(mag, 2 * half + 1, mode="nearest")
-    octaves = LOCAL_SCALE_EXPONENT * np.log2(np.clip(scale / peak, floor ** (1.0 / LOCAL_SCALE_EXPONENT),
-                                                     1.0))
+    ratio = np.clip(scale / peak, floor ** (1.0 / LOCAL_SCALE_EXPONENT), 1.0)
+    octaves = LOCAL_SCALE_EXPONENT * np.log2(ratio)
     width = max(1, int(round(LOCAL_SMOOTH_PERIODS * period)))
     octaves = uniform_filter1d(octaves, width, mode="nearest")
     return float(cutoff_hz) * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
@@ -835,7 +836,7 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
 
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                   accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
-                  order=BUTTER_ORDER, local_cutoff=True, return_info=False):
+                  order=BUTTER_ORDER, local_cutoff=False, return_info=False):
     """Smoothed series and its first two time derivatives, zero-phase low-passed.
 
     Parameters
@@ -871,7 +872,9 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         With the default cutoff only: give each sample the cutoff of
         :func:`local_cutoffs` (the default cutoff where the acceleration peaks,
         lower where it is smaller), so that the acceleration's noise stays the same
-        fraction of the local deceleration (see the module's *Local cutoff*).
+        fraction of the local deceleration (see the module's *Local cutoff*;
+        ``photoimpact process`` uses it). Off, the default cutoff is one for the
+        whole series.
     return_info : bool
         Also return a dict with ``cutoff_hz`` (the base cutoff, where the
         acceleration peaks), ``local_cutoff_hz`` (each sample's, shape (n,)),

@@ -40,8 +40,10 @@ writes byte for byte what a run on two writes.
 The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s``,
 ``z_stop_m``, ``stages``, ``timings_s``, ``scene``, ``version``) and, for the
 record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
-placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass, one
-cutoff for x, z and theta, chosen on z),
+placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass, chosen
+on z and used for x, z and theta alike: ``cutoff_hz`` is its cutoff where the
+deceleration peaks, lower where the deceleration is smaller, see
+:func:`photoimpact.kinematics.local_cutoffs`),
 ``partly_out_frames`` (frames showing the intruder partly out of the frame),
 ``force_out_of_range_frames`` (per force section, ``left``, ``right`` and
 ``tip``: the ``[first, stop)`` runs of frames on which a grain patch of that
@@ -551,7 +553,7 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         # (each frame's cutoff, lowered where the deceleration is below its peak), and
         # run.json's cutoff_hz (the cutoff at the peak) describes every derivative column
         _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
-                                        return_info=True)
+                                        local_cutoff=True, return_info=True)
         _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks)
         _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["local_cutoff_hz"],
                                     breaks=breaks)

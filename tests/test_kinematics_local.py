@@ -78,7 +78,8 @@ def test_local_cutoff_keeps_the_relative_accuracy(impacts):
         err_fixed, err_local = [], []
         for seed in SEEDS:
             z = _noisy(imp, seed)
-            _, vz, az, info = differentiate(t, z, FPS, breaks=imp["breaks"], return_info=True)
+            _, vz, az, info = differentiate(t, z, FPS, breaks=imp["breaks"], local_cutoff=True,
+                                            return_info=True)
             _, vz_fixed, az_fixed = differentiate(t, z, FPS, breaks=imp["breaks"],
                                                   local_cutoff=False)
             fc = info["local_cutoff_hz"]
