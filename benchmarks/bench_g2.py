@@ -84,7 +84,8 @@ def _v2_slope_ratio(fps, measured, true, v2, fast):
 
 
 def kinematics_errors(truth, fps, m_per_px):
-    """Issue-4 kinematics targets on the true z plus pose noise (0.05 and 0.1 px)."""
+    """Issue-4 kinematics targets on the true z plus pose noise (0.05 and 0.1 px), with
+    the low-pass `process` uses (per-sample cutoff)."""
     t = truth.t_s.to_numpy()
     z = truth.z_m.to_numpy()
     v = truth.vz_m_s.to_numpy()
@@ -102,7 +103,8 @@ def kinematics_errors(truth, fps, m_per_px):
     rng = np.random.default_rng(0)
     for noise_px in (0.05, 0.1):
         zn = z + rng.normal(0, noise_px * m_per_px, len(z))
-        _, vz, az, info = differentiate(t, zn, fps, breaks=breaks, return_info=True)
+        _, vz, az, info = differentiate(t, zn, fps, breaks=breaks, local_cutoff=True,
+                                        return_info=True)
         k0 = int(math.floor(impact))
         v0m = vz[k0] + (impact - k0) * (vz[k0 + 1] - vz[k0])
         out.append(dict(noise_px=noise_px, cutoff_hz=info["cutoff_hz"],
