@@ -22,31 +22,42 @@ N_PRE, N_POST = 200, 400
 IMPACT_OFFSET = 0.37      # impact between frames
 
 
-@pytest.fixture(scope="module")
-def impact():
-    """Exact z, v, a of an impact with rest, sampled at 40 kHz."""
+def exact_impact(v0, h_of_z, k_N_m, *, fps, n_pre, n_post, impact_offset, mass_kg=MASS_KG,
+                 g=G, rtol=1e-11, atol=1e-13) -> dict:
+    """Exact z, v, a of an impact with rest: free fall, then ``m a = m g - k z - h(z) v^2``
+    from impact to rest (scipy), then rest; sampled at ``fps`` with the impact
+    ``impact_offset`` of a frame after frame ``n_pre``. Also returns ``t_stop``,
+    ``i_imp``, ``i_stop``, ``breaks`` (both) and ``a_peak``."""
     def rhs(t, s):
-        return [s[1], G - (K_N_M * s[0] + H_KG_M * s[1] ** 2) / MASS_KG]
+        return [s[1], g - (k_N_m * s[0] + h_of_z(s[0]) * s[1] ** 2) / mass_kg]
 
     def stopped(t, s):
         return s[1]
     stopped.terminal, stopped.direction = True, -1
-    sol = solve_ivp(rhs, [0, 1], [0, V0], events=stopped, rtol=1e-11, atol=1e-13,
+    sol = solve_ivp(rhs, [0, 1], [0, v0], events=stopped, rtol=rtol, atol=atol,
                     dense_output=True)
     t_stop = sol.t_events[0][0]
     z_stop = sol.y_events[0][0][0]
-    i_imp = N_PRE + IMPACT_OFFSET
-    n = int(N_PRE + t_stop * FPS) + N_POST
-    t = (np.arange(n) - i_imp) / FPS
+    i_imp = n_pre + impact_offset
+    n = int(n_pre + t_stop * fps) + n_post
+    t = (np.arange(n) - i_imp) / fps
     z, v, a = np.empty(n), np.empty(n), np.empty(n)
     pre, mid, post = t < 0, (t >= 0) & (t < t_stop), t >= t_stop
-    z[pre], v[pre], a[pre] = V0 * t[pre] + 0.5 * G * t[pre] ** 2, V0 + G * t[pre], G
+    z[pre], v[pre], a[pre] = v0 * t[pre] + 0.5 * g * t[pre] ** 2, v0 + g * t[pre], g
     zz = sol.sol(t[mid])
     z[mid], v[mid] = zz
-    a[mid] = G - (K_N_M * zz[0] + H_KG_M * zz[1] ** 2) / MASS_KG
+    a[mid] = g - (k_N_m * zz[0] + h_of_z(zz[0]) * zz[1] ** 2) / mass_kg
     z[post], v[post], a[post] = z_stop, 0.0, 0.0
-    return dict(t=t, z=z, v=v, a=a, t_stop=t_stop, i_imp=i_imp,
-                i_stop=i_imp + t_stop * FPS, a_peak=float(np.abs(a[mid]).max()))
+    i_stop = i_imp + t_stop * fps
+    return dict(t=t, z=z, v=v, a=a, t_stop=t_stop, i_imp=i_imp, i_stop=i_stop,
+                breaks=[i_imp, i_stop], a_peak=float(np.abs(a[mid]).max()))
+
+
+@pytest.fixture(scope="module")
+def impact():
+    """Exact z, v, a of an impact with rest, sampled at 40 kHz."""
+    return exact_impact(V0, lambda z: H_KG_M, K_N_M, fps=FPS, n_pre=N_PRE, n_post=N_POST,
+                        impact_offset=IMPACT_OFFSET)
 
 
 @pytest.mark.parametrize("noise_px", [0.05, 0.1])

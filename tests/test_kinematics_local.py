@@ -13,10 +13,11 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 from photoimpact.fit.forcelaw import TrajectorySamples, fit_force_law
 from photoimpact.kinematics import differentiate
+
+from test_kinematics import exact_impact
 
 FPS = 20000.0
 M_PER_PX = 7.5e-4
@@ -35,25 +36,9 @@ def _h(z):
 
 def _impact(v0):
     """Exact t, z, v, a of one impact with rest, and the impact and stop positions."""
-    def rhs(t, s):
-        return [s[1], G - (K_N_M * s[0] + _h(s[0]) * s[1] ** 2) / MASS_KG]
-
-    def stopped(t, s):
-        return s[1]
-    stopped.terminal, stopped.direction = True, -1
-    sol = solve_ivp(rhs, [0, 1], [0, v0], events=stopped, rtol=1e-10, atol=1e-12,
-                    dense_output=True)
-    t_stop = sol.t_events[0][0]
-    i_imp = N_PRE + IMPACT_OFFSET
-    n = int(N_PRE + t_stop * FPS) + N_POST
-    t = (np.arange(n) - i_imp) / FPS
-    z, v, a = np.empty(n), np.empty(n), np.empty(n)
-    pre, mid, post = t < 0, (t >= 0) & (t < t_stop), t >= t_stop
-    z[pre], v[pre], a[pre] = v0 * t[pre] + 0.5 * G * t[pre] ** 2, v0 + G * t[pre], G
-    z[mid], v[mid] = sol.sol(t[mid])
-    a[mid] = G - (K_N_M * z[mid] + _h(z[mid]) * v[mid] ** 2) / MASS_KG
-    z[post], v[post], a[post] = sol.y_events[0][0][0], 0.0, 0.0
-    return dict(t=t, z=z, v=v, a=a, t_stop=t_stop, breaks=[i_imp, i_imp + t_stop * FPS])
+    return exact_impact(v0, _h, K_N_M, fps=FPS, n_pre=N_PRE, n_post=N_POST,
+                        impact_offset=IMPACT_OFFSET, mass_kg=MASS_KG, g=G, rtol=1e-10,
+                        atol=1e-12)
 
 
 @pytest.fixture(scope="module")
