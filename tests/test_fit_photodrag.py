@@ -80,10 +80,28 @@ def test_group_mean_within_targets():
 def test_slow_or_shallow_runs_are_reported():
     it = triangle(3.0)                  # the nose is 14 cm long
     _, _, r = _run(World(), it, 2.6, seed=1)
-    assert r.reason.startswith("only") and "need 10" in r.reason
+    assert r.reason.startswith("only") and "periods of the 500 Hz low-pass" in r.reason
     assert np.isnan(r.h_side_kg_m)
     _, _, r = _run(World(), it, 4.0, seed=1, f_z_N=None, f_tip_N=None)
     assert r.reason == "no photoelastic force columns"
+
+
+@pytest.mark.parametrize("fps", [10000.0, 40000.0])
+def test_fit_window_shorter_than_two_lowpass_periods_is_left_out(fps):
+    """The shortest window is a duration (two periods of the 500 Hz low-pass, 4 ms),
+    whatever the frame rate: a 3 ms stretch faster than 2.5 m/s is reported, a 6 ms
+    one is fitted (exact forces: the slope is h)."""
+    h = 0.4
+    for window_s, fitted in ((3.0e-3, False), (6.0e-3, True)):
+        t = np.arange(int(round(0.02 * fps))) / fps
+        vz = np.where(t < window_s, 3.0, 2.0)            # fast for window_s only
+        z = 0.05 + np.cumsum(vz) / fps
+        r = photo_drag_run(t, z, vz, f_z_N=h * vz ** 2, has_tip=False)
+        assert (r.reason == "") == fitted, r.reason
+        if fitted:
+            assert r.h_side_kg_m == pytest.approx(h, rel=0.05)
+        else:
+            assert f"need {int(np.ceil(2.0 / (500.0 / fps)))} (2 periods" in r.reason
 
 
 def test_lowpass_and_slope():

@@ -35,7 +35,8 @@ from .forcelaw import (DEFAULT_BIN_WIDTH_M, DEFAULT_H0_MARGIN_GRAINS, DEFAULT_MI
                        TrajectorySamples, fit_force_law)
 from .io import Group, Run, group_runs
 from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
-                        DEFAULT_PHOTO_MIN_POINTS, OUT_OF_RANGE_WINDOW_S,
+                        DEFAULT_PHOTO_MIN_POINTS, DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
+                        OUT_OF_RANGE_WINDOW_S,
                         PAPER_PHOTO_MIN_SPEED_M_S, PhotoDragGroup, PhotoDragRun, SideModel,
                         photo_drag_group, photo_drag_run)
 from .rotation import RotationFit, RotationParams, fit_rotation, group_lambda
@@ -62,8 +63,9 @@ class FitParams:
     h0_margin_grains : float
         h0 plateau and photoelastic fits start at the nose's submersion depth plus
         this many grain diameters.
-    photo_min_speed_m_s, lowpass_hz, photo_min_points, tilt_correction,
-    photo_max_out_of_range, photo_range_window_s : see :func:`.photodrag.photo_drag_run`.
+    photo_min_speed_m_s, lowpass_hz, photo_min_points, photo_min_window_periods,
+    tilt_correction, photo_max_out_of_range, photo_range_window_s : see
+        :func:`.photodrag.photo_drag_run`.
     rotation : RotationParams
     rotation_start_grains : float
         The rotation fit window starts this many grain diameters below impact.
@@ -77,6 +79,7 @@ class FitParams:
     photo_min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S
     lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ
     photo_min_points: int = DEFAULT_PHOTO_MIN_POINTS
+    photo_min_window_periods: float = DEFAULT_PHOTO_MIN_WINDOW_PERIODS
     photo_max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION
     photo_range_window_s: float = OUT_OF_RANGE_WINDOW_S
     tilt_correction: bool = True
@@ -269,6 +272,7 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             has_tip=group.intruder.has_tip, z_min_m=z_min, tilt_correction=params.tilt_correction,
             min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
             min_points=params.photo_min_points,
+            min_window_periods=params.photo_min_window_periods,
             side_out_of_range=run.out_of_range(("left", "right"))[run.moving()],
             tip_out_of_range=run.out_of_range(("tip",))[run.moving()],
             max_out_of_range=params.photo_max_out_of_range,

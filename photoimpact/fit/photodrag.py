@@ -8,7 +8,9 @@ the last moment at which a sizeable fraction of the frames had a grain patch
 above the calibrated range (``run.json``'s ``force_out_of_range_frames``). A
 grain's G^2 saturates, so a chain above the range reads low; it is the fast,
 early part of a blunt nose's impact that goes, and the window is cut by time
-(speed), never by picking frames on their force, which would bias the slope.
+(speed), never by picking frames on their force, which would bias the slope. A
+window shorter than two periods of the low-pass holds about one independent value of
+the force and is not fitted (:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`).
 The slopes are the drag coefficients of the whole nose
 (``F_z``), of its sides (their vertical part) and of its tip (``F_tip``);
 they are averaged over a group's trajectories.
@@ -43,6 +45,14 @@ DEFAULT_FORCE_LOWPASS_HZ = 500.0
 FORCE_LOWPASS_ORDER = 4
 #: Fewest samples in a trajectory's fit window.
 DEFAULT_PHOTO_MIN_POINTS = 10
+#: Shortest fit window, in periods of the force low-pass (``1 / lowpass_hz``): the
+#: low-passed series holds about ``2 f_c T`` independent values over a window ``T``,
+#: so two periods give about four. A window shorter than that is a single value of
+#: the strongly fluctuating force divided by one v^2: on the paper-scale study's
+#: s = 0.5 nose the two runs whose windows were 0.9 ms (of 2 ms periods) read 1.03
+#: and 1.36 of their truth and 1.0-2.6 times the other runs' drag, whose windows of
+#: 3-11 ms read 0.99-1.04.
+DEFAULT_PHOTO_MIN_WINDOW_PERIODS = 2.0
 #: The fit window starts after the last moment at which more than this fraction of the
 #: frames within :data:`OUT_OF_RANGE_WINDOW_S` had a grain patch above the calibrated
 #: G^2 range. The flag catches only part of the saturated chains (a grain far above the
@@ -225,8 +235,9 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                    has_tip: bool, z_min_m: float = 0.0, tilt_correction: bool = True,
                    min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S,
                    lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ,
-                   min_points: int = DEFAULT_PHOTO_MIN_POINTS, side_out_of_range=None,
-                   tip_out_of_range=None,
+                   min_points: int = DEFAULT_PHOTO_MIN_POINTS,
+                   min_window_periods: float = DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
+                   side_out_of_range=None, tip_out_of_range=None,
                    max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
                    range_window_s: float = OUT_OF_RANGE_WINDOW_S) -> PhotoDragRun:
     """Photoelastic drag coefficients of one trajectory.
@@ -258,6 +269,11 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         Cut-off of the zero-phase low-pass applied to the forces before the fit.
     min_points : int
         Fewest samples in the fit window.
+    min_window_periods : float
+        Shortest fit window, in periods of ``lowpass_hz``
+        (:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`); its samples' count is the duration,
+        the window being a stretch of the impact (speed, depth and calibrated range
+        each cut it at one end).
     side_out_of_range, tip_out_of_range : ndarray of bool or None
         Samples on which a grain patch of the sides (of the tip) lay above the
         calibrated G^2 range; they limit the sides' (the tip's) fit window. The
@@ -309,12 +325,17 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     w_tip, cut_tip = in_range(tip_out_of_range) if tip_measured else (window, 0)
     main_w, main_cut = (w_side, cut_side) if side is not None else (w_tip, cut_tip)
     n = int(main_w.sum())
-    if n < min_points:
+    dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else math.nan
+    # (the duration in samples, rounded up; 1e-9 keeps a whole number of samples whole)
+    need = max(int(min_points), int(math.ceil(min_window_periods / (lowpass_hz * dt) - 1e-9))
+               if dt > 0 and lowpass_hz > 0 else 0)
+    if n < need:
         because = (f"; {main_cut} of the {n_fast} fast samples left out, their forces above "
                    "the calibrated G2 range" if main_cut else "")
         return PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut, reason=(
             f"only {n} samples faster than {min_speed_m_s:g} m/s with the nose submerged "
-            f"(z > {z_min_m:.3g} m), need {min_points}{because}"))
+            f"(z > {z_min_m:.3g} m), need {need} ({min_window_periods:g} periods of the "
+            f"{lowpass_hz:g} Hz low-pass, at least {min_points}){because}"))
     out = PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut,
                        max_speed_m_s=float(vz[main_w].max()))
     if side is not None:
@@ -328,7 +349,7 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
             out.h_tip_kg_m, out.h_tip_err_kg_m = 0.0, 0.0
         else:
             out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
-            if out.tip_n_points >= min_points:
+            if out.tip_n_points >= need:
                 out.tip_max_speed_m_s = float(vz[w_tip].max())
                 out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(vz[w_tip] ** 2,
                                                                           tip[w_tip])
