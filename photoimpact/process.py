@@ -84,8 +84,10 @@ from .scene import Scene
 from .stages import flatten as flatten_stage
 from .stages import pose as pose_stage
 
-#: Frames read at a time: 256 frames of 256 x 584 uint16 are 77 MB, flat in stack length.
-DEFAULT_CHUNK_FRAMES = 256
+#: Frames read at a time, per worker: 128 frames of 256 x 584 uint16 are 38 MB, flat in
+#: stack length (a 20,000-frame stack on two workers: peak RSS 443 MB, 500-509 MB with
+#: 256 frames, 411 MB with 64; the time the same within the machine's noise).
+DEFAULT_CHUNK_FRAMES = 128
 #: Frames after the stop that still get the force and cluster stages (rest, for reference).
 AFTER_STOP_FRAMES = 0
 #: Opening frames whose per-pixel median is the static scene (at most
