@@ -660,8 +660,10 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
     :data:`POSE_OVERLAP_FRAMES` past its end. Where two neighbours disagree on the
     overlap (:func:`_seam_agrees`: one of them lost the intruder or locked onto a
     wrong pose) they are joined into one piece and tracked again, so a bad fresh
-    start costs time, never accuracy; the outcome is a function of the frames and
-    ``segments`` only.
+    start costs time, never accuracy; the outcome is a function of the frames,
+    ``segments`` and ``chunk_frames`` only, not of the workers (the tracker's batches
+    end where a chunk ends, and its Gauss-Newton stops within ``SETTLED_STEP_PX``, so
+    another chunk size moves the poses by a few thousandths of a pixel).
     """
     n = len(stack)
     params = {"fps": scene.camera.fps, "surface_row": scene.bed.surface_row, **settings.pose}
