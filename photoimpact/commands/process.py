@@ -46,8 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="low-pass cutoff of the derivatives (default: from the frame rate "
                              "and the measured pose noise)")
     parser.add_argument("--chunk-frames", type=int, default=None, metavar="N",
-                        help="frames read at a time per worker (default 128; memory, and the "
-                             "pose by a few thousandths of a pixel)")
+                        help="frames read at a time per worker (default 128): sets the "
+                             "memory; other sizes move the pose by a few thousandths of a "
+                             "pixel")
     parser.add_argument("--workers", type=int, metavar="N",
                         help="cores: for one stack, processes sharing its frames; for several, "
                              "stacks processed at once (default: all cores)")
