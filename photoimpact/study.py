@@ -319,6 +319,13 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
         lines += ["", "## Synthetic ground truth (for validation; the pipeline never reads it)", "",
                   truth]
         checks = truth_checks(out, report.result)
+        b0_truth = b0_of_truth(report.result, checks)
+        if b0_truth == b0_truth:
+            lines += ["", f"B0 by the fit's own route from the truth (the world's h0 of the "
+                      f"smooth noses, the triangles' sides fitted to their true chain forces): "
+                      f"{b0_truth:.3f} kg/m², what a perfect pose and force reading would give "
+                      "here; the measured B0 differs from the world's by the measurement (the "
+                      "difference to this) and by the route (this against the world's)."]
         if checks:
             lines += ["", truth_table(checks)]
     figs = sorted(p.name for p in fit_dir.glob("*.png"))
@@ -668,6 +675,36 @@ def truth_checks(out: Path, result) -> list[TruthCheck]:
             check.n_lambda = len(pairs)
         checks.append(check)
     return checks
+
+
+def b0_of_truth(result, checks: list[TruthCheck]) -> float:
+    """B0 by the fit's route with each group's input taken from the truth.
+
+    The groups and the fit are the measured B0's (:func:`photoimpact.fit.compare.b0_input`,
+    :func:`photoimpact.fit.compare.fit_b0`); a group that entered with its h0 enters with
+    the world's h0, one that entered with its photoelastic side drag with that drag fitted
+    the same way to its true chain forces (:attr:`TruthCheck.h_side_truth_kg_m`). NaN
+    when a group used has no such value.
+    """
+    from .fit.compare import fit_b0
+
+    by_name = {c.group: c for c in checks}
+    xs, ys = [], []
+    for res in result.groups:
+        source = getattr(res, "b0_input_source", "")
+        if not source:
+            continue
+        c = by_name.get(res.name)
+        if c is None:
+            return float("nan")
+        y = c.h0_world_kg_m if source == "h0" else c.h_side_truth_kg_m
+        if not y == y:
+            return float("nan")
+        xs.append(res.I_m)
+        ys.append(y)
+    if not xs:
+        return float("nan")
+    return fit_b0(xs, ys, [float("nan")] * len(xs))[0]
 
 
 def truth_table(checks: list[TruthCheck]) -> str:

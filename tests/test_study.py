@@ -160,6 +160,16 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     assert tri.h_tip_truth_kg_m > 0 and circ.h_tip_truth_kg_m == 0
     assert tri.h_tip_photo_kg_m == pytest.approx(tri.h_tip_truth_kg_m, rel=0.25)
     assert "h_side truth (same fit)" in (out / "report.md").read_text()
+    # B0 by the fit's route from the truth: the world's h0 of the circle and the
+    # triangle's sides fitted to their true chain forces, through the origin
+    from photoimpact.fit.compare import fit_b0
+    from photoimpact.study import b0_of_truth
+    result = fit_runs(runs)
+    by = {r.name: r for r in result.groups}
+    expect = fit_b0([by[tri.group].I_m, by[circ.group].I_m],
+                    [tri.h_side_truth_kg_m, circ.h0_world_kg_m], [float("nan")] * 2)[0]
+    assert b0_of_truth(result, list(checks.values())) == pytest.approx(expect, rel=1e-12)
+    assert "B0 by the fit's own route from the truth" in (out / "report.md").read_text()
 
 
 def test_study_reports_where_the_reading_and_f_of_z_fall_short(tiny_study):
