@@ -547,10 +547,10 @@ def fit_calibration(frames, forces_N, *, grain_diameter_m: float, m_per_px: floa
     g_small = g2_grain[:, small].mean(axis=1) if small.any() else g_mean
     g_large = g2_grain[:, ~small].mean(axis=1) if (~small).any() else g_mean
 
-    # the curve: up to the largest G2, then strictly increasing
     # the background's warnings (e.g. a black level the unloaded frames leave open) go
     # into the report's notes, with the rest of what the fit did
     notes = [str(w.message).removeprefix("background: ") for w in caught]
+    # the curve: up to the largest G2, then strictly increasing
     k_top = int(np.argmax(g_mean))
     saturation = float(f_grain[k_top]) if k_top < len(loaded) - 1 else None
     sem = g_std / math.sqrt(max(n_g, 1))

@@ -691,7 +691,7 @@ def b0_of_truth(result, checks: list[TruthCheck]) -> float:
     by_name = {c.group: c for c in checks}
     xs, ys = [], []
     for res in result.groups:
-        source = getattr(res, "b0_input_source", "")
+        source = res.b0_input_source
         if not source:
             continue
         c = by_name.get(res.name)
