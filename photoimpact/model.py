@@ -519,7 +519,7 @@ class ModelParameters:
     Attributes
     ----------
     b0_kg_m2 : float
-        Collisional constant B0 [kg/m^2] (paper: 7.6, Fig. 8b).
+        Collisional constant B0 [kg/m^2] (paper: 7.6, Fig. 9b).
     tip : TipLaw or None
         Tip drag law (paper: 0.2 (1 - exp(-2 s)) kg/m); ``None`` for no tip force.
     """

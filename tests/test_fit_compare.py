@@ -149,11 +149,15 @@ def test_outputs_follow_spec(tmp_path):
 
 
 def test_no_tip_group_gives_null_tip(tmp_path):
+    """Noses without a tip, the smooth one and the flat-bottomed triangle, enter the
+    B0 fit with their h0 from the trajectories (all of it B0 I)."""
     world = World()
-    dirs, _ = make_runs(tmp_path, world, [ellipse(0.04825)], [3.6, 4.4, 5.2, 6.0], seed0=500)
+    dirs, _ = make_runs(tmp_path, world, [ellipse(0.04825), triangle(0.0)],
+                        [3.6, 4.4, 5.2, 6.0], seed0=500)
     runs, _ = load_runs(dirs)
     result = fit_runs(runs)
     assert result.tip is None
+    assert [r.b0_input_source for r in result.groups] == ["h0", "h0"]
     assert result.b0.value == pytest.approx(world.b0_kg_m2, rel=0.03)
 
 

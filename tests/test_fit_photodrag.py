@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from photoimpact.fit.photodrag import (SideModel, lowpass, photo_drag_group, photo_drag_run,
-                                       slope_through_origin)
+                                       range_speed_limit, slope_through_origin)
 from test_fit_world import World, simulate, triangle, truth, ellipse
 
 QUIET = replace(World(), force_fluct=0.0)
@@ -123,34 +123,76 @@ def _saturated(force, cap_N):
     return np.minimum(force, cap_N), force > cap_N
 
 
+def _limit(cols, m, flags, z_min):
+    """The speed limit of one run's flags (a group of one)."""
+    deep = cols["z_m"][m] >= z_min
+    dt = float(np.median(np.diff(cols["t_s"])))
+    return range_speed_limit(cols["vz_m_s"][m][deep], flags[deep], dt)
+
+
 def test_fit_keeps_to_the_calibrated_range():
-    """Forces that saturate early (fast) read low; the window then starts after the
-    flagged part, and the slope comes back to the model's, sides and tip each with
-    their own flags (a saturated tip does not cut the sides' window)."""
+    """Forces that saturate early (fast) read low; the window then ends below the
+    speed at which they left the range, and the slope comes back to the model's,
+    sides and tip each with their own limit (a saturated tip does not cut the
+    sides' window)."""
     it = triangle(1.0)
     cols, meta = simulate(QUIET, it, 6.0, seed=4)
     tr = truth(QUIET, it)
     t = cols["t_s"]
     m = (t >= 0) & (t <= meta["t_stop_s"])
+    z_min = tr["z_sub"] + 0.0104
     side_true = cols["F_z_N"][m] - cols["F_tip_N"][m]
-    fast = (cols["vz_m_s"][m] > 2.5) & (cols["z_m"][m] > tr["z_sub"] + 0.0104)
+    fast = (cols["vz_m_s"][m] > 2.5) & (cols["z_m"][m] > z_min)
     side, side_flag = _saturated(side_true, float(np.percentile(side_true[fast], 60)))
     tip_true = cols["F_tip_N"][m]
     tip, tip_flag = _saturated(tip_true, float(np.percentile(tip_true[fast], 80)))
     args = dict(f_z_N=side + tip, f_tip_N=tip, theta_rad=cols["theta_rad"][m],
-                side_model=SideModel(tr["geom"]), has_tip=True, z_min_m=tr["z_sub"] + 0.0104)
+                side_model=SideModel(tr["geom"]), has_tip=True, z_min_m=z_min)
     blind = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], **args)
-    seen = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], side_out_of_range=side_flag,
-                          tip_out_of_range=np.zeros_like(tip_flag), **args)
+    side_limit = _limit(cols, m, side_flag, z_min)
+    tip_limit = _limit(cols, m, tip_flag, z_min)
+    assert 2.5 < side_limit < tip_limit < cols["vz_m_s"][m].max()
+    seen = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m],
+                          side_max_speed_m_s=side_limit, **args)
     assert blind.h_side_kg_m < 0.95 * tr["h_side"]            # saturation reads low
     assert seen.h_side_kg_m == pytest.approx(tr["h_side"], rel=5e-3)
-    assert seen.n_out_of_range_cut > 0 and seen.max_speed_m_s < cols["vz_m_s"][m].max()
+    assert seen.n_out_of_range_cut > 0 and seen.max_speed_m_s < side_limit
     assert seen.tip_n_out_of_range_cut == 0
-    both = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], side_out_of_range=side_flag,
-                          tip_out_of_range=tip_flag, **args)
-    assert both.h_side_kg_m == seen.h_side_kg_m                # the tip's flags: its own window
+    both = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], side_max_speed_m_s=side_limit,
+                          tip_max_speed_m_s=tip_limit, **args)
+    assert both.h_side_kg_m == seen.h_side_kg_m                # the tip's limit: its own window
     assert both.tip_n_out_of_range_cut > 0
     assert both.h_tip_kg_m == pytest.approx(tr["h_tip"], rel=5e-3)
+
+
+def test_speed_limit_keeps_the_fluctuations_as_they_came():
+    """Fluctuating forces whose G^2 saturates above a fixed force: the flags come in
+    bursts, when a run's force happens to be high. A limit on speed from the pooled
+    runs keeps each run's window regardless of its own bursts, and the group's drag
+    stays within 3 % of the truth."""
+    it = triangle(1.0)                              # no impact transient (aspect >= 1)
+    world = replace(World(), force_fluct=0.4)
+    tr = truth(world, it)
+    z_min = tr["z_sub"] + 0.0104
+    cap_N = tr["h_side"] * 3.3 ** 2 * 1.3           # reached near 3.3 m/s on a high burst
+    runs, pooled = [], ([], [], [])
+    for k, v0 in enumerate(np.linspace(4.0, 6.0, 16)):
+        cols, meta = simulate(world, it, v0, seed=300 + k)
+        t = cols["t_s"]
+        m = (t >= 0) & (t <= meta["t_stop_s"])
+        read, flag = _saturated(cols["F_z_N"][m] - cols["F_tip_N"][m], cap_N)
+        runs.append((t[m], cols["z_m"][m], cols["vz_m_s"][m], read, flag))
+        deep = cols["z_m"][m] >= z_min
+        pooled[0].append(cols["vz_m_s"][m][deep])
+        pooled[1].append(flag[deep])
+        pooled[2].append(np.full(int(deep.sum()), float(np.median(np.diff(t)))))
+    limit = range_speed_limit(*(np.concatenate(p) for p in pooled))
+    assert 2.75 <= limit <= 4.0
+    g = photo_drag_group([photo_drag_run(t, z, vz, f_z_N=read, has_tip=False, z_min_m=z_min,
+                                         side_max_speed_m_s=limit)
+                          for t, z, vz, read, _ in runs])
+    assert g.n_runs >= 12
+    assert g.h_side_kg_m == pytest.approx(tr["h_side"], rel=0.03)
 
 
 def test_forces_out_of_range_down_to_the_slowest_give_a_reason():
@@ -159,20 +201,22 @@ def test_forces_out_of_range_down_to_the_slowest_give_a_reason():
     tr = truth(QUIET, it)
     t = cols["t_s"]
     m = (t >= 0) & (t <= meta["t_stop_s"])
+    limit = _limit(cols, m, np.ones(int(m.sum()), bool), tr["z_sub"])
+    assert limit == 2.5
     r = photo_drag_run(t[m], cols["z_m"][m], cols["vz_m_s"][m], f_z_N=cols["F_z_N"][m],
                        f_tip_N=cols["F_tip_N"][m], has_tip=True, z_min_m=tr["z_sub"],
-                       side_out_of_range=np.ones(int(m.sum()), bool))
+                       side_max_speed_m_s=limit)
     assert np.isnan(r.h_side_kg_m) and "above the calibrated G2 range" in r.reason
 
 
 def test_isolated_flags_do_not_cut_the_window():
-    """A flagged frame here and there (below the fraction) leaves the window whole."""
-    from photoimpact.fit.photodrag import after_out_of_range
-    t = np.arange(2000) / 20000.0
+    """A flagged frame here and there (below the fraction) sets no limit; bins with
+    too little time do not count."""
+    v = np.linspace(5.0, 2.6, 2000)
+    dt = 1 / 20000.0
     flags = np.zeros(2000, bool)
     flags[::50] = True                                         # 2 % of the frames
-    window = np.ones(2000, bool)
-    assert after_out_of_range(t, flags, window, 0.1, 1e-3).all()
-    flags[300:340] = True                                      # 2 ms saturated
-    keep = after_out_of_range(t, flags, window, 0.1, 1e-3)
-    assert not keep[:340].any() and keep[360:].all()
+    assert range_speed_limit(v, flags, dt) == np.inf
+    flags[:400] = True                                         # down to 4.52 m/s
+    assert range_speed_limit(v, flags, dt) == pytest.approx(4.5)
+    assert range_speed_limit(v[:400], flags[:400], dt, min_duration_s=0.1) == np.inf

@@ -6,8 +6,9 @@
 2. per group, the force law f(z), h(z), h0 (:mod:`.forcelaw`) and the
    photoelastic drag of the nose, its sides and its tip (:mod:`.photodrag`);
 3. across groups, the model constants *measured*: B0 from h0 against the shape
-   factor I through the origin (the sides' photoelastic drag for triangles, the
-   whole h0 for smooth noses, as in Clark et al. Fig. 8b), and the tip law
+   factor I through the origin (the sides' photoelastic drag for triangles with a
+   tip, the whole h0 for noses without one, as Clark et al. Fig. 9b takes the
+   smooth noses: :func:`b0_input`), and the tip law
    ``h_tip = a (1 - exp(-b s))`` fitted to the tip drag;
 4. per group, the model with those constants (:func:`photoimpact.model.predict`):
    h0, Gamma, and lambda+ from the *measured* h0 and the model's Gamma — no free
@@ -36,9 +37,9 @@ from .forcelaw import (DEFAULT_BIN_WIDTH_M, DEFAULT_H0_MARGIN_GRAINS, DEFAULT_MI
 from .io import Group, Run, group_runs
 from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
                         DEFAULT_PHOTO_MIN_POINTS, DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
-                        OUT_OF_RANGE_WINDOW_S,
-                        PAPER_PHOTO_MIN_SPEED_M_S, PhotoDragGroup, PhotoDragRun, SideModel,
-                        photo_drag_group, photo_drag_run)
+                        DEFAULT_RANGE_SPEED_BIN_M_S, PAPER_PHOTO_MIN_SPEED_M_S, PhotoDragGroup,
+                        PhotoDragRun, SideModel, photo_drag_group, photo_drag_run,
+                        range_speed_limit)
 from .rotation import RotationFit, RotationParams, fit_rotation, group_lambda
 
 #: Fewest tip groups for fitting both a and b of the tip law; with fewer, b is fixed to
@@ -64,8 +65,9 @@ class FitParams:
         h0 plateau and photoelastic fits start at the nose's submersion depth plus
         this many grain diameters.
     photo_min_speed_m_s, lowpass_hz, photo_min_points, photo_min_window_periods,
-    tilt_correction, photo_max_out_of_range, photo_range_window_s : see
-        :func:`.photodrag.photo_drag_run`.
+    tilt_correction : see :func:`.photodrag.photo_drag_run`.
+    photo_max_out_of_range, photo_range_speed_bin_m_s : see
+        :func:`.photodrag.range_speed_limit`.
     rotation : RotationParams
     rotation_start_grains : float
         The rotation fit window starts this many grain diameters below impact.
@@ -81,7 +83,7 @@ class FitParams:
     photo_min_points: int = DEFAULT_PHOTO_MIN_POINTS
     photo_min_window_periods: float = DEFAULT_PHOTO_MIN_WINDOW_PERIODS
     photo_max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION
-    photo_range_window_s: float = OUT_OF_RANGE_WINDOW_S
+    photo_range_speed_bin_m_s: float = DEFAULT_RANGE_SPEED_BIN_M_S
     tilt_correction: bool = True
     rotation: RotationParams = RotationParams()
     rotation_start_grains: float = DEFAULT_ROTATION_START_GRAINS
@@ -252,17 +254,35 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
     """Per-run photoelastic drag of one group (runs without force columns are noted).
 
     The fit window starts where the force law's h0 plateau starts (``law``), at
-    least at the nose's submersion depth plus the margin, and keeps to the
-    calibrated G2 range (``run.json``'s ``force_out_of_range_frames``).
+    least at the nose's submersion depth plus the margin, and keeps below the speed
+    at which the group's forces left the calibrated G2 range (``run.json``'s
+    ``force_out_of_range_frames`` of all its runs, pooled by speed:
+    :func:`.photodrag.range_speed_limit`), for the sides and the tip each.
     """
     out = {}
     z_min = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
     if law is not None and math.isfinite(law.z_plateau_m):
         z_min = max(z_min, law.z_plateau_m)    # the forces carry h's transient too
     side_model = SideModel(group.geometry)
+    cols = {run.name: _moving_columns(run, ("t_s", "z_m", "vz_m_s", "theta_rad", "F_z_N",
+                                            "F_tip_N", "F_left_N", "F_right_N"))
+            for run in group.runs}
+    limits = {}
+    for part, sections in (("side", ("left", "right")), ("tip", ("tip",))):
+        v, flags, dt = [], [], []
+        for run in group.runs:
+            c = cols[run.name]
+            deep = np.isfinite(c["z_m"]) & (c["z_m"] >= z_min)
+            step = np.diff(c["t_s"])
+            v.append(c["vz_m_s"][deep])
+            flags.append(run.out_of_range(sections)[run.moving()][deep])
+            dt.append(np.full(int(deep.sum()), float(np.median(step)) if len(step) else np.nan))
+        limits[part] = range_speed_limit(
+            np.concatenate(v), np.concatenate(flags), np.concatenate(dt),
+            min_speed_m_s=params.photo_min_speed_m_s, bin_m_s=params.photo_range_speed_bin_m_s,
+            max_fraction=params.photo_max_out_of_range)
     for run in group.runs:
-        c = _moving_columns(run, ("t_s", "z_m", "vz_m_s", "theta_rad", "F_z_N", "F_tip_N",
-                                  "F_left_N", "F_right_N"))
+        c = cols[run.name]
         present = {k: (v if (v is not None and np.isfinite(v).any()) else None)
                    for k, v in c.items()}
         out[run.name] = photo_drag_run(
@@ -273,10 +293,7 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
             min_points=params.photo_min_points,
             min_window_periods=params.photo_min_window_periods,
-            side_out_of_range=run.out_of_range(("left", "right"))[run.moving()],
-            tip_out_of_range=run.out_of_range(("tip",))[run.moving()],
-            max_out_of_range=params.photo_max_out_of_range,
-            range_window_s=params.photo_range_window_s)
+            side_max_speed_m_s=limits["side"], tip_max_speed_m_s=limits["tip"])
     return out
 
 
@@ -312,19 +329,23 @@ def fit_run_rotation(res: GroupResult, params: FitParams, t_s, z_m, theta_rad, v
 def b0_input(res: GroupResult) -> tuple[float, float, str]:
     """The drag that enters the B0 fit for a group, its error and where it comes from.
 
-    Triangles: the sides' photoelastic drag (the tip excluded); a flat-bottomed
-    triangle without photoelastic data falls back to h0. Smooth noses: h0 from the
-    trajectories (Clark et al. Fig. 8b).
+    A nose without a tip (the smooth noses, as in Clark et al. Fig. 9b, and the
+    flat-bottomed triangle s = 0): h0 from the trajectories, all of which is
+    collisional drag on smooth surfaces, ``B0 I``. A triangle with a tip: the
+    sides' photoelastic drag, the tip excluded (its drag is not ``B0 I``); a
+    nose without a tip and without an h0 falls back to its photoelastic sides.
+    h0 is the better measurement of the two where both mean ``B0 I``: its stated
+    errors are 0.1-0.7 %, where the photoelastic drag of one run, a few
+    milliseconds of fluctuating collisions, scatters by 10-30 %. On the
+    paper-scale study's flat nose the photoelastic route gave 0.671 kg/m (three
+    runs), h0 0.736, the world 0.733.
     """
     it = res.group.intruder
-    if it.shape == "triangle":
-        if math.isfinite(res.photo.h_side_kg_m):
-            return res.photo.h_side_kg_m, res.photo.h_side_err_kg_m, "h_side_photo"
-        if not it.has_tip and math.isfinite(res.force_law.h0_kg_m):
-            return res.force_law.h0_kg_m, res.force_law.h0_err_kg_m, "h0"
-        return math.nan, math.nan, ""
-    if math.isfinite(res.force_law.h0_kg_m):
+    h0_ok = math.isfinite(res.force_law.h0_kg_m)
+    if not it.has_tip and h0_ok:
         return res.force_law.h0_kg_m, res.force_law.h0_err_kg_m, "h0"
+    if it.shape == "triangle" and math.isfinite(res.photo.h_side_kg_m):
+        return res.photo.h_side_kg_m, res.photo.h_side_err_kg_m, "h_side_photo"
     return math.nan, math.nan, ""
 
 

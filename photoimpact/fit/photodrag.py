@@ -3,14 +3,18 @@
 Per trajectory, the strongly fluctuating force time series is low-passed and
 fitted against ``v^2`` through the origin for the fast part of the impact
 (``v > 2.5 m/s``, where collisional drag dominates), after the nose is
-submerged, and within the calibrated G^2 range: the window starts only after
-the last moment at which a sizeable fraction of the frames had a grain patch
-above the calibrated range (``run.json``'s ``force_out_of_range_frames``). A
-grain's G^2 saturates, so a chain above the range reads low; it is the fast,
-early part of a blunt nose's impact that goes, and the window is cut by time
-(speed), never by picking frames on their force, which would bias the slope. A
-window shorter than two periods of the low-pass holds about one independent value of
-the force and is not fitted (:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`).
+submerged, and within the calibrated G^2 range. A grain's G^2 saturates, so a
+chain above the range reads low; it is the fast, early part of a blunt nose's
+impact that goes. The window is cut by speed, never by picking frames on their
+force, which would bias the slope: the group's runs are pooled in speed bins, and
+the window ends below the slowest bin in which more than a tenth of the time had a
+grain patch above the range (``run.json``'s ``force_out_of_range_frames``;
+:func:`range_speed_limit`). A cut taken from one run's own flags (after its last
+flagged moment) keeps only the stretch that happened to stay in range, the
+run's low fluctuations: fitted that way, the true chain forces of the paper-scale
+study's three bluntest noses read 8-11 points lower than without any cut. A window shorter than two periods of the low-pass holds
+about one independent value of the force and is not fitted
+(:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`).
 The slopes are the drag coefficients of the whole nose
 (``F_z``), of its sides (their vertical part) and of its tip (``F_tip``);
 they are averaged over a group's trajectories.
@@ -53,18 +57,22 @@ DEFAULT_PHOTO_MIN_POINTS = 10
 #: and 1.36 of their truth and 1.0-2.6 times the other runs' drag, whose windows of
 #: 3-11 ms read 0.99-1.04.
 DEFAULT_PHOTO_MIN_WINDOW_PERIODS = 2.0
-#: The fit window starts after the last moment at which more than this fraction of the
-#: frames within :data:`OUT_OF_RANGE_WINDOW_S` had a grain patch above the calibrated
-#: G^2 range. The flag catches only part of the saturated chains (a grain far above the
-#: range gives a G^2 back inside it, the saturated grain's), so the threshold is low.
-#: Measured on the default study's flat nose at 6 m/s (0.75 mm/px, 20 kHz), per speed
-#: band: 0 % of the frames flagged at 2.5-3 m/s (F_z reads 1.00 of the truth), 19 % at
-#: 3-3.5 m/s (1.04), 26-47 % at 3.5-6 m/s (0.94 falling to 0.31); the window kept
-#: v <= 3.2 m/s, where F_z reads 0.997 of the truth.
+#: The fit window ends below the slowest speed bin in which more than this fraction of
+#: the group's time had a grain patch above the calibrated G^2 range. The flag catches
+#: only part of the saturated chains (a grain far above the range gives a G^2 back
+#: inside it, the saturated grain's), so the threshold is low. Measured on the default
+#: study's flat nose at 6 m/s (0.75 mm/px, 20 kHz), per speed band: 0 % of the frames
+#: flagged at 2.5-3 m/s (F_z reads 1.00 of the truth), 19 % at 3-3.5 m/s (1.04),
+#: 26-47 % at 3.5-6 m/s (0.94 falling to 0.31).
 DEFAULT_MAX_OUT_OF_RANGE_FRACTION = 0.1
-#: Time window [s] over which the flagged fraction is taken: 1 ms, a few chain
-#: lifetimes (a chain lives about one grain diameter of travel, 1-2 ms at 3-5 m/s).
-OUT_OF_RANGE_WINDOW_S = 1.0e-3
+#: Width of the speed bins in which the flagged fraction is taken [m/s]. A blunt nose
+#: decelerates by 100-300 m/s^2 at 2.5-4 m/s, so a bin spans 1-2.5 ms of each run,
+#: one or two chain lifetimes (a chain lives about one grain diameter of travel).
+#: On the paper-scale study, B0 from 0.25 m/s bins: 7.58 kg/m^2 (world 7.6).
+DEFAULT_RANGE_SPEED_BIN_M_S = 0.25
+#: A speed bin counts only when the group spent at least this long in it [s] (1 ms,
+#: about a chain lifetime at 3-5 m/s): fewer frames give no fraction to speak of.
+RANGE_BIN_MIN_DURATION_S = 1.0e-3
 #: Tilt grid [rad] on which the model's vertical-to-normal ratio of each half is tabulated
 #: (used only for runs without F_z_N); tilts beyond it use its end values.
 RATIO_GRID_HALF_RAD = math.radians(60.0)
@@ -237,9 +245,8 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                    lowpass_hz: float = DEFAULT_FORCE_LOWPASS_HZ,
                    min_points: int = DEFAULT_PHOTO_MIN_POINTS,
                    min_window_periods: float = DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
-                   side_out_of_range=None, tip_out_of_range=None,
-                   max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
-                   range_window_s: float = OUT_OF_RANGE_WINDOW_S) -> PhotoDragRun:
+                   side_max_speed_m_s: float = math.inf,
+                   tip_max_speed_m_s: float = math.inf) -> PhotoDragRun:
     """Photoelastic drag coefficients of one trajectory.
 
     Parameters
@@ -274,15 +281,11 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         (:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`); its samples' count is the duration,
         the window being a stretch of the impact (speed, depth and calibrated range
         each cut it at one end).
-    side_out_of_range, tip_out_of_range : ndarray of bool or None
-        Samples on which a grain patch of the sides (of the tip) lay above the
-        calibrated G^2 range; they limit the sides' (the tip's) fit window. The
-        sides' vertical force ``F_z - F_tip`` does not depend on the tip's range.
-    max_out_of_range : float
-        The window starts after the last sample at which more than this fraction
-        of the samples within ``range_window_s`` are out of range (1: no limit).
-    range_window_s : float
-        Width of the moving window of that fraction [s].
+    side_max_speed_m_s, tip_max_speed_m_s : float
+        Only samples slower than this enter the sides' (the tip's) fit: the speed
+        above which the group's forces left the calibrated G^2 range
+        (:func:`range_speed_limit`; infinite: no limit). The sides' vertical force
+        ``F_z - F_tip`` does not depend on the tip's range.
 
     Returns
     -------
@@ -312,17 +315,16 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     n_fast = int(window.sum())
     vz = np.asarray(vz_m_s, float)
 
-    def in_range(flags):
-        """The window less the time its forces were above the calibrated range."""
-        if flags is None or not n_fast:
+    def in_range(limit_m_s):
+        """The window less the speeds at which the forces were above the calibrated range."""
+        if not math.isfinite(limit_m_s) or not n_fast:
             return window, 0
-        keep = window & after_out_of_range(t_s, flags, window, max_out_of_range,
-                                           range_window_s)
+        keep = window & (vz < limit_m_s)
         return keep, n_fast - int(keep.sum())
 
-    w_side, cut_side = in_range(side_out_of_range)
+    w_side, cut_side = in_range(side_max_speed_m_s)
     tip_measured = tip is not None and has_tip
-    w_tip, cut_tip = in_range(tip_out_of_range) if tip_measured else (window, 0)
+    w_tip, cut_tip = in_range(tip_max_speed_m_s) if tip_measured else (window, 0)
     main_w, main_cut = (w_side, cut_side) if side is not None else (w_tip, cut_tip)
     n = int(main_w.sum())
     dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else math.nan
@@ -363,43 +365,52 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     return out
 
 
-def after_out_of_range(t_s, out_of_range, window, max_fraction: float,
-                       window_s: float) -> np.ndarray:
-    """Samples after the last moment the forces were above the calibrated range.
+def range_speed_limit(speeds_m_s, out_of_range, durations_s, *,
+                      min_speed_m_s: float = PAPER_PHOTO_MIN_SPEED_M_S,
+                      bin_m_s: float = DEFAULT_RANGE_SPEED_BIN_M_S,
+                      max_fraction: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
+                      min_duration_s: float = RANGE_BIN_MIN_DURATION_S) -> float:
+    """The speed above which a group's forces left the calibrated G^2 range.
+
+    The samples of all the group's runs (fast enough, nose submerged) are pooled in
+    speed bins of ``bin_m_s`` from ``min_speed_m_s`` up; the limit is the lower edge
+    of the slowest bin in which more than ``max_fraction`` of the time was flagged.
+    The flags rise with the expected force, ``h v^2``; a limit on speed drawn from
+    many runs hardly depends on any one run's fluctuations, so the window it cuts
+    keeps each run's forces as they came.
 
     Parameters
     ----------
-    t_s : ndarray
-        Sample times [s], uniformly spaced, in order.
+    speeds_m_s : ndarray
+        Downward speed of each pooled sample [m/s].
     out_of_range : ndarray of bool
-        Samples with a grain patch above the calibrated G^2 range.
-    window : ndarray of bool
-        The candidate samples (fast enough, nose submerged); only their
-        exceedances count.
-    max_fraction : float
-        Largest tolerated fraction of out-of-range samples in the moving window.
-    window_s : float
-        Width of the moving window [s].
+        The sample had a grain patch above the calibrated range.
+    durations_s : ndarray
+        Time each sample stands for (its run's frame interval) [s].
+    min_speed_m_s, bin_m_s, max_fraction : float
+        Start and width of the bins [m/s], and the largest tolerated flagged fraction.
+    min_duration_s : float
+        Bins with less time than this are skipped.
 
     Returns
     -------
-    ndarray of bool
-        True from just after the last candidate sample at which the moving
-        fraction exceeds ``max_fraction`` (all True when it never does).
+    float
+        The limit [m/s]; infinite when no bin exceeds the fraction.
     """
-    from scipy.ndimage import uniform_filter1d
-
+    v = np.asarray(speeds_m_s, float)
     flags = np.asarray(out_of_range, bool)
-    keep = np.ones(len(flags), bool)
-    if not flags.any() or len(flags) < 2:
-        return keep
-    dt = float(np.median(np.diff(np.asarray(t_s, float))))
-    size = max(1, int(round(window_s / dt))) if dt > 0 else 1
-    frac = uniform_filter1d(flags.astype(float), size=size, mode="constant")
-    over = np.flatnonzero(np.asarray(window, bool) & (frac > max_fraction))
-    if len(over):
-        keep[:over[-1] + 1] = False
-    return keep
+    dt = np.broadcast_to(np.asarray(durations_s, float), v.shape)
+    ok = np.isfinite(v) & (v > min_speed_m_s) & np.isfinite(dt)
+    if not (ok & flags).any() or not bin_m_s > 0:
+        return math.inf
+    k = np.floor((v[ok] - min_speed_m_s) / bin_m_s).astype(np.int64)
+    time = np.bincount(k, weights=dt[ok])
+    flagged = np.bincount(k, weights=dt[ok] * flags[ok], minlength=len(time))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        over = (time >= min_duration_s) & (flagged > max_fraction * time)
+    if not over.any():
+        return math.inf
+    return float(min_speed_m_s + bin_m_s * np.flatnonzero(over)[0])
 
 
 def _mean_err(values: list[float], errors: list[float]) -> tuple[float, float]:
