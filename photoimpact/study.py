@@ -269,8 +269,8 @@ def _num(text: str, scale: float = 1.0, fmt: str = ".3g") -> str:
 #: The figures of the paper's two main results, shown first in the report, with captions.
 MAIN_FIGURES = {
     "h0_vs_I.png": "Collisional drag against the shape factor I: the sides' photoelastic drag "
-                   "of the triangles and h0 of the smooth noses fall on one line through the "
-                   "origin, h0 = B0 I (Clark et al. Fig. 9b); B0 is its slope.",
+                   "of the tipped triangles and h0 of the noses without a tip fall on one line "
+                   "through the origin, h0 = B0 I (Clark et al. Fig. 9b); B0 is its slope.",
     "gamma_lambda.png": "Top: the model's rotational instability Γ(s), with and without the tip. "
                         "Bottom: the growth rate λ+ of the tilt with depth, measured per "
                         "trajectory (error bars: fit error) and per intruder (mean ± standard "
@@ -322,7 +322,7 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
         b0_truth = b0_of_truth(report.result, checks)
         if b0_truth == b0_truth:
             lines += ["", f"B0 by the fit's own route from the truth (the world's h0 of the "
-                      f"smooth noses, the triangles' sides fitted to their true chain forces): "
+                      f"noses without a tip, the tipped triangles' sides fitted to their true chain forces): "
                       f"{b0_truth:.3f} kg/m², what a perfect pose and force reading would give "
                       "here; the measured B0 differs from the world's by the measurement (the "
                       "difference to this) and by the route (this against the world's)."]

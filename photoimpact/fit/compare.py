@@ -583,8 +583,8 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
                                      [r.b0_input_err_kg_m for r in use])
         b0.n_groups, b0.groups = len(use), [r.name for r in use]
     else:
-        messages.append("B0 not measured: no group has a side drag (triangles) or h0 "
-                        "(smooth noses); the model columns are left empty")
+        messages.append("B0 not measured: no group has a side drag (tipped triangles) "
+                        "or h0 (noses without a tip); the model columns are left empty")
 
     # tip law
     tip_groups = [r for r in results if r.group.intruder.has_tip

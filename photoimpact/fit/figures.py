@@ -194,8 +194,8 @@ def fig_h0_vs_s(result, writer, curves):
 def fig_h0_vs_I(result, writer):
     """Drag against the shape factor I with the B0 line (Fig. 9b).
 
-    Open markers: what the B0 fit uses (the sides' photoelastic drag of triangles,
-    h0 of smooth noses). Filled markers: h0 from the trajectories with the measured
+    Open markers: what the B0 fit uses (the sides' photoelastic drag of triangles
+    with a tip, h0 of noses without one). Filled markers: h0 from the trajectories with the measured
     tip law taken off (triangles only), the same collapse from the kinematics alone.
     """
     fig, ax = plt.subplots(figsize=(6.5, 5.2))
