@@ -192,3 +192,34 @@ def test_kinematic_cross_check(study):
     assert kt.b_fixed and kt.b == 2.0
     assert kb.value == pytest.approx(world.b0_kg_m2, rel=0.05)
     assert kt.a == pytest.approx(world.tip_a_kg_m, rel=0.15)
+
+
+def test_saturated_runs_share_one_speed_limit(tmp_path):
+    """Runs whose sides' G^2 saturates above a force: ``run.json`` lists the frames as
+    ``process`` does, the group's windows end below the speed where they set in, and
+    the sides' drag of the group comes back within 5 % (read blind, 10 % low)."""
+    from photoimpact.process import frame_ranges
+    world = World()
+    it = triangle(1.0)
+    tr = truth(world, it)
+    cap_N = tr["h_side"] * 3.4 ** 2                 # reached near 3.4 m/s
+    dirs = []
+    for k, v0 in enumerate(np.linspace(4.0, 6.0, 6)):
+        cols, meta = simulate(world, it, v0, seed=700 + k)
+        side = cols["F_z_N"] - cols["F_tip_N"]
+        over = side > cap_N
+        cols = dict(cols, F_z_N=np.minimum(side, cap_N) + cols["F_tip_N"])
+        meta = dict(meta, force_out_of_range_frames={"left": frame_ranges(over),
+                                                     "right": frame_ranges(over), "tip": []})
+        d = tmp_path / f"sat_{k}"
+        write_run(d, it, cols, meta, fps=world.fps)
+        dirs.append(d)
+    runs, _ = load_runs(dirs)
+    seen = fit_runs(runs).groups[0]
+    assert seen.photo.n_runs >= 5
+    assert seen.photo.h_side_kg_m == pytest.approx(tr["h_side"], rel=0.05)
+    cut = [r for r in seen.photo_runs.values() if r.n_out_of_range_cut]
+    assert len(cut) >= 5 and all(r.max_speed_m_s < 3.6 for r in cut)
+    blind = fit_runs([replace(r, meta={k: v for k, v in r.meta.items()
+                                       if k != "force_out_of_range_frames"}) for r in runs])
+    assert blind.groups[0].photo.h_side_kg_m < 0.9 * tr["h_side"]

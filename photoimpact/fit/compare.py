@@ -271,6 +271,8 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
     for part, sections in (("side", ("left", "right")), ("tip", ("tip",))):
         v, flags, dt = [], [], []
         for run in group.runs:
+            if not (run.has("F_z_N") or run.has("F_left_N", "F_right_N") or run.has("F_tip_N")):
+                continue                    # no forces measured: no flags to pool
             c = cols[run.name]
             deep = np.isfinite(c["z_m"]) & (c["z_m"] >= z_min)
             step = np.diff(c["t_s"])
