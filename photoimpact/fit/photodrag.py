@@ -12,9 +12,9 @@ grain patch above the range (``run.json``'s ``force_out_of_range_frames``;
 :func:`range_speed_limit`). A cut taken from one run's own flags (after its last
 flagged moment) keeps only the stretch that happened to stay in range, the
 run's low fluctuations: fitted that way, the true chain forces of the paper-scale
-study's three bluntest noses read 8-11 points lower than without any cut. A window shorter than two periods of the low-pass holds
-about one independent value of the force and is not fitted
-(:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`).
+study's three bluntest noses read 8-11 points lower than without any cut. A window
+shorter than two periods of the low-pass holds about one independent value of the
+force and is not fitted (:data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS`).
 The slopes are the drag coefficients of the whole nose
 (``F_z``), of its sides (their vertical part) and of its tip (``F_tip``);
 they are averaged over a group's trajectories.
