@@ -19,8 +19,12 @@ What one run does
    and the peak resident memory (the process's own and its workers' largest).
    The sweep is passed ``rounds`` times, every other pass backwards (a machine
    whose speed drifts through the sweep then favours neither end of it), and the
-   floor is timed again next to the default in every pass; each setting and the
-   floor keep their fastest.
+   floor is timed again just before and just after the default in every pass; each
+   setting and the floor keep their fastest. The ratio to the floor is printed twice:
+   the fastest default over the fastest floor, and paired, each pass's default over
+   the mean of the two floor passes around it (the median over the passes): this
+   machine's speed drifts by tens of per cent within minutes, and a pair is timed at
+   one speed.
 4. **Errors** of the SPEC quantities against ``truth.csv`` (the pipeline never
    reads it): x, z and theta RMS over the moving frames, v0, vz and az (away from
    the first and last 2 ms), the slope of the low-passed F_z against the truth's
@@ -713,8 +717,30 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
     return "\n".join(lines)
 
 
-def format_floor(floor: Floor, default: Row | None) -> str:
-    """The floor lines and our ratios to it."""
+def paired_floor_ratios(pairs) -> list[float]:
+    """Each pass's default time over the mean of the floor timed just before and after it.
+
+    Parameters
+    ----------
+    pairs : iterable of (float, float, float)
+        Per pass: the default's seconds per 1,000 frames and the read-only floor's
+        just before and just after it.
+
+    Returns
+    -------
+    list of float
+        One ratio per pass (the passes with a missing time left out).
+    """
+    out = []
+    for ours, before, after in pairs:
+        ref = 0.5 * (before + after)
+        if np.isfinite(ours) and np.isfinite(ref) and ref > 0:
+            out.append(float(ours / ref))
+    return out
+
+
+def format_floor(floor: Floor, default: Row | None, pairs=()) -> str:
+    """The floor lines and our ratios to it (``pairs``: :func:`paired_floor_ratios`'s input)."""
     lines = [f"read-only floor: {floor.read_s_per_kframe:.4f} s per 1,000 frames "
              f"({floor.frames / floor.read_s:.0f} frames/s; memory-mapped, every byte read)"]
     if np.isfinite(floor.pepe_s_per_kframe):
@@ -729,6 +755,11 @@ def format_floor(floor: Floor, default: Row | None) -> str:
                      f"{ours / floor.read_s_per_kframe:.2f} x the read-only floor"
                      + (f", {ours / floor.pepe_s_per_kframe:.2f} x pepe-granular's G2 alone"
                         if np.isfinite(floor.pepe_s_per_kframe) else ""))
+        ratios = paired_floor_ratios(pairs)
+        if ratios:
+            lines.append("paired with the floor timed just before and after it, pass by pass: "
+                         + ", ".join(f"{r:.2f}" for r in ratios)
+                         + f" x the read-only floor (median {float(np.median(ratios)):.2f} x)")
     return "\n".join(lines)
 
 
@@ -800,6 +831,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     work = out / "runs"
     rows = []
     settings = dict(SWEEP)
+    pairs = []                 # per pass: default s/kframe, floor just before and after it
     for name in chosen:
         say(f"  {name} ...")
         try:
@@ -808,19 +840,23 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
             say(f"    failed: {exc}")
             rows.append(Row(name, settings[name], error=str(exc)))
+        if name == "default":
+            after = measure_floor(stacks[0])
+            pairs.append((rows[-1].s_per_kframe(), floor.read_s_per_kframe,
+                          after.read_s_per_kframe))
+            floor = _faster_floor(floor, after)
     for k in range(1, max(1, int(rounds))):
         say(f"  timing pass {k + 1} of {rounds} ...")
         # every other pass backwards, so that a machine that speeds up or slows down
-        # through the sweep favours no end of it; the floor again next to the default
-        # (first forwards, last backwards), each keeping its fastest
+        # through the sweep favours no end of it; the floor again just before and just
+        # after the default, each keeping its fastest
         order = list(enumerate(chosen))
         if k % 2:
             order.reverse()
         for i, name in order:
-            if name == "default" and not k % 2:
-                floor = _faster_floor(floor, measure_floor(stacks[0]))
             if rows[i].error:
                 continue
+            before = measure_floor(stacks[0]) if name == "default" else None
             try:
                 again = run_setting(name, settings[name], stacks, work, repeats=repeats)
             except (RuntimeError, OSError, ValueError) as exc:
@@ -831,8 +867,11 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
-            if name == "default" and k % 2:
-                floor = _faster_floor(floor, measure_floor(stacks[0]))
+            if before is not None:
+                after = measure_floor(stacks[0])
+                pairs.append((again.s_per_kframe(), before.read_s_per_kframe,
+                              after.read_s_per_kframe))
+                floor = _faster_floor(_faster_floor(floor, before), after)
     tol = timing_resolution(rows)
     mark_front(rows, tol)
     default = next(r for r in rows if r.name == "default")
@@ -841,7 +880,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say("")
     say(format_table(rows, floor))
     say("")
-    say(format_floor(floor, default))
+    say(format_floor(floor, default, pairs))
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
         f"{max(1, int(rounds))} passes); the front counts times within it, and combined errors "
         f"within {COMBINED_ERROR_RESOLUTION:g}, as equal")

@@ -61,3 +61,17 @@ def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     rows = [row([1.0, 1.1]), row([2.0, 2.6]), row([1.0, 1.2]), row([1.0]), row([1.0, 9.0], "x")]
     assert timing_resolution(rows) == pytest.approx(0.2)
     assert timing_resolution([row([1.0])]) == 0.0
+
+
+def test_paired_floor_ratio_follows_the_machine():
+    """A machine that slows down by half between passes: the fastest process over the
+    fastest floor mixes two speeds, each pass's pair does not."""
+    from photoimpact.bench import Floor, Row, format_floor, paired_floor_ratios
+
+    pairs = [(0.12, 0.040, 0.040), (0.18, 0.060, 0.060), (0.15, 0.050, float("nan"))]
+    assert paired_floor_ratios(pairs) == pytest.approx([3.0, 3.0])
+    floor = Floor(frames=1000, read_s=0.040, pepe="none")
+    default = Row("default", {}, frames=1000, wall_s=0.12)
+    text = format_floor(floor, default, pairs)
+    assert "3.00 x the read-only floor" in text and "median 3.00 x" in text
+    assert "paired" not in format_floor(floor, default)
