@@ -223,3 +223,22 @@ def test_saturated_runs_share_one_speed_limit(tmp_path):
     blind = fit_runs([replace(r, meta={k: v for k, v in r.meta.items()
                                        if k != "force_out_of_range_frames"}) for r in runs])
     assert blind.groups[0].photo.h_side_kg_m < 0.9 * tr["h_side"]
+
+
+def test_kinematics_only_runs_fit_without_forces(tmp_path):
+    """Runs processed with ``--only pose,kinematics`` (no force columns): the force law and
+    h0 are fitted, the photoelastic drag is reported missing, nothing fails."""
+    world = World()
+    forces = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "cluster_size")
+    dirs = []
+    for k, v0 in enumerate([3.6, 4.4, 5.2, 6.0]):
+        cols, meta = simulate(world, triangle(1.0), v0, seed=800 + k)
+        d = tmp_path / f"kin_{k}"
+        write_run(d, triangle(1.0), cols, meta, fps=world.fps, drop=forces)
+        dirs.append(d)
+    runs, problems = load_runs(dirs)
+    assert not problems
+    res = fit_runs(runs).groups[0]
+    assert res.force_law.h0_kg_m == pytest.approx(truth(world, triangle(1.0))["h0"], rel=0.03)
+    assert math.isnan(res.photo.h_side_kg_m) and res.photo.n_runs == 0
+    assert any("no photoelastic force columns" in m for m in res.messages)

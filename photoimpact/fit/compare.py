@@ -250,26 +250,37 @@ def group_force_law(group: Group, params: FitParams) -> ForceLaw:
                          min_coverage=params.min_coverage, z_plateau_m=z_plateau)
 
 
-def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = None) -> dict:
-    """Per-run photoelastic drag of one group (runs without force columns are noted).
-
-    The fit window starts where the force law's h0 plateau starts (``law``), at
-    least at the nose's submersion depth plus the margin, and keeps below the speed
-    at which the group's forces left the calibrated G2 range (``run.json``'s
-    ``force_out_of_range_frames`` of all its runs, pooled by speed:
-    :func:`.photodrag.range_speed_limit`), for the sides and the tip each.
-    """
-    out = {}
+def _photo_z_min(group: Group, params: FitParams, law: ForceLaw | None) -> float:
+    """Where the photoelastic fit window starts: the h0 plateau's start (``law``), at
+    least the nose's submersion depth plus the margin."""
     z_min = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
     if law is not None and math.isfinite(law.z_plateau_m):
         z_min = max(z_min, law.z_plateau_m)    # the forces carry h's transient too
-    side_model = SideModel(group.geometry)
-    cols = {run.name: _moving_columns(run, ("t_s", "z_m", "vz_m_s", "theta_rad", "F_z_N",
+    return z_min
+
+
+def _photo_columns(group: Group) -> dict:
+    return {run.name: _moving_columns(run, ("t_s", "z_m", "vz_m_s", "theta_rad", "F_z_N",
                                             "F_tip_N", "F_left_N", "F_right_N"))
             for run in group.runs}
+
+
+def photo_speed_limits(group: Group, params: FitParams, law: ForceLaw | None = None,
+                       cols: dict | None = None) -> dict:
+    """The speeds [m/s] below which the group's sides' and tip's forces stayed within the
+    calibrated G2 range (``run.json``'s ``force_out_of_range_frames`` of all the runs
+    that measured forces, pooled by speed: :func:`.photodrag.range_speed_limit`).
+
+    Returns
+    -------
+    dict
+        ``{"side": limit, "tip": limit}``; infinite where nothing was out of range.
+    """
+    z_min = _photo_z_min(group, params, law)
+    cols = _photo_columns(group) if cols is None else cols
     limits = {}
     for part, sections in (("side", ("left", "right")), ("tip", ("tip",))):
-        v, flags, dt = [], [], []
+        v, flags, dt = [np.zeros(0)], [np.zeros(0, bool)], [np.zeros(0)]
         for run in group.runs:
             if not (run.has("F_z_N") or run.has("F_left_N", "F_right_N") or run.has("F_tip_N")):
                 continue                    # no forces measured: no flags to pool
@@ -283,6 +294,24 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             np.concatenate(v), np.concatenate(flags), np.concatenate(dt),
             min_speed_m_s=params.photo_min_speed_m_s, bin_m_s=params.photo_range_speed_bin_m_s,
             max_fraction=params.photo_max_out_of_range)
+    return limits
+
+
+def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = None,
+                     limits: dict | None = None) -> dict:
+    """Per-run photoelastic drag of one group (runs without force columns are noted).
+
+    The fit window starts where the force law's h0 plateau starts (``law``), at
+    least at the nose's submersion depth plus the margin, and keeps below the speed
+    at which the group's forces left the calibrated G2 range, for the sides and the
+    tip each (``limits``, default :func:`photo_speed_limits`).
+    """
+    out = {}
+    z_min = _photo_z_min(group, params, law)
+    side_model = SideModel(group.geometry)
+    cols = _photo_columns(group)
+    if limits is None:
+        limits = photo_speed_limits(group, params, law, cols)
     for run in group.runs:
         c = cols[run.name]
         present = {k: (v if (v is not None and np.isfinite(v).any()) else None)
@@ -552,11 +581,18 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
     messages: list[str] = []
     for g in groups:
         law = group_force_law(g, params)
-        photo_runs = group_photo_drag(g, params, law)
+        limits = photo_speed_limits(g, params, law)
+        photo_runs = group_photo_drag(g, params, law, limits)
         res = GroupResult(group=g, I_m=shape_factor_exact(g.geometry),
                           z_submerged_m=submerged_depth_m(g), force_law=law,
                           photo_runs=photo_runs, photo=photo_drag_group(list(photo_runs.values())))
         res.messages.extend(law.messages)
+        for part, name in (("side", "sides"), ("tip", "tip")):
+            if math.isfinite(limits[part]) and (part == "side" or g.intruder.has_tip):
+                res.messages.append(
+                    f"photoelastic drag of the {name}: fitted below {limits[part]:.2f} m/s; "
+                    f"faster, more than {100 * params.photo_max_out_of_range:g} % of the "
+                    f"group's time had a grain patch above the calibrated G2 range")
         unmeasured = {name: r.reason for name, r in photo_runs.items() if r.reason}
         if unmeasured:
             reasons = sorted(set(unmeasured.values()))
