@@ -898,7 +898,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         lr = run_setting("default, long stack", {}, long, work, repeats=1)
         say(f"long stack: {lr.frames} frames in {lr.wall_s:.2f} s ({lr.frames / lr.wall_s:.0f} "
             f"frames/s, {lr.s_per_kframe() / floor.read_s_per_kframe:.2f} x the read-only floor "
-            f"per frame: the stack's fixed costs spread thinner), peak RSS {lr.rss_mb:.0f} MB "
+            f"per frame: most of its frames are at rest), peak RSS {lr.rss_mb:.0f} MB "
             f"(workers' peak {lr.workers_rss_mb:.0f} MB); the {stacks[0].n_frames()}-frame "
             f"stacks: {default.rss_mb:.0f} MB")
         rows.append(lr)
