@@ -220,3 +220,15 @@ def test_isolated_flags_do_not_cut_the_window():
     flags[:400] = True                                         # down to 4.52 m/s
     assert range_speed_limit(v, flags, dt) == pytest.approx(4.5)
     assert range_speed_limit(v[:400], flags[:400], dt, min_duration_s=0.1) == np.inf
+
+
+def test_speed_limit_weighs_runs_by_time_not_frames():
+    """Runs filmed at different rates pool their time: 0.9 ms flagged at 40 kHz (36 of 40
+    frames) and 9 ms clean at 10 kHz (90 frames) in one bin is 9 % flagged by time, not
+    28 % by frames, and sets no limit at the default 10 %; a little more flagged time does."""
+    v = np.full(130, 3.1)
+    flags = np.r_[np.ones(36, bool), np.zeros(94, bool)]
+    dt = np.r_[np.full(40, 1 / 40000.0), np.full(90, 1 / 10000.0)]
+    assert range_speed_limit(v, flags, dt) == np.inf
+    flags[40:43] = True                     # 0.3 ms more at 10 kHz: 12 % of the bin's time
+    assert range_speed_limit(v, flags, dt) == pytest.approx(3.0)
