@@ -322,10 +322,11 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
         b0_truth = b0_of_truth(report.result, checks)
         if b0_truth == b0_truth:
             lines += ["", f"B0 by the fit's own route from the truth (the world's h0 of the "
-                      f"noses without a tip, the tipped triangles' sides fitted to their true chain forces): "
-                      f"{b0_truth:.3f} kg/m², what a perfect pose and force reading would give "
-                      "here; the measured B0 differs from the world's by the measurement (the "
-                      "difference to this) and by the route (this against the world's)."]
+                      f"noses without a tip, the tipped triangles' sides fitted to their true "
+                      f"chain forces): {b0_truth:.3f} kg/m², what a perfect pose and force "
+                      "reading would give here; the measured B0 differs from the world's by "
+                      "the measurement (the difference to this) and by the route (this "
+                      "against the world's)."]
         if checks:
             lines += ["", truth_table(checks)]
     figs = sorted(p.name for p in fit_dir.glob("*.png"))

@@ -278,22 +278,24 @@ def photo_speed_limits(group: Group, params: FitParams, law: ForceLaw | None = N
     """
     z_min = _photo_z_min(group, params, law)
     cols = _photo_columns(group) if cols is None else cols
+    pooled = []                    # per run that measured forces: (run, submerged, v, dt)
+    for run in group.runs:
+        if not (run.has("F_z_N") or run.has("F_left_N", "F_right_N") or run.has("F_tip_N")):
+            continue                    # no forces measured: no flags to pool
+        c = cols[run.name]
+        deep = np.isfinite(c["z_m"]) & (c["z_m"] >= z_min)
+        step = np.diff(c["t_s"])
+        dt = float(np.median(step)) if len(step) else np.nan
+        pooled.append((run, deep, c["vz_m_s"][deep], np.full(int(deep.sum()), dt)))
+    v = np.concatenate([np.zeros(0)] + [p[2] for p in pooled])
+    dt = np.concatenate([np.zeros(0)] + [p[3] for p in pooled])
     limits = {}
     for part, sections in (("side", ("left", "right")), ("tip", ("tip",))):
-        v, flags, dt = [np.zeros(0)], [np.zeros(0, bool)], [np.zeros(0)]
-        for run in group.runs:
-            if not (run.has("F_z_N") or run.has("F_left_N", "F_right_N") or run.has("F_tip_N")):
-                continue                    # no forces measured: no flags to pool
-            c = cols[run.name]
-            deep = np.isfinite(c["z_m"]) & (c["z_m"] >= z_min)
-            step = np.diff(c["t_s"])
-            v.append(c["vz_m_s"][deep])
-            flags.append(run.out_of_range(sections)[run.moving()][deep])
-            dt.append(np.full(int(deep.sum()), float(np.median(step)) if len(step) else np.nan))
+        flags = np.concatenate([np.zeros(0, bool)] + [
+            run.out_of_range(sections)[run.moving()][deep] for run, deep, _, _ in pooled])
         limits[part] = range_speed_limit(
-            np.concatenate(v), np.concatenate(flags), np.concatenate(dt),
-            min_speed_m_s=params.photo_min_speed_m_s, bin_m_s=params.photo_range_speed_bin_m_s,
-            max_fraction=params.photo_max_out_of_range)
+            v, flags, dt, min_speed_m_s=params.photo_min_speed_m_s,
+            bin_m_s=params.photo_range_speed_bin_m_s, max_fraction=params.photo_max_out_of_range)
     return limits
 
 
@@ -364,7 +366,7 @@ def b0_input(res: GroupResult) -> tuple[float, float, str]:
     flat-bottomed triangle s = 0): h0 from the trajectories, all of which is
     collisional drag on smooth surfaces, ``B0 I``. A triangle with a tip: the
     sides' photoelastic drag, the tip excluded (its drag is not ``B0 I``); a
-    nose without a tip and without an h0 falls back to its photoelastic sides.
+    flat-bottomed triangle without an h0 falls back to its photoelastic sides.
     h0 is the better measurement of the two where both mean ``B0 I``: its stated
     errors are 0.1-0.7 %, where the photoelastic drag of one run, a few
     milliseconds of fluctuating collisions, scatters by 10-30 %. On the
