@@ -130,9 +130,106 @@ class CollisionalLoad:
     f_tip_kg_m: float
 
 
+def immersion_heights_m(geom: IntruderGeometry, theta_rad: float, surface) -> np.ndarray:
+    """Height of each segment's midpoint above the intruder's lowest point [m].
+
+    A segment is inside the bed once the lowest point's immersion below the bed
+    surface reaches its height: the rule by which the synthetic world's collisions
+    (:mod:`photoimpact.synth.dynamics`) and the fit's submersion correction
+    (:class:`photoimpact.fit.photodrag.SideModel`) restrict the collision surface
+    while the nose enters.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    theta_rad : float
+        Tilt.
+    surface : Surface
+        ``geom.surface(theta_rad, ...)``.
+    """
+    return geom.lowest_depth_m(theta_rad) - surface.midpoints[:, 1]
+
+
+def submerged_segments(geom: IntruderGeometry, theta_rad: float, immersion_m: float,
+                       direction=(0.0, 1.0)):
+    """The leading collision surface inside the bed, and whether the tip is.
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    theta_rad : float
+        Tilt.
+    immersion_m : float
+        Depth of the intruder's lowest point below the bed surface [m].
+    direction : array_like
+        Direction of motion.
+
+    Returns
+    -------
+    surface : Surface
+        Leading segments whose midpoint lies below the bed surface
+        (:func:`immersion_heights_m`).
+    tip_in : bool
+        Whether the tip touches the bed (``immersion_m > 0``).
+    """
+    surf = geom.surface(theta_rad, direction)
+    return surf.select(immersion_heights_m(geom, theta_rad, surf) <= immersion_m), \
+        immersion_m > 0
+
+
+def _segment_forces(surface, b0_kg_m2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each leading segment's normal load ``B0 cos^2(phi) dl`` [kg/m] and force per v^2.
+
+    Returns ``w`` (M,) and ``force`` (M, 2), the x and z (down) components of
+    ``-w n`` (n outward).
+    """
+    w = b0_kg_m2 * surface.cos_phi ** 2 * surface.lengths_m
+    return w, -surface.normals * w[:, None]
+
+
+def submerged_side_drag(geom: IntruderGeometry, theta_rad: float, immersion_m, *,
+                        b0_kg_m2: float = PAPER_B0_KG_M2,
+                        direction=(0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Upward collisional force per v^2 of each nose half while the nose enters.
+
+    The sums of :func:`collisional_load`'s ``fz_left_kg_m`` and ``fz_right_kg_m``
+    over the segments inside the bed (:func:`submerged_segments`), for many
+    immersions at once (one surface, sorted by height, summed cumulatively).
+
+    Parameters
+    ----------
+    geom : IntruderGeometry
+    theta_rad : float
+        Tilt.
+    immersion_m : array_like
+        Depths of the lowest point below the bed surface [m].
+    b0_kg_m2 : float
+        Collisional constant B0 [kg/m^2].
+    direction : array_like
+        Direction of motion.
+
+    Returns
+    -------
+    fz_left_kg_m, fz_right_kg_m : ndarray
+        One value per immersion.
+    """
+    surf = geom.surface(theta_rad, direction)
+    height = immersion_heights_m(geom, theta_rad, surf)
+    _, force = _segment_forces(surf, b0_kg_m2)
+    order = np.argsort(height, kind="stable")
+    h_sorted = height[order]
+    # segments at or below each immersion: the cumulative sums up to the last of them
+    count = np.searchsorted(h_sorted, np.asarray(immersion_m, float), side="right")
+    out = []
+    for sec in (SECTION_LEFT, SECTION_RIGHT):
+        fz = np.where(surf.section[order] == sec, -force[order, 1], 0.0)
+        out.append(np.concatenate([[0.0], np.cumsum(fz)])[count])
+    return out[0], out[1]
+
+
 def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,
                      b0_kg_m2: float = PAPER_B0_KG_M2, tip: TipLaw | None = TipLaw(),
-                     direction=(0.0, 1.0)) -> CollisionalLoad:
+                     direction=(0.0, 1.0), immersion_m: float | None = None) -> CollisionalLoad:
     """Integrate the collisional force and torque over the tilted collision surface.
 
     Parameters
@@ -146,6 +243,10 @@ def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,
         Tip law; ``None`` leaves the tip out (the paper's "without tip").
     direction : array_like, shape (2,)
         Direction of motion (x, z); default straight down.
+    immersion_m : float, optional
+        Depth of the lowest point below the bed surface [m]: only the part of the
+        surface inside the bed collides (:func:`submerged_segments`), the tip once
+        the immersion is positive. Default: the whole surface (the nose submerged).
 
     Returns
     -------
@@ -158,14 +259,17 @@ def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,
     the component that increases theta. The tip force ``h_tip`` acts straight up
     (-z) at the tip point (Clark et al., Eq. tip-torque).
     """
-    surf = geom.surface(theta_rad, direction)
-    w = b0_kg_m2 * surf.cos_phi ** 2 * surf.lengths_m
-    force = -surf.normals * w[:, None]          # (M, 2): x, z (down) components
+    if immersion_m is None:
+        surf, tip_in = geom.surface(theta_rad, direction), True
+    else:
+        surf, tip_in = submerged_segments(geom, theta_rad, float(immersion_m), direction)
+    w, force = _segment_forces(surf, b0_kg_m2)
     r = surf.midpoints
     torque_seg = r[:, 1] * force[:, 0] - r[:, 0] * force[:, 1]
     sec = surf.section
     fz_up = -force[:, 1]
-    h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
+    h_tip = (tip.h_tip_kg_m(geom.intruder.slope)
+             if (tip is not None and geom.has_tip and tip_in) else 0.0)
     tip_xz = geom.tip_point(theta_rad)
     # tip force (0, -h_tip) at tip_xz: torque = z*0 - x*(-h_tip)
     torque = float(torque_seg.sum()) + h_tip * float(tip_xz[0])

@@ -2,8 +2,9 @@
 
 The world integrates the force law ``m a = m g - f(z) - h(z) v^2`` with hidden
 ``f(z) = f0 + k z`` and ``h(z) = h_sub(z) + A h0 exp(-z / L)``: ``h_sub`` the drag
-of the part of the nose already in (tip at once, sides in proportion to depth,
-``h0 = B0 I + h_tip`` once submerged) and an impact transient of blunt noses
+of the part of the nose already in (tip at once, sides as their part inside the bed,
+:func:`photoimpact.model.submerged_side_drag` at zero tilt, ``h0 = B0 I + h_tip``
+once submerged) and an impact transient of blunt noses
 as in :mod:`photoimpact.synth.dynamics`, together with the tilt
 driven by the collisional model's torque, ``I_mom theta'' = tau(theta) v^2``
 (:func:`photoimpact.model.collisional_load` with the world's B0 and tip law,
@@ -31,7 +32,8 @@ from scipy.signal import lfilter
 
 from photoimpact.errors import InputError
 from photoimpact.geometry import IntruderGeometry
-from photoimpact.model import TipLaw, collisional_load, gamma_per_m2, lambda_roots
+from photoimpact.model import (TipLaw, collisional_load, gamma_per_m2, lambda_roots,
+                              submerged_side_drag)
 from photoimpact.scene import Bed, Camera, Intruder, Scene
 
 W_M, A_M2, M_KG, TIP_R_M = 0.0965, 0.0107, 0.219, 0.0015   # the paper's intruders (Sec. III B)
@@ -127,8 +129,15 @@ def simulate(world: World, intruder: Intruder, v0: float, seed: int = 0, *,
     amp = world.transient * max(0.0, 1.0 - aspect / world.transient_crossover)
     ell = max(world.transient_min_length_m, geom.nose_height_m)
 
+    # the sides' share inside the bed at zero tilt (the model's, as in the video world)
+    e_grid = np.linspace(0.0, max(z_sub, 1e-6) * 1.05, 400)
+    l_sub, r_sub = submerged_side_drag(geom, 0.0, e_grid, b0_kg_m2=1.0)
+    share = (l_sub + r_sub) / (l_sub[-1] + r_sub[-1])
+
     def sub_of(z):
-        return np.clip(z / z_sub, 0.0, 1.0) if z_sub > 0 else (np.asarray(z) >= 0) * 1.0
+        if z_sub <= 0:
+            return (np.asarray(z) >= 0) * 1.0
+        return np.interp(np.asarray(z, float), e_grid, share, left=0.0, right=1.0)
 
     def h_sub(z):
         return h_tip * (np.asarray(z) > 0) + h_side * sub_of(z)

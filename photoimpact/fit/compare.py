@@ -33,7 +33,7 @@ from ..model import (PAPER_TIP_B, ModelParameters, TipLaw, lambda_roots, predict
                      shape_factor_exact)
 from .forcelaw import (DEFAULT_BIN_WIDTH_M, DEFAULT_H0_MARGIN_GRAINS, DEFAULT_MIN_BIN_COVERAGE,
                        DEFAULT_MIN_TRAJECTORIES, DEFAULT_MIN_V2_RANGE_M2_S2, ForceLaw,
-                       TrajectorySamples, fit_force_law)
+                       TrajectorySamples, entry_overshoot, fit_force_law)
 from .io import Group, Run, group_runs
 from .photodrag import (DEFAULT_FORCE_LOWPASS_HZ, DEFAULT_MAX_OUT_OF_RANGE_FRACTION,
                         DEFAULT_PHOTO_MIN_POINTS, DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
@@ -51,6 +51,10 @@ MIN_TIP_GROUPS_FREE_B = 3
 #: nose to be submerged; one grain leaves out the first contact, where the tilt is
 #: still its value at impact.
 DEFAULT_ROTATION_START_GRAINS = 1.0
+#: The photoelastic fits of a nose whose h(z) rises onto its plateau start this many
+#: grain diameters below impact: the first layer of grains has been met, and the
+#: sides' part inside the bed is counted from there (FitParams.photo_from_entry).
+DEFAULT_PHOTO_ENTRY_GRAINS = 1.0
 
 
 @dataclass(frozen=True)
@@ -62,8 +66,14 @@ class FitParams:
     bin_width_m, min_trajectories, min_v2_range_m2_s2, min_coverage : see
         :func:`.forcelaw.fit_force_law`.
     h0_margin_grains : float
-        h0 plateau and photoelastic fits start at the nose's submersion depth plus
-        this many grain diameters.
+        h0 plateau (and the photoelastic fits of a nose whose h(z) overshoots it)
+        start at the nose's submersion depth plus this many grain diameters.
+    photo_from_entry : bool
+        Fit the photoelastic drag of a nose whose h(z) rises onto its plateau from
+        ``photo_entry_grains`` below impact on, the sides' regressor counting their
+        part inside the bed (:func:`photo_from_entry`); False: from the plateau.
+    photo_entry_grains : float
+        Depth below impact [grain diameters] where those fits start.
     photo_min_speed_m_s, lowpass_hz, photo_min_points, photo_min_window_periods,
     tilt_correction : see :func:`.photodrag.photo_drag_run`.
     photo_max_out_of_range, photo_range_speed_bin_m_s : see
@@ -85,6 +95,8 @@ class FitParams:
     photo_max_out_of_range: float = DEFAULT_MAX_OUT_OF_RANGE_FRACTION
     photo_range_speed_bin_m_s: float = DEFAULT_RANGE_SPEED_BIN_M_S
     tilt_correction: bool = True
+    photo_from_entry: bool = True
+    photo_entry_grains: float = DEFAULT_PHOTO_ENTRY_GRAINS
     rotation: RotationParams = RotationParams()
     rotation_start_grains: float = DEFAULT_ROTATION_START_GRAINS
 
@@ -250,9 +262,26 @@ def group_force_law(group: Group, params: FitParams) -> ForceLaw:
                          min_coverage=params.min_coverage, z_plateau_m=z_plateau)
 
 
+def photo_from_entry(group: Group, params: FitParams, law: ForceLaw | None) -> bool:
+    """Whether the group's photoelastic fits start while the nose enters the bed.
+
+    They do when h(z) rises onto its plateau (:func:`.forcelaw.entry_overshoot`
+    false): the sides' drag then grows with their part inside the bed, which the
+    regressor counts (``immersion_m`` of :func:`.photodrag.photo_drag_run`). A nose
+    whose h(z) starts above h0 (a blunt nose's impact transient, which the chains
+    carry too) is fitted from the plateau on, and so is one without a force law.
+    """
+    z_entry = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
+    return (params.photo_from_entry and law is not None and len(law.z_m) > 0
+            and not entry_overshoot(law, z_entry))
+
+
 def _photo_z_min(group: Group, params: FitParams, law: ForceLaw | None) -> float:
-    """Where the photoelastic fit window starts: the h0 plateau's start (``law``), at
-    least the nose's submersion depth plus the margin."""
+    """Where the photoelastic fit window starts: ``photo_entry_grains`` below impact
+    when the fits start at the entry (:func:`photo_from_entry`), else the h0
+    plateau's start (``law``), at least the nose's submersion depth plus the margin."""
+    if photo_from_entry(group, params, law):
+        return params.photo_entry_grains * group.grain_diameter_m
     z_min = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
     if law is not None and math.isfinite(law.z_plateau_m):
         z_min = max(z_min, law.z_plateau_m)    # the forces carry h's transient too
@@ -303,8 +332,10 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
                      limits: dict | None = None) -> dict:
     """Per-run photoelastic drag of one group (runs without force columns are noted).
 
-    The fit window starts where the force law's h0 plateau starts (``law``), at
-    least at the nose's submersion depth plus the margin, and keeps below the speed
+    The fit window starts one grain below impact, the sides' submerged part counted,
+    where h(z) rises onto its plateau, else where the force law's h0 plateau starts
+    (``law``), at least at the nose's submersion depth plus the margin
+    (:func:`photo_from_entry`), and keeps below the speed
     at which the group's forces left the calibrated G2 range, for the sides and the
     tip each (``limits``, default :func:`photo_speed_limits`).
     """
@@ -318,6 +349,8 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
         c = cols[run.name]
         present = {k: (v if (v is not None and np.isfinite(v).any()) else None)
                    for k, v in c.items()}
+        immersion = (side_model.immersion_m(c["z_m"], c["theta_rad"])
+                     if c["z_m"] is not None and c["theta_rad"] is not None else None)
         out[run.name] = photo_drag_run(
             c["t_s"], c["z_m"], c["vz_m_s"], f_z_N=present["F_z_N"],
             f_tip_N=present["F_tip_N"], f_left_N=present["F_left_N"],
@@ -326,7 +359,8 @@ def group_photo_drag(group: Group, params: FitParams, law: ForceLaw | None = Non
             min_speed_m_s=params.photo_min_speed_m_s, lowpass_hz=params.lowpass_hz,
             min_points=params.photo_min_points,
             min_window_periods=params.photo_min_window_periods,
-            side_max_speed_m_s=limits["side"], tip_max_speed_m_s=limits["tip"])
+            side_max_speed_m_s=limits["side"], tip_max_speed_m_s=limits["tip"],
+            immersion_m=immersion)
     return out
 
 
@@ -589,6 +623,11 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
                           z_submerged_m=submerged_depth_m(g), force_law=law,
                           photo_runs=photo_runs, photo=photo_drag_group(list(photo_runs.values())))
         res.messages.extend(law.messages)
+        if photo_from_entry(g, params, law):
+            res.messages.append(
+                f"photoelastic drag: fitted from z = {_photo_z_min(g, params, law):.3g} m "
+                "(h(z) rises onto its plateau: the sides' regressor counts their part inside "
+                "the bed)")
         for part, name in (("side", "sides"), ("tip", "tip")):
             if math.isfinite(limits[part]) and (part == "side" or g.intruder.has_tip):
                 res.messages.append(

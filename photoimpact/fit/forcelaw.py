@@ -47,6 +47,12 @@ DEFAULT_PLATEAU_WINDOW_BINS = 3
 DEFAULT_PLATEAU_N_SIGMA = 1.5
 #: ... and by more than this fraction (a 1 % transient left in is harmless).
 DEFAULT_PLATEAU_REL_TOL = 0.01
+#: A blunt nose's impact transient (:func:`entry_overshoot`) stands above h0 by more than
+#: this fraction while the nose enters. On the paper-scale study the blunt noses' h(z)
+#: peaks 26 % (s = 0.5), 43 % (the flat ellipse) and 87 % (s = 0) above h0; a pointed
+#: nose's h(z), rising onto h0, wanders up to 4 % above it where its junction enters
+#: (s = 2 at z = 10.25 cm), several standard errors but no transient.
+DEFAULT_ENTRY_OVERSHOOT_REL = 0.10
 
 
 @dataclass
@@ -326,6 +332,46 @@ def fit_force_law(samples: list[TrajectorySamples], mass_kg: float, gravity_m_s2
         law.messages.append(f"no fitted bin deeper than {z_plateau_m:.4g} m (nose submerged): "
                             "h0 is unknown")
     return law
+
+
+def entry_overshoot(law, z_entry_m: float, *, n_sigma: float = DEFAULT_PLATEAU_N_SIGMA,
+                    rel_tol: float = DEFAULT_ENTRY_OVERSHOOT_REL) -> bool:
+    """Whether h(z) stands above its plateau h0 somewhere while the nose enters.
+
+    A blunt nose's impact transient: the drag starts above h0 and decays onto it
+    (Clark et al. Sec. IV A). A pointed nose's h(z) instead rises onto h0 as its
+    sides enter the bed, as the collisions of the submerged surface do. A bin
+    counts when it exceeds h0 by more than ``n_sigma`` combined standard errors
+    (the plateau's, :func:`plateau_start`) and by more than ``rel_tol`` of h0
+    (:data:`DEFAULT_ENTRY_OVERSHOOT_REL`).
+
+    Parameters
+    ----------
+    law : ForceLaw
+        Fitted, with h0 (no h0: True, nothing is known of the transient).
+    z_entry_m : float
+        The bins shallower than this are looked at (the nose's submersion depth plus
+        the plateau's margin: deeper, h(z) wanders about h0 by a few standard errors
+        where trajectories end, which is no transient).
+    n_sigma, rel_tol : float
+
+    Returns
+    -------
+    bool
+    """
+    if not math.isfinite(law.h0_kg_m):
+        return True
+    z = np.asarray(law.z_m, float)
+    h = np.asarray(law.h_kg_m, float)
+    err = np.asarray(law.h_err_kg_m, float)
+    before = np.isfinite(h) & (z < z_entry_m)
+    if not before.any():
+        return False
+    h0_err = law.h0_err_kg_m if math.isfinite(law.h0_err_kg_m) else 0.0
+    excess = h[before] - law.h0_kg_m
+    tol = np.maximum(n_sigma * np.hypot(np.nan_to_num(err[before]), h0_err),
+                     rel_tol * law.h0_kg_m)
+    return bool(np.any(excess > tol))
 
 
 def common_slope(xs: list[np.ndarray], ys: list[np.ndarray]) -> tuple[float, float]:

@@ -36,7 +36,7 @@ import numpy as np
 from scipy import signal
 
 from ..geometry import IntruderGeometry
-from ..model import collisional_load
+from ..model import collisional_load, immersion_heights_m, submerged_side_drag
 
 #: Only samples faster than this enter the photoelastic drag fit [m/s] (Clark et al.
 #: Sec. III C: "for large velocities (v > 2.5 m/s) where collisional drag dominates").
@@ -77,6 +77,9 @@ RANGE_BIN_MIN_DURATION_S = 1.0e-3
 #: (used only for runs without F_z_N); tilts beyond it use its end values.
 RATIO_GRID_HALF_RAD = math.radians(60.0)
 RATIO_GRID_POINTS = 61
+#: Immersion step of the sides' submerged-drag table [m] (0.5 mm, a pixel of the paper's
+#: camera; the drag of a side grows by one segment's share per step at most).
+IMMERSION_GRID_STEP_M = 5.0e-4
 
 
 @dataclass
@@ -225,6 +228,16 @@ class SideModel:
         vert = np.array(vert)
         zero = float(np.interp(0.0, self.theta, vert))
         self.relative = vert / zero if zero > 0 else np.ones_like(vert)
+        # the same relative to the upright submerged nose while the nose enters, over
+        # tilt and the lowest point's immersion (the whole nose from the top of the grid)
+        self._lowest = np.array([geom.lowest_depth_m(float(th)) for th in self.theta])
+        full = max(float(np.max(immersion_heights_m(geom, float(th), geom.surface(float(th)))))
+                   for th in self.theta)
+        self.immersion = np.arange(int(math.ceil(full / IMMERSION_GRID_STEP_M)) + 2) \
+            * IMMERSION_GRID_STEP_M
+        sub = np.array([np.add(*submerged_side_drag(geom, float(th), self.immersion,
+                                                    b0_kg_m2=1.0)) for th in self.theta])
+        self.relative_submerged = sub / zero if zero > 0 else np.ones_like(sub)
 
     def vertical(self, theta_rad, f_left_N, f_right_N) -> np.ndarray:
         """Upward force of the two halves [N] from their normal forces at tilt ``theta_rad``."""
@@ -232,10 +245,43 @@ class SideModel:
         return (np.interp(th, self.theta, self.left) * f_left_N
                 + np.interp(th, self.theta, self.right) * f_right_N)
 
-    def relative_side_drag(self, theta_rad) -> np.ndarray:
-        """``I_sides(theta) / I_sides(0)`` of the model (1 at zero tilt)."""
-        return np.interp(np.nan_to_num(np.asarray(theta_rad, float)), self.theta,
-                         self.relative)
+    def relative_side_drag(self, theta_rad, immersion_m=None) -> np.ndarray:
+        """``I_sides(theta) / I_sides(0)`` of the model (1 at zero tilt).
+
+        With ``immersion_m`` (depth of the lowest point below the bed surface [m],
+        one per tilt), only the part of the sides inside the bed counts
+        (:func:`photoimpact.model.submerged_side_drag`): the drag of the entering
+        nose relative to the whole upright one, 0 at impact, the tilt's ratio once
+        the nose is in.
+        """
+        th = np.nan_to_num(np.asarray(theta_rad, float))
+        if immersion_m is None:
+            return np.interp(th, self.theta, self.relative)
+        th = np.clip(th, self.theta[0], self.theta[-1])
+        e = np.clip(np.nan_to_num(np.asarray(immersion_m, float)), 0.0, self.immersion[-1])
+        # bilinear on the (tilt, immersion) grid
+        i = np.clip(np.searchsorted(self.theta, th, side="right") - 1, 0, len(self.theta) - 2)
+        j = np.clip(np.searchsorted(self.immersion, e, side="right") - 1, 0,
+                    len(self.immersion) - 2)
+        a = (th - self.theta[i]) / (self.theta[i + 1] - self.theta[i])
+        b = (e - self.immersion[j]) / (self.immersion[j + 1] - self.immersion[j])
+        g = self.relative_submerged
+        return ((1 - a) * ((1 - b) * g[i, j] + b * g[i, j + 1])
+                + a * ((1 - b) * g[i + 1, j] + b * g[i + 1, j + 1]))
+
+    def immersion_m(self, z_m, theta_rad) -> np.ndarray:
+        """Depth of the lowest point below the bed surface [m] along a trajectory.
+
+        ``z_m`` is the COM's depth below its position at impact (SPEC), when the
+        lowest point touched the surface; a tilt moves the lowest point relative to
+        the COM (:meth:`photoimpact.geometry.IntruderGeometry.lowest_depth_m`).
+        The first sample is taken as the impact's tilt.
+        """
+        th = np.nan_to_num(np.asarray(theta_rad, float))
+        if len(th) == 0:
+            return np.zeros(0)
+        low = np.interp(th, self.theta, self._lowest)
+        return np.asarray(z_m, float) + low - low[0]
 
 
 def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
@@ -246,7 +292,8 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                    min_points: int = DEFAULT_PHOTO_MIN_POINTS,
                    min_window_periods: float = DEFAULT_PHOTO_MIN_WINDOW_PERIODS,
                    side_max_speed_m_s: float = math.inf,
-                   tip_max_speed_m_s: float = math.inf) -> PhotoDragRun:
+                   tip_max_speed_m_s: float = math.inf,
+                   immersion_m=None) -> PhotoDragRun:
     """Photoelastic drag coefficients of one trajectory.
 
     Parameters
@@ -286,6 +333,12 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         above which the group's forces left the calibrated G^2 range
         (:func:`range_speed_limit`; infinite: no limit). The sides' vertical force
         ``F_z - F_tip`` does not depend on the tip's range.
+    immersion_m : ndarray or None
+        Depth of the lowest point below the bed surface [m] per sample
+        (:meth:`SideModel.immersion_m`): the sides' regressor then counts only their
+        part inside the bed, ``v^2 I_sides(theta, immersion) / I_sides(0)``, so that
+        a window that starts while the nose enters still measures the drag of the
+        whole upright nose. None: the nose is taken as submerged.
 
     Returns
     -------
@@ -343,8 +396,12 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     if side is not None:
         v2 = vz[w_side] ** 2
         rel = np.ones_like(v2)
-        if tilt_correction and side_model is not None and theta_rad is not None:
-            rel = side_model.relative_side_drag(np.asarray(theta_rad, float)[w_side])
+        if side_model is not None and (immersion_m is not None or (
+                tilt_correction and theta_rad is not None)):
+            th = (np.asarray(theta_rad, float)[w_side] if tilt_correction and theta_rad
+                  is not None else np.zeros(len(v2)))
+            rel = side_model.relative_side_drag(
+                th, None if immersion_m is None else np.asarray(immersion_m, float)[w_side])
         out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(v2 * rel, side[w_side])
     if tip is not None:
         if not has_tip:

@@ -52,7 +52,8 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ..geometry import SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry
-from ..model import PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, TipLaw
+from ..model import (PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, TipLaw,
+                     immersion_heights_m)
 
 #: Longest RK4 step [s]. The fastest time scale of the dynamics is the nose entry
 #: (>= 1 ms); with 20 us steps the RK4 truncation error is ~(0.02)^4 relative.
@@ -222,32 +223,6 @@ def nose_aspect_ratio(geom: IntruderGeometry) -> float:
 # ---------------------------------------------------------------------------
 # the collisional load of the submerged part of the surface
 
-def submerged_segments(geom: IntruderGeometry, theta_rad: float, immersion_m: float,
-                       direction=(0.0, 1.0)):
-    """The leading collision surface inside the bed, and whether the tip is.
-
-    Parameters
-    ----------
-    geom : IntruderGeometry
-    theta_rad : float
-        Tilt.
-    immersion_m : float
-        Depth of the intruder's lowest point below the bed surface [m].
-    direction : array_like
-        Direction of motion.
-
-    Returns
-    -------
-    surface : Surface
-        Leading segments whose midpoint lies below the bed surface.
-    tip_in : bool
-        Whether the tip touches the bed (``immersion_m > 0``).
-    """
-    surf = geom.surface(theta_rad, direction)
-    height = geom.lowest_depth_m(theta_rad) - surf.midpoints[:, 1]
-    return surf.select(height <= immersion_m), immersion_m > 0
-
-
 @dataclass(frozen=True)
 class SubmergedLoad:
     """Collisional load per v^2 of the submerged collision surface, over tilt and immersion.
@@ -285,7 +260,7 @@ class SubmergedLoad:
         for th in thetas:
             surf = geom.surface(th)
             low = geom.lowest_depth_m(th)
-            height = low - surf.midpoints[:, 1]
+            height = immersion_heights_m(geom, th, surf)
             w = b0_kg_m2 * surf.cos_phi ** 2 * surf.lengths_m
             force = -surf.normals * w[:, None]
             r = surf.midpoints
