@@ -181,3 +181,25 @@ def test_h0_and_f_on_the_synth_truth():
     use = (law.n >= 4) & (law.z_m > laws[0].f_ramp_m)
     assert use.sum() > 5
     assert np.all(np.abs(law.f_N[use] / f_true[use] - 1) < 0.10)
+
+
+def test_entry_overshoot_tells_blunt_from_pointed(ensemble):
+    """The flat nose's h(z) starts far above h0 (its impact transient), the s = 1.5 nose's
+    rises onto it: only the pointed one has its photoelastic drag fitted from the entry."""
+    from photoimpact.fit.compare import _photo_z_min, photo_from_entry, submerged_depth_m
+    from photoimpact.fit.forcelaw import entry_overshoot
+    world, runs = ensemble
+    params = FitParams()
+    for slope, blunt in ((0.0, True), (1.5, False)):
+        group = _group(runs, slope)
+        law = group_force_law(group, params)
+        z_entry = submerged_depth_m(group) + params.h0_margin_grains * group.grain_diameter_m
+        assert entry_overshoot(law, z_entry) == blunt
+        assert photo_from_entry(group, params, law) == (not blunt)
+        z_min = _photo_z_min(group, params, law)
+        if blunt:
+            assert z_min >= law.z_plateau_m
+        else:
+            assert z_min == pytest.approx(params.photo_entry_grains * group.grain_diameter_m)
+            old = _photo_z_min(group, replace(params, photo_from_entry=False), law)
+            assert old >= submerged_depth_m(group)

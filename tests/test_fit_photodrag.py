@@ -232,3 +232,45 @@ def test_speed_limit_weighs_runs_by_time_not_frames():
     assert range_speed_limit(v, flags, dt) == np.inf
     flags[40:43] = True                     # 0.3 ms more at 10 kHz: 12 % of the bin's time
     assert range_speed_limit(v, flags, dt) == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("slope", [1.0, 3.0])
+def test_exact_forces_from_entry_give_the_model_drag(slope):
+    """Fitted from one grain below impact, while the sides enter the bed, the sides
+    still give the whole upright nose's B0 I: the regressor counts their part inside
+    the bed. Without it the entering sides read low (the window's shallow half has
+    only part of them in)."""
+    it = triangle(slope)
+    cols, meta = simulate(QUIET, it, 5.0, seed=4)
+    tr = truth(QUIET, it)
+    sm = SideModel(tr["geom"])
+    m = (cols["t_s"] >= 0) & (cols["t_s"] <= meta["t_stop_s"])
+    z, th = cols["z_m"][m], cols["theta_rad"][m]
+    args = dict(f_z_N=cols["F_z_N"][m], f_tip_N=cols["F_tip_N"][m], theta_rad=th,
+                side_model=sm, has_tip=True, z_min_m=0.0052)
+    fit = photo_drag_run(cols["t_s"][m], z, cols["vz_m_s"][m],
+                         immersion_m=sm.immersion_m(z, th), **args)
+    blind = photo_drag_run(cols["t_s"][m], z, cols["vz_m_s"][m], **args)
+    assert fit.reason == "" and fit.n_points > 100
+    assert fit.h_side_kg_m == pytest.approx(tr["h_side"], rel=5e-3)
+    assert fit.h_tip_kg_m == pytest.approx(tr["h_tip"], rel=2e-3)
+    assert blind.h_side_kg_m < 0.9 * tr["h_side"]
+
+
+def test_immersion_follows_the_lowest_point():
+    """Immersion is the COM depth plus the lowest point's shift with tilt; the submerged
+    share of the sides runs from 0 at impact to the tilt's ratio once the nose is in."""
+    it = triangle(2.0)
+    geom = truth(QUIET, it)["geom"]
+    sm = SideModel(geom)
+    th = np.array([0.0, 0.0, 0.2, 0.2])
+    z = np.array([0.0, 0.03, 0.03, 0.5])
+    e = sm.immersion_m(z, th)
+    assert e[:2] == pytest.approx([0.0, 0.03])
+    # (the lowest point's depth interpolated on the 2-degree tilt grid: within 0.1 mm)
+    assert e[2] == pytest.approx(0.03 + geom.lowest_depth_m(0.2) - geom.lowest_depth_m(0.0),
+                                 abs=1e-4)
+    rel = sm.relative_side_drag(th, e)
+    assert rel[0] < 0.05 and 0.05 < rel[1] < 0.6
+    assert rel[3] == pytest.approx(float(sm.relative_side_drag([0.2])[0]), rel=1e-9)
+    assert sm.relative_side_drag([0.0], [1.0])[0] == pytest.approx(1.0)

@@ -376,3 +376,25 @@ def test_model_command_summary_and_parameters(repo_root, capsys):
         assert cli.main(args[:3] + bad) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and bad[0] in err
+
+
+@pytest.mark.parametrize("slope", [0.5, 3.0])
+def test_submerged_side_drag_is_the_load_of_the_part_inside(paper_triangle, slope):
+    """The cumulative table equals collisional_load restricted to the immersion, halves and
+    tilts alike; nothing before impact, the whole sides once the nose is in."""
+    from photoimpact.model import submerged_side_drag
+    geom = paper_triangle(slope)
+    e = np.array([-0.01, 0.0, 0.004, 0.02, 0.05, 0.1, 0.3])
+    for th in (0.0, 0.15, -0.3):
+        left, right = submerged_side_drag(geom, th, e, b0_kg_m2=B0)
+        for k, ek in enumerate(e):
+            load = collisional_load(geom, th, b0_kg_m2=B0, tip=None, immersion_m=float(ek))
+            assert left[k] == pytest.approx(load.fz_left_kg_m, abs=1e-12)
+            assert right[k] == pytest.approx(load.fz_right_kg_m, abs=1e-12)
+        whole = collisional_load(geom, th, b0_kg_m2=B0, tip=None)
+        assert left[-1] == pytest.approx(whole.fz_left_kg_m, abs=1e-12)
+        assert right[-1] == pytest.approx(whole.fz_right_kg_m, abs=1e-12)
+        assert left[0] == right[0] == 0.0
+    assert collisional_load(geom, 0.0, immersion_m=-0.01).f_tip_kg_m == 0.0
+    assert collisional_load(geom, 0.0, immersion_m=0.001).f_tip_kg_m == \
+        collisional_load(geom, 0.0).f_tip_kg_m

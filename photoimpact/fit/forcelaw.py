@@ -334,25 +334,29 @@ def fit_force_law(samples: list[TrajectorySamples], mass_kg: float, gravity_m_s2
     return law
 
 
-def entry_overshoot(law, z_entry_m: float, *, n_sigma: float = DEFAULT_PLATEAU_N_SIGMA,
+def entry_overshoot(law, z_entry_m: float, *, window_bins: int = DEFAULT_PLATEAU_WINDOW_BINS,
+                    n_sigma: float = DEFAULT_PLATEAU_N_SIGMA,
                     rel_tol: float = DEFAULT_ENTRY_OVERSHOOT_REL) -> bool:
-    """Whether h(z) stands above its plateau h0 somewhere while the nose enters.
+    """Whether h(z) stands above its plateau h0 while the nose enters.
 
     A blunt nose's impact transient: the drag starts above h0 and decays onto it
     (Clark et al. Sec. IV A). A pointed nose's h(z) instead rises onto h0 as its
-    sides enter the bed, as the collisions of the submerged surface do. A bin
-    counts when it exceeds h0 by more than ``n_sigma`` combined standard errors
-    (the plateau's, :func:`plateau_start`) and by more than ``rel_tol`` of h0
-    (:data:`DEFAULT_ENTRY_OVERSHOOT_REL`).
+    sides enter the bed, as the collisions of the submerged surface do. Windows of
+    ``window_bins`` consecutive fitted bins starting shallower than ``z_entry_m``
+    are averaged (weights 1/error^2); the transient is there when a window exceeds
+    h0 by more than ``n_sigma`` combined standard errors (the plateau's,
+    :func:`plateau_start`) and by more than ``rel_tol`` of h0
+    (:data:`DEFAULT_ENTRY_OVERSHOOT_REL`). A transient spans several bins; one bin
+    off by two standard errors is not one.
 
     Parameters
     ----------
     law : ForceLaw
         Fitted, with h0 (no h0: True, nothing is known of the transient).
     z_entry_m : float
-        The bins shallower than this are looked at (the nose's submersion depth plus
-        the plateau's margin: deeper, h(z) wanders about h0 by a few standard errors
-        where trajectories end, which is no transient).
+        Windows start shallower than this (the nose's submersion depth plus the
+        plateau's margin).
+    window_bins : int
     n_sigma, rel_tol : float
 
     Returns
@@ -361,17 +365,22 @@ def entry_overshoot(law, z_entry_m: float, *, n_sigma: float = DEFAULT_PLATEAU_N
     """
     if not math.isfinite(law.h0_kg_m):
         return True
-    z = np.asarray(law.z_m, float)
-    h = np.asarray(law.h_kg_m, float)
-    err = np.asarray(law.h_err_kg_m, float)
-    before = np.isfinite(h) & (z < z_entry_m)
-    if not before.any():
-        return False
+    ok = np.isfinite(np.asarray(law.h_kg_m, float))
+    z = np.asarray(law.z_m, float)[ok]
+    h = np.asarray(law.h_kg_m, float)[ok]
+    err = np.asarray(law.h_err_kg_m, float)[ok]
     h0_err = law.h0_err_kg_m if math.isfinite(law.h0_err_kg_m) else 0.0
-    excess = h[before] - law.h0_kg_m
-    tol = np.maximum(n_sigma * np.hypot(np.nan_to_num(err[before]), h0_err),
-                     rel_tol * law.h0_kg_m)
-    return bool(np.any(excess > tol))
+    for j in np.flatnonzero(z < z_entry_m):
+        hw, ew = h[j:j + window_bins], err[j:j + window_bins]
+        if np.all(np.isfinite(ew)) and np.all(ew > 0):
+            w = 1.0 / ew ** 2
+            mean, mean_err = float(np.dot(w, hw) / w.sum()), float(1.0 / math.sqrt(w.sum()))
+        else:
+            mean, mean_err = float(hw.mean()), 0.0
+        excess = mean - law.h0_kg_m
+        if excess > max(n_sigma * math.hypot(mean_err, h0_err), rel_tol * law.h0_kg_m):
+            return True
+    return False
 
 
 def common_slope(xs: list[np.ndarray], ys: list[np.ndarray]) -> tuple[float, float]:
