@@ -316,7 +316,8 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         the model's ``B0 I`` (tilts of a few degrees change the vertical force of
         a pointed nose by tens of per cent).
     z_min_m : float
-        Only samples deeper than this enter the fit (the nose's submersion depth).
+        Only samples deeper than this enter the fit (the window's start: the nose's entry or
+        its submersion depth, :func:`photoimpact.fit.compare.photo_from_entry`).
     min_speed_m_s : float
         Only samples faster than this enter the fit.
     lowpass_hz : float
@@ -388,7 +389,7 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
         because = (f"; {main_cut} of the {n_fast} fast samples left out, their forces above "
                    "the calibrated G2 range" if main_cut else "")
         return PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut, reason=(
-            f"only {n} samples faster than {min_speed_m_s:g} m/s with the nose submerged "
+            f"only {n} samples faster than {min_speed_m_s:g} m/s deep enough "
             f"(z > {z_min_m:.3g} m), need {need} ({min_window_periods:g} periods of the "
             f"{lowpass_hz:g} Hz low-pass, at least {min_points}){because}"))
     out = PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut,
