@@ -177,7 +177,7 @@ def submerged_segments(geom: IntruderGeometry, theta_rad: float, immersion_m: fl
         immersion_m > 0
 
 
-def _segment_forces(surface, b0_kg_m2: float) -> tuple[np.ndarray, np.ndarray]:
+def segment_forces(surface, b0_kg_m2: float) -> tuple[np.ndarray, np.ndarray]:
     """Each leading segment's normal load ``B0 cos^2(phi) dl`` [kg/m] and force per v^2.
 
     Returns ``w`` (M,) and ``force`` (M, 2), the x and z (down) components of
@@ -215,7 +215,7 @@ def submerged_side_drag(geom: IntruderGeometry, theta_rad: float, immersion_m, *
     """
     surf = geom.surface(theta_rad, direction)
     height = immersion_heights_m(geom, theta_rad, surf)
-    _, force = _segment_forces(surf, b0_kg_m2)
+    _, force = segment_forces(surf, b0_kg_m2)
     order = np.argsort(height, kind="stable")
     h_sorted = height[order]
     # segments at or below each immersion: the cumulative sums up to the last of them
@@ -263,7 +263,7 @@ def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,
         surf, tip_in = geom.surface(theta_rad, direction), True
     else:
         surf, tip_in = submerged_segments(geom, theta_rad, float(immersion_m), direction)
-    w, force = _segment_forces(surf, b0_kg_m2)
+    w, force = segment_forces(surf, b0_kg_m2)
     r = surf.midpoints
     torque_seg = r[:, 1] * force[:, 0] - r[:, 0] * force[:, 1]
     sec = surf.section

@@ -53,7 +53,7 @@ from scipy.optimize import brentq
 
 from ..geometry import SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry
 from ..model import (PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, TipLaw,
-                     immersion_heights_m)
+                     immersion_heights_m, segment_forces)
 
 #: Longest RK4 step [s]. The fastest time scale of the dynamics is the nose entry
 #: (>= 1 ms); with 20 us steps the RK4 truncation error is ~(0.02)^4 relative.
@@ -261,8 +261,7 @@ class SubmergedLoad:
             surf = geom.surface(th)
             low = geom.lowest_depth_m(th)
             height = immersion_heights_m(geom, th, surf)
-            w = b0_kg_m2 * surf.cos_phi ** 2 * surf.lengths_m
-            force = -surf.normals * w[:, None]
+            _, force = segment_forces(surf, b0_kg_m2)
             r = surf.midpoints
             torque = r[:, 1] * force[:, 0] - r[:, 0] * force[:, 1]
             order = np.argsort(height, kind="stable")
