@@ -187,6 +187,29 @@ def segment_forces(surface, b0_kg_m2: float) -> tuple[np.ndarray, np.ndarray]:
     return w, -surface.normals * w[:, None]
 
 
+def _cumulative_submerged(geom: IntruderGeometry, theta_rad: float, b0_kg_m2: float,
+                          direction=(0.0, 1.0)):
+    """One tilt's segments sorted by immersion height, and their loads summed up to each.
+
+    Returns the sorted heights (M,) and the cumulative sums (5, M + 1), a leading 0
+    for no segment: horizontal force, upward force, torque about the COM (all
+    sections), upward force of the left and of the right half, per v^2. Row ``k``
+    at ``searchsorted(heights, e, side="right")`` is the load of the part of the
+    surface inside the bed at immersion ``e``.
+    """
+    surf = geom.surface(theta_rad, direction)
+    height = immersion_heights_m(geom, theta_rad, surf)
+    _, force = segment_forces(surf, b0_kg_m2)
+    r = surf.midpoints
+    torque = r[:, 1] * force[:, 0] - r[:, 0] * force[:, 1]
+    order = np.argsort(height, kind="stable")
+    up = -force[order, 1]
+    sums = [np.cumsum(force[order, 0]), np.cumsum(up), np.cumsum(torque[order])]
+    sums += [np.cumsum(np.where(surf.section[order] == sec, up, 0.0))
+             for sec in (SECTION_LEFT, SECTION_RIGHT)]
+    return height[order], np.array([np.concatenate([[0.0], c]) for c in sums])
+
+
 def submerged_side_drag(geom: IntruderGeometry, theta_rad: float, immersion_m, *,
                         b0_kg_m2: float = PAPER_B0_KG_M2,
                         direction=(0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -213,18 +236,138 @@ def submerged_side_drag(geom: IntruderGeometry, theta_rad: float, immersion_m, *
     fz_left_kg_m, fz_right_kg_m : ndarray
         One value per immersion.
     """
-    surf = geom.surface(theta_rad, direction)
-    height = immersion_heights_m(geom, theta_rad, surf)
-    _, force = segment_forces(surf, b0_kg_m2)
-    order = np.argsort(height, kind="stable")
-    h_sorted = height[order]
+    heights, sums = _cumulative_submerged(geom, theta_rad, b0_kg_m2, direction)
     # segments at or below each immersion: the cumulative sums up to the last of them
-    count = np.searchsorted(h_sorted, np.asarray(immersion_m, float), side="right")
-    out = []
-    for sec in (SECTION_LEFT, SECTION_RIGHT):
-        fz = np.where(surf.section[order] == sec, -force[order, 1], 0.0)
-        out.append(np.concatenate([[0.0], np.cumsum(fz)])[count])
-    return out[0], out[1]
+    count = np.searchsorted(heights, np.asarray(immersion_m, float), side="right")
+    return sums[3][count], sums[4][count]
+
+
+@dataclass(frozen=True)
+class SubmergedLoad:
+    """The collisional load of the submerged collision surface, tabulated over tilt and immersion.
+
+    The sums of :func:`collisional_load` (each leading segment receives
+    ``B0 cos^2(phi) dl`` along its inward normal; the tip ``h_tip`` straight up at
+    the tip point once the immersion is positive) restricted to the segments inside
+    the bed (:func:`submerged_segments`), per v^2; at full immersion it is exactly
+    ``collisional_load``. The synthetic world's dynamics and the fit's tilt and entry
+    corrections of the sides' drag read this one table, each on its own grid.
+
+    Attributes
+    ----------
+    theta_grid, immersion_grid : ndarray
+        Uniform grids [rad], [m] (immersion from 0 to full immersion at any tilt).
+    tilt_step_rad, immersion_step_m : float
+        Their steps.
+    fx, fz_up, torque : ndarray, shape (n_theta, n_immersion)
+        Horizontal force [kg/m], upward force [kg/m] and torque [kg] per v^2, the
+        tip's included.
+    fz_left, fz_right : ndarray, shape (n_theta, n_immersion)
+        Upward force of each half's sides [kg/m] per v^2 (no tip).
+    lowest_depth : ndarray, shape (n_theta,)
+        Depth of the lowest point below the COM [m] at each tilt.
+
+    Notes
+    -----
+    Column 0 of the immersion grid holds the limit ``e -> 0+`` (the tip in, the
+    sides not yet); the load is 0 only for ``e <= 0``, which :meth:`at` handles.
+    """
+
+    theta_grid: np.ndarray
+    immersion_grid: np.ndarray
+    tilt_step_rad: float
+    immersion_step_m: float
+    fx: np.ndarray
+    fz_up: np.ndarray
+    torque: np.ndarray
+    fz_left: np.ndarray
+    fz_right: np.ndarray
+    lowest_depth: np.ndarray
+
+    @classmethod
+    def build(cls, geom: IntruderGeometry, b0_kg_m2: float, tip: TipLaw | None, *,
+              tilt_max_rad: float, tilt_step_rad: float,
+              immersion_step_m: float) -> "SubmergedLoad":
+        """Tabulate the load on ``[-tilt_max_rad, tilt_max_rad]`` (about 0.1 s for the
+        paper's intruders on a 0.5 deg by 0.5 mm grid).
+
+        Parameters
+        ----------
+        geom : IntruderGeometry
+        b0_kg_m2 : float
+            Collisional constant B0 [kg/m^2].
+        tip : TipLaw or None
+            Tip law (None: no tip force).
+        tilt_max_rad, tilt_step_rad : float
+            Half range and step of the tilt grid [rad].
+        immersion_step_m : float
+            Step of the immersion grid [m].
+        """
+        n_theta = int(round(2 * tilt_max_rad / tilt_step_rad)) + 1
+        thetas = np.linspace(-tilt_max_rad, tilt_max_rad, n_theta)
+        h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
+        per_theta = [_cumulative_submerged(geom, float(th), b0_kg_m2) for th in thetas]
+        e_full = max([0.0] + [float(h[-1]) for h, _ in per_theta if len(h)])
+        n_e = int(math.ceil(e_full / immersion_step_m)) + 2
+        es = np.arange(n_e) * immersion_step_m
+        tab = np.zeros((5, n_theta, n_e))
+        for i, (height, sums) in enumerate(per_theta):
+            tab[:, i] = sums[:, np.searchsorted(height, es, side="right")]
+        tip_x = np.array([float(geom.tip_point(float(th))[0]) for th in thetas])
+        tab[1] += h_tip
+        tab[2] += h_tip * tip_x[:, None]         # tip force (0, -h_tip) at the tip point
+        lows = np.array([geom.lowest_depth_m(float(th)) for th in thetas])
+        return cls(thetas, es, float(tilt_step_rad), float(immersion_step_m), *tab, lows)
+
+    def _locate(self, theta: float, immersion: float):
+        t = (min(max(theta, self.theta_grid[0]), self.theta_grid[-1]) - self.theta_grid[0]) \
+            / self.tilt_step_rad
+        i = min(int(t), len(self.theta_grid) - 2)
+        a = t - i
+        if immersion <= 0.0:
+            return i, a, 0, 0.0, False
+        e = min(immersion, self.immersion_grid[-1]) / self.immersion_step_m
+        j = min(int(e), len(self.immersion_grid) - 2)
+        return i, a, j, e - j, True
+
+    @staticmethod
+    def _bilinear(table: np.ndarray, i, a, j, b):
+        return ((1 - a) * ((1 - b) * table[i, j] + b * table[i, j + 1])
+                + a * ((1 - b) * table[i + 1, j] + b * table[i + 1, j + 1]))
+
+    def at(self, theta: float, immersion: float) -> tuple[float, float, float]:
+        """``(fx, fz_up, torque)`` per v^2 at a tilt and immersion (bilinear; 0 above the bed)."""
+        i, a, j, b, inside = self._locate(theta, immersion)
+        if not inside:
+            return 0.0, 0.0, 0.0
+        return (self._bilinear(self.fx, i, a, j, b), self._bilinear(self.fz_up, i, a, j, b),
+                self._bilinear(self.torque, i, a, j, b))
+
+    def side_drag(self, theta_rad, immersion_m) -> np.ndarray:
+        """Upward force of both halves' sides per v^2 [kg/m] at many tilts and immersions.
+
+        Bilinear like :meth:`at`, the tilt and immersion clipped to the grid (0 at or
+        above the bed, where the sides are out).
+        """
+        th = np.clip(np.asarray(theta_rad, float), self.theta_grid[0], self.theta_grid[-1])
+        e = np.clip(np.asarray(immersion_m, float), 0.0, self.immersion_grid[-1])
+        t = (th - self.theta_grid[0]) / self.tilt_step_rad
+        i = np.minimum(t.astype(np.int64), len(self.theta_grid) - 2)
+        u = e / self.immersion_step_m
+        j = np.minimum(u.astype(np.int64), len(self.immersion_grid) - 2)
+        sides = self.fz_left + self.fz_right
+        return np.where(e > 0, self._bilinear(sides, i, t - i, j, u - j), 0.0)
+
+    def lowest_depth_m(self, theta_rad):
+        """Depth of the lowest point below the COM [m] (linear in the tilt grid; the
+        grid's end values beyond it)."""
+        if np.ndim(theta_rad) == 0:
+            t = (min(max(theta_rad, self.theta_grid[0]), self.theta_grid[-1])
+                 - self.theta_grid[0]) / self.tilt_step_rad
+            i = min(int(t), len(self.theta_grid) - 2)
+            a = t - i
+            return (1 - a) * self.lowest_depth[i] + a * self.lowest_depth[i + 1]
+        return np.interp(np.asarray(theta_rad, float), self.theta_grid, self.lowest_depth)
 
 
 def collisional_load(geom: IntruderGeometry, theta_rad: float = 0.0, *,

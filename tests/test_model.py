@@ -398,3 +398,37 @@ def test_submerged_side_drag_is_the_load_of_the_part_inside(paper_triangle, slop
     assert collisional_load(geom, 0.0, immersion_m=-0.01).f_tip_kg_m == 0.0
     assert collisional_load(geom, 0.0, immersion_m=0.001).f_tip_kg_m == \
         collisional_load(geom, 0.0).f_tip_kg_m
+
+
+@pytest.mark.parametrize("slope", [0.5, 3.0])
+def test_submerged_load_table_is_the_load_of_the_part_inside(paper_triangle, slope):
+    """The one tilt x immersion table (the synthetic world's dynamics and the fit's entry
+    correction read it): on its grid points it is collisional_load restricted to the
+    immersion, tip included, and its sides are submerged_side_drag; between them bilinear;
+    nothing at or above the bed."""
+    from photoimpact.model import SubmergedLoad, submerged_side_drag
+    geom = paper_triangle(slope)
+    tip = TipLaw()
+    tab = SubmergedLoad.build(geom, B0, tip, tilt_max_rad=0.4, tilt_step_rad=0.05,
+                              immersion_step_m=1e-3)
+    assert len(tab.theta_grid) == 17 and tab.theta_grid[8] == 0.0
+    for i in (2, 8, 13):
+        th = float(tab.theta_grid[i])
+        left, right = submerged_side_drag(geom, th, tab.immersion_grid, b0_kg_m2=B0)
+        np.testing.assert_allclose(tab.fz_left[i], left, atol=1e-12)
+        np.testing.assert_allclose(tab.fz_right[i], right, atol=1e-12)
+        for j in (1, 7, len(tab.immersion_grid) - 1):
+            e = float(tab.immersion_grid[j])
+            load = collisional_load(geom, th, b0_kg_m2=B0, tip=tip, immersion_m=e)
+            fx, fz, tq = tab.at(th, e)
+            assert fx == pytest.approx(load.fx_kg_m, abs=1e-12)
+            assert fz == pytest.approx(load.fz_up_kg_m, abs=1e-12)
+            assert tq == pytest.approx(load.torque_kg, abs=1e-12)
+        assert tab.lowest_depth_m(th) == pytest.approx(geom.lowest_depth_m(th), abs=1e-15)
+    # bilinear between grid points, 0 at and above the bed
+    th, e = 0.125, 0.0105
+    s = tab.fz_left + tab.fz_right
+    expect = 0.25 * (s[10, 10] + s[10, 11] + s[11, 10] + s[11, 11])
+    assert tab.side_drag(th, e) == pytest.approx(expect, rel=1e-12)
+    assert tab.at(th, 0.0) == (0.0, 0.0, 0.0)
+    np.testing.assert_array_equal(tab.side_drag([0.0, 0.1], [0.0, -0.01]), [0.0, 0.0])

@@ -36,7 +36,7 @@ import numpy as np
 from scipy import signal
 
 from ..geometry import IntruderGeometry
-from ..model import collisional_load, immersion_heights_m, submerged_side_drag
+from ..model import SubmergedLoad, collisional_load
 
 #: Only samples faster than this enter the photoelastic drag fit [m/s] (Clark et al.
 #: Sec. III C: "for large velocities (v > 2.5 m/s) where collisional drag dominates").
@@ -212,7 +212,10 @@ class SideModel:
       vertical force from ``F_left_N``/``F_right_N``;
     * the sides' vertical force at tilt theta relative to theta = 0,
       ``I_sides(theta) / I_sides(0)``: the paper's correction of the vertical force
-      for rotation, "recalculating I based on C(x, theta)" (Clark et al. Sec. II C).
+      for rotation, "recalculating I based on C(x, theta)" (Clark et al. Sec. II C);
+    * the same for the part of the sides inside the bed while the nose enters, over
+      tilt and immersion: the model core's :class:`photoimpact.model.SubmergedLoad`
+      (the table the synthetic world's dynamics read), ``submerged``.
     """
 
     def __init__(self, geom: IntruderGeometry):
@@ -230,14 +233,11 @@ class SideModel:
         self.relative = vert / zero if zero > 0 else np.ones_like(vert)
         # the same relative to the upright submerged nose while the nose enters, over
         # tilt and the lowest point's immersion (the whole nose from the top of the grid)
-        self._lowest = np.array([geom.lowest_depth_m(float(th)) for th in self.theta])
-        full = max(float(np.max(immersion_heights_m(geom, float(th), geom.surface(float(th)))))
-                   for th in self.theta)
-        self.immersion = np.arange(int(math.ceil(full / IMMERSION_GRID_STEP_M)) + 2) \
-            * IMMERSION_GRID_STEP_M
-        sub = np.array([np.add(*submerged_side_drag(geom, float(th), self.immersion,
-                                                    b0_kg_m2=1.0)) for th in self.theta])
-        self.relative_submerged = sub / zero if zero > 0 else np.ones_like(sub)
+        self.submerged = SubmergedLoad.build(
+            geom, 1.0, None, tilt_max_rad=RATIO_GRID_HALF_RAD,
+            tilt_step_rad=2 * RATIO_GRID_HALF_RAD / (RATIO_GRID_POINTS - 1),
+            immersion_step_m=IMMERSION_GRID_STEP_M)
+        self._zero = zero
 
     def vertical(self, theta_rad, f_left_N, f_right_N) -> np.ndarray:
         """Upward force of the two halves [N] from their normal forces at tilt ``theta_rad``."""
@@ -250,24 +250,17 @@ class SideModel:
 
         With ``immersion_m`` (depth of the lowest point below the bed surface [m],
         one per tilt), only the part of the sides inside the bed counts
-        (:func:`photoimpact.model.submerged_side_drag`): the drag of the entering
+        (:meth:`photoimpact.model.SubmergedLoad.side_drag`): the drag of the entering
         nose relative to the whole upright one, 0 at impact, the tilt's ratio once
         the nose is in.
         """
         th = np.nan_to_num(np.asarray(theta_rad, float))
         if immersion_m is None:
             return np.interp(th, self.theta, self.relative)
-        th = np.clip(th, self.theta[0], self.theta[-1])
-        e = np.clip(np.nan_to_num(np.asarray(immersion_m, float)), 0.0, self.immersion[-1])
-        # bilinear on the (tilt, immersion) grid
-        i = np.clip(np.searchsorted(self.theta, th, side="right") - 1, 0, len(self.theta) - 2)
-        j = np.clip(np.searchsorted(self.immersion, e, side="right") - 1, 0,
-                    len(self.immersion) - 2)
-        a = (th - self.theta[i]) / (self.theta[i + 1] - self.theta[i])
-        b = (e - self.immersion[j]) / (self.immersion[j + 1] - self.immersion[j])
-        g = self.relative_submerged
-        return ((1 - a) * ((1 - b) * g[i, j] + b * g[i, j + 1])
-                + a * ((1 - b) * g[i + 1, j] + b * g[i + 1, j + 1]))
+        if not self._zero > 0:
+            return np.ones(np.broadcast(th, np.asarray(immersion_m)).shape)
+        return self.submerged.side_drag(th, np.nan_to_num(np.asarray(immersion_m, float))) \
+            / self._zero
 
     def immersion_m(self, z_m, theta_rad) -> np.ndarray:
         """Depth of the lowest point below the bed surface [m] along a trajectory.
@@ -280,7 +273,7 @@ class SideModel:
         th = np.nan_to_num(np.asarray(theta_rad, float))
         if len(th) == 0:
             return np.zeros(0)
-        low = np.interp(th, self.theta, self._lowest)
+        low = self.submerged.lowest_depth_m(th)
         return np.asarray(z_m, float) + low - low[0]
 
 

@@ -26,7 +26,7 @@ the rest::
 * ``fx``, ``tau`` are :func:`photoimpact.model.collisional_load`'s horizontal force
   and torque per ``v^2`` of the *submerged* part of the tilted collision surface
   (the full surface once immersed), tabulated over tilt and immersion
-  (:class:`SubmergedLoad`); ``S(z) = h(z) / h_sub(z)`` scales them like the
+  (:class:`photoimpact.model.SubmergedLoad`); ``S(z) = h(z) / h_sub(z)`` scales them like the
   vertical drag, so the force chains (:mod:`photoimpact.synth.chains`) that carry
   these forces agree with the dynamics.
 * ``tau_kick`` is a small random torque (piecewise linear between Gaussian knots),
@@ -52,8 +52,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ..geometry import SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry
-from ..model import (PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, TipLaw,
-                     immersion_heights_m, segment_forces)
+from ..model import PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, SubmergedLoad, TipLaw
 
 #: Longest RK4 step [s]. The fastest time scale of the dynamics is the nose entry
 #: (>= 1 ms); with 20 us steps the RK4 truncation error is ~(0.02)^4 relative.
@@ -223,107 +222,11 @@ def nose_aspect_ratio(geom: IntruderGeometry) -> float:
 # ---------------------------------------------------------------------------
 # the collisional load of the submerged part of the surface
 
-@dataclass(frozen=True)
-class SubmergedLoad:
-    """Collisional load per v^2 of the submerged collision surface, over tilt and immersion.
-
-    The same sums as :func:`photoimpact.model.collisional_load` (each leading segment
-    receives ``B0 cos^2(phi) dl`` along its inward normal; the tip ``h_tip`` straight
-    up at the tip point), restricted to the segments below the bed surface; at full
-    immersion it is exactly ``collisional_load``.
-
-    Attributes
-    ----------
-    theta_grid, immersion_grid : ndarray
-        Grid [rad], [m] (immersion from 0 to full immersion at any tilt).
-    fx, fz_up, torque : ndarray, shape (n_theta, n_immersion)
-        Horizontal force [kg/m], upward force [kg/m], torque [kg] per v^2.
-    lowest_depth : ndarray, shape (n_theta,)
-        Depth of the lowest point below the COM [m] at each tilt.
-    """
-
-    theta_grid: np.ndarray
-    immersion_grid: np.ndarray
-    fx: np.ndarray
-    fz_up: np.ndarray
-    torque: np.ndarray
-    lowest_depth: np.ndarray
-
-    @classmethod
-    def build(cls, geom: IntruderGeometry, b0_kg_m2: float, tip: TipLaw | None) -> "SubmergedLoad":
-        """Tabulate the load (about 0.1 s for the paper's intruders)."""
-        n_theta = int(round(2 * TABLE_TILT_MAX_RAD / TABLE_TILT_STEP_RAD)) + 1
-        thetas = np.linspace(-TABLE_TILT_MAX_RAD, TABLE_TILT_MAX_RAD, n_theta)
-        h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
-        per_theta = []
-        e_full = 0.0
-        for th in thetas:
-            surf = geom.surface(th)
-            low = geom.lowest_depth_m(th)
-            height = immersion_heights_m(geom, th, surf)
-            _, force = segment_forces(surf, b0_kg_m2)
-            r = surf.midpoints
-            torque = r[:, 1] * force[:, 0] - r[:, 0] * force[:, 1]
-            order = np.argsort(height, kind="stable")
-            per_theta.append((height[order], np.cumsum(force[order, 0]),
-                              np.cumsum(-force[order, 1]), np.cumsum(torque[order]),
-                              float(geom.tip_point(th)[0]), low))
-            e_full = max(e_full, float(height.max()) if len(height) else 0.0)
-        n_e = int(math.ceil(e_full / TABLE_IMMERSION_STEP_M)) + 2
-        es = np.arange(n_e) * TABLE_IMMERSION_STEP_M
-        fx = np.zeros((n_theta, n_e))
-        fz = np.zeros((n_theta, n_e))
-        tq = np.zeros((n_theta, n_e))
-        lows = np.zeros(n_theta)
-        for i, (height, cfx, cfz, ctq, tip_x, low) in enumerate(per_theta):
-            count = np.searchsorted(height, es, side="right")
-            pad = lambda c: np.concatenate([[0.0], c])  # noqa: E731 - count 0 -> 0
-            fx[i] = pad(cfx)[count]
-            fz[i] = pad(cfz)[count]
-            tq[i] = pad(ctq)[count]
-            # column 0 holds the limit e -> 0+ (tip in, sides not yet): the load is 0
-            # only for e <= 0, which :meth:`at` handles
-            fz[i] += h_tip
-            tq[i] += h_tip * tip_x               # tip force (0, -h_tip) at the tip point
-            lows[i] = low
-        return cls(thetas, es, fx, fz, tq, lows)
-
-    def _locate(self, theta: float, immersion: float):
-        t = (min(max(theta, self.theta_grid[0]), self.theta_grid[-1]) - self.theta_grid[0]) \
-            / TABLE_TILT_STEP_RAD
-        i = min(int(t), len(self.theta_grid) - 2)
-        a = t - i
-        if immersion <= 0.0:
-            return i, a, 0, 0.0, False
-        e = min(immersion, self.immersion_grid[-1]) / TABLE_IMMERSION_STEP_M
-        j = min(int(e), len(self.immersion_grid) - 2)
-        return i, a, j, e - j, True
-
-    @staticmethod
-    def _bilinear(table: np.ndarray, i: int, a: float, j: int, b: float) -> float:
-        return ((1 - a) * ((1 - b) * table[i, j] + b * table[i, j + 1])
-                + a * ((1 - b) * table[i + 1, j] + b * table[i + 1, j + 1]))
-
-    def at(self, theta: float, immersion: float) -> tuple[float, float, float]:
-        """``(fx, fz_up, torque)`` per v^2 at a tilt and immersion (bilinear)."""
-        i, a, j, b, inside = self._locate(theta, immersion)
-        if not inside:
-            return 0.0, 0.0, 0.0
-        return (self._bilinear(self.fx, i, a, j, b), self._bilinear(self.fz_up, i, a, j, b),
-                self._bilinear(self.torque, i, a, j, b))
-
-    def lowest_depth_m(self, theta: float) -> float:
-        """Depth of the lowest point below the COM [m] (linear in the tilt grid)."""
-        t = (min(max(theta, self.theta_grid[0]), self.theta_grid[-1]) - self.theta_grid[0]) \
-            / TABLE_TILT_STEP_RAD
-        i = min(int(t), len(self.theta_grid) - 2)
-        a = t - i
-        return (1 - a) * self.lowest_depth[i] + a * self.lowest_depth[i + 1]
-
-
 @lru_cache(maxsize=32)
 def _cached_table(intruder, b0_kg_m2: float, tip_a: float, tip_b: float) -> SubmergedLoad:
-    return SubmergedLoad.build(IntruderGeometry(intruder), b0_kg_m2, TipLaw(tip_a, tip_b))
+    return SubmergedLoad.build(IntruderGeometry(intruder), b0_kg_m2, TipLaw(tip_a, tip_b),
+                               tilt_max_rad=TABLE_TILT_MAX_RAD, tilt_step_rad=TABLE_TILT_STEP_RAD,
+                               immersion_step_m=TABLE_IMMERSION_STEP_M)
 
 
 # ---------------------------------------------------------------------------
@@ -368,7 +271,7 @@ class ForceLaw:
         """Drag coefficient of the submerged nose at zero tilt [kg/m]."""
         if z <= 0.0:
             return 0.0
-        e = min(z, self.table.immersion_grid[-1]) / TABLE_IMMERSION_STEP_M
+        e = min(z, self.table.immersion_grid[-1]) / self.table.immersion_step_m
         j = min(int(e), len(self._hsub0) - 2)
         b = e - j
         return (1 - b) * self._hsub0[j] + b * self._hsub0[j + 1]
