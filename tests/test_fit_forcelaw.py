@@ -16,7 +16,7 @@ import pytest
 from photoimpact.fit import FitParams, fit_runs, load_runs
 from photoimpact.fit.compare import group_force_law
 from photoimpact.fit.forcelaw import (TrajectorySamples, common_slope, fit_force_law,
-                                      linear_fit)
+                                      linear_fit, plateau_start)
 from test_fit_world import World, make_runs, simulate, triangle, truth, write_run
 
 SPEEDS = [3.0, 3.4, 3.8, 4.2, 4.6, 5.0, 5.4, 5.8]
@@ -111,6 +111,26 @@ def test_transient_is_left_out_of_h0(ensemble):
                           detect_plateau=False)
     assert fixed.h0_kg_m / tr["h0"] - 1 > 0.03           # biased by the transient
     assert abs(naive.h0_kg_m / tr["h0"] - 1) < 0.02      # detected and removed
+
+
+def test_plateau_start_compares_each_window_with_the_rest():
+    """Shallow bins that differ from the bins deeper than them move the plateau's start past
+    them; bins within the tolerance of the rest do not. Exact slopes, with residuals
+    orthogonal to v^2 (they set the errors, not the slopes)."""
+    x = np.linspace(5.0, 30.0, 8)
+    pattern = np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0, 1.0])  # sum 0, sum x 0
+
+    def bins(h_values, amp=0.01):
+        return ([x.copy() for _ in h_values],
+                [1.0 + h * x + amp * pattern for h in h_values])
+
+    plateau = [0.30] * 9
+    assert common_slope(*bins(plateau))[0] == pytest.approx(0.30, rel=1e-12)
+    assert plateau_start(*bins([0.33] * 3 + plateau)) == 3      # a 10 % excess: left out
+    assert plateau_start(*bins([0.27] * 3 + plateau)) == 3      # 10 % below: left out too
+    assert plateau_start(*bins([0.302] * 3 + plateau)) == 0     # within 1 %: kept
+    assert plateau_start(*bins([0.33, 0.302] + plateau)) == 1   # only what differs
+    assert plateau_start(*bins([0.33] * 2)) == 0                # too few bins to compare
 
 
 def test_common_slope_is_the_sxx_weighted_mean():

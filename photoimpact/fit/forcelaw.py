@@ -40,7 +40,7 @@ DEFAULT_MIN_BIN_COVERAGE = 0.5
 #: penetrates" and the velocity field around it has formed (Clark et al. Sec. IV A).
 DEFAULT_H0_MARGIN_GRAINS = 2.0
 #: The plateau's start is then moved deeper while the window of this many bins that
-#: starts there has a common h that differs from that of the deeper half of the bins ...
+#: starts there has a common h that differs from that of all the bins deeper than it ...
 DEFAULT_PLATEAU_WINDOW_BINS = 3
 #: ... by more than this many combined standard errors (1.5: a window that disagrees
 #: by chance only delays the start by one bin, and a transient must be small to pass) ...
@@ -427,14 +427,19 @@ def plateau_start(xs: list[np.ndarray], ys: list[np.ndarray], *,
                   rel_tol: float = DEFAULT_PLATEAU_REL_TOL) -> int:
     """Index of the first bin of the h(z) plateau among candidate bins ordered by depth.
 
-    The reference is the slope common to the deeper half of the candidates.
-    Windows of ``window_bins`` consecutive bins are compared with it from the
-    shallowest on; the plateau starts at the first window that agrees within
-    ``n_sigma`` combined standard errors or within ``rel_tol`` of the reference.
-    A transient decays with depth, so the first agreeing window ends it; a window
-    that disagrees by chance only delays the start by one bin. With fewer than
-    ``2 window_bins`` candidates there is nothing to compare and 0 is returned;
-    when no window of the shallower half agrees, the deeper half is the plateau.
+    Windows of ``window_bins`` consecutive bins are compared, from the shallowest
+    on, with the slope common to all the candidates deeper than the window: the
+    plateau starts at the first window that agrees with the rest within ``n_sigma``
+    combined standard errors or within ``rel_tol`` of it. A transient decays with
+    depth, so the first agreeing window ends it; a window that disagrees by chance
+    only delays the start by one bin. The reference is everything deeper, not the
+    deeper half alone: the last bins are the slow ones, with few trajectories and
+    the largest errors, and a reference made of them alone moved the start of two
+    transient-free noses of the paper-scale study by 5 and 1 bins (windows 1.6
+    and 1.7 sigma from it; h0 +4.8 % and -2.0 % instead of +2.0 % and -2.5 %).
+    With fewer than ``2 window_bins`` candidates there is nothing to compare and 0
+    is returned; when no window of the shallower half agrees, its end is the
+    plateau's start.
 
     Parameters
     ----------
@@ -452,15 +457,13 @@ def plateau_start(xs: list[np.ndarray], ys: list[np.ndarray], *,
     if n < 2 * window_bins:
         return 0
     half = n // 2
-    h_ref, e_ref = common_slope(xs[half:], ys[half:])
-    if not math.isfinite(h_ref):
-        return 0
-    e_ref = e_ref if math.isfinite(e_ref) else 0.0
-    for j in range(half):
+    for j in range(min(half, n - 2 * window_bins + 1)):
         h_w, e_w = common_slope(xs[j:j + window_bins], ys[j:j + window_bins])
-        if not math.isfinite(h_w):
+        h_ref, e_ref = common_slope(xs[j + window_bins:], ys[j + window_bins:])
+        if not (math.isfinite(h_w) and math.isfinite(h_ref)):
             continue
         e_w = e_w if math.isfinite(e_w) else 0.0
+        e_ref = e_ref if math.isfinite(e_ref) else 0.0
         if abs(h_w - h_ref) <= max(n_sigma * math.hypot(e_w, e_ref), rel_tol * abs(h_ref)):
             return j
     return half
