@@ -238,18 +238,18 @@ def bright_levels(background, bright_threshold: float) -> np.ndarray:
 def _count_above(frames, k, spans, level):
     """Pixels of frame ``k`` on the spans above their integer level.
 
-    Each run is read as contiguous row slices, which the compiler vectorises (three
-    times faster than indexing the rows).
+    Each run is read with unsigned indices, which the compiler vectorises as it does
+    contiguous row slices (three times faster than signed indices, whose wrap-around
+    check it cannot vectorise), without a slice's cost (~13 ns, two per run).
     """
     n = 0
+    uk = np.uint64(k)
     for q in range(spans.shape[0]):
-        i = int(spans[q, 0])
-        j0 = int(spans[q, 1])
-        j1 = int(spans[q, 2]) + 1
-        f = frames[k, i, j0:j1]
-        lv = level[i, j0:j1]
-        for j in range(j1 - j0):
-            if f[j] > lv[j]:
+        i = np.uint64(spans[q, 0])
+        j0 = np.uint64(spans[q, 1])
+        j1 = np.uint64(spans[q, 2]) + np.uint64(1)
+        for j in range(j0, j1):
+            if frames[uk, i, j] > level[i, j]:
                 n += 1
     return n
 
@@ -270,18 +270,17 @@ def _bright_on_spans(frames, k, spans, static, illum, thr):
     The test is :func:`photoimpact.stages.flatten.bright_mask`'s (``_bright_c``),
     written out here so that only the spans' pixels are read, with no window to
     fill and count (``tests/test_clusters.py`` checks the counts against
-    ``bright_mask``). Each span is read as contiguous row slices, which the
-    compiler vectorises.
+    ``bright_mask``). Each span is read with unsigned indices, as in
+    :func:`_count_above`.
     """
     n = 0
+    uk = np.uint64(k)
     for q in range(spans.shape[0]):
-        i = int(spans[q, 0])
-        j0, j1 = int(spans[q, 1]), int(spans[q, 2]) + 1
-        f = frames[k, i, j0:j1]
-        st = static[i, j0:j1]
-        il = illum[i, j0:j1]
-        for j in range(j1 - j0):
-            if np.float32(f[j]) > st[j] + thr * il[j]:
+        i = np.uint64(spans[q, 0])
+        j0 = np.uint64(spans[q, 1])
+        j1 = np.uint64(spans[q, 2]) + np.uint64(1)
+        for j in range(j0, j1):
+            if np.float32(frames[uk, i, j]) > static[i, j] + thr * illum[i, j]:
                 n += 1
     return n
 

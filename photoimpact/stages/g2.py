@@ -78,7 +78,7 @@ from scipy.interpolate import PchipInterpolator
 
 from ..regions import NOSE_REGION, Region, _check_covers, _strip_spans  # noqa: F401
 # the flattening's own compiled kernel, reused by the fused chunk pass (one formula)
-from .flatten import _flatten_c, _read_only
+from .flatten import _read_only
 
 #: Weights of the horizontal, vertical and two diagonal squared central differences.
 G2_WEIGHTS = (0.25, 0.25, 0.125, 0.125)
@@ -197,10 +197,10 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
     (:data:`DARK_NOISE_SIGMAS`): a stencil that reads one has a NaN G^2 and is left
     out, its G^2 and its floor.
 
-    Each span is done in three loops: its pixels' G^2 and their bins (loops over a
-    row's contiguous slices, which the compiler vectorises), then the sums into the
-    bins, pixel by pixel in the spans' order (the same sums, in the same order, as
-    one loop doing all three).
+    Each span is done in three loops: its pixels' G^2 and their bins (loops the
+    compiler vectorises), then the sums into the bins, run by run of consecutive
+    pixels in one bin, in the spans' order (the order, and so the sums, do not
+    depend on the chunking or the workers).
     """
     total = 0.0
     gbuf = np.empty(a.shape[1])
@@ -211,15 +211,17 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
         ja = int(spans[k, 1])
         m = int(spans[k, 2]) + 1 - ja
         x0 = ja - c0
-        # the three rows' pixels x0 - 1 .. x0 + m: pixel q of the span is column q + 1
-        up = a[i - 1, x0 - 1:x0 + m + 1]
-        mid = a[i, x0 - 1:x0 + m + 1]
-        dn = a[i + 1, x0 - 1:x0 + m + 1]
+        # the three rows' pixels x0 - 1 .. x0 + m: pixel q of the span is column q + 1,
+        # indexed unsigned (no slices, no wrap-around checks: see _flatten_reach)
+        iu, im, idn = np.uint64(i - 1), np.uint64(i), np.uint64(i + 1)
+        cb = np.uint64(x0 - 1)
+        one, two = np.uint64(1), np.uint64(2)
         for q in range(m):
-            dh = mid[q + 2] - mid[q]
-            dv = dn[q + 1] - up[q + 1]
-            e1 = dn[q + 2] - up[q]
-            e2 = dn[q] - up[q + 2]
+            c = cb + np.uint64(q)
+            dh = a[im, c + two] - a[im, c]
+            dv = a[idn, c + one] - a[iu, c + one]
+            e1 = a[idn, c + two] - a[iu, c]
+            e2 = a[idn, c] - a[iu, c + two]
             gbuf[q] = 0.25 * (dh * dh + dv * dv) + 0.125 * (e1 * e1 + e2 * e2)
         if tip_scale > 0:
             for q in range(m):
@@ -232,30 +234,35 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
             for q in range(m):
                 t = min(max(t0 + (ja + q) * dt, 0.0), 1.0)
                 bbuf[q] = min(max(int(s0 + t * (s1 - s0)), 0), n_bins - 1)
-        if floor_scalar >= 0:
-            f = floor_scalar
-            for q in range(m):
-                b = bbuf[q]
-                g = gbuf[q]
-                if not g >= 0:          # NaN: the stencil read the dark intruder
-                    continue
-                total += g
-                prof[b] += g
-                flo[b] += f
-                flo2[b] += f * f
-        else:
-            fr = floor[int(row) - fo_r]
-            fx0 = ja - fo_c
-            for q in range(m):
-                b = bbuf[q]
-                g = gbuf[q]
-                if not g >= 0:          # NaN: the stencil read the dark intruder
-                    continue
-                f = float(fr[fx0 + q])
-                total += g
-                prof[b] += g
-                flo[b] += f
-                flo2[b] += f * f
+        # the sums into the bins, a run of pixels in one bin at a time (consecutive
+        # pixels of a row mostly share their bin: adding each one to the bin in memory
+        # waits for the previous addition, a run's sum in registers does not)
+        fr = np.uint64(max(int(row) - fo_r, 0))
+        fx0 = np.uint64(max(ja - fo_c, 0))
+        cur = -1
+        sg = sf = sf2 = 0.0
+        for q in range(m):
+            g = gbuf[q]
+            if not g >= 0:          # NaN: the stencil read the dark intruder
+                continue
+            f = floor_scalar if floor_scalar >= 0 else float(floor[fr, fx0 + np.uint64(q)])
+            b = bbuf[q]
+            if b != cur:
+                if cur >= 0:
+                    total += sg
+                    prof[cur] += sg
+                    flo[cur] += sf
+                    flo2[cur] += sf2
+                cur = b
+                sg = sf = sf2 = 0.0
+            sg += g
+            sf += f
+            sf2 += f * f
+        if cur >= 0:
+            total += sg
+            prof[cur] += sg
+            flo[cur] += sf
+            flo2[cur] += sf2
     return total
 
 
@@ -1295,6 +1302,62 @@ def _world_normals(body, cos_t, sin_t):
 
 
 @njit(cache=True, nogil=True)
+def _flatten_reach(frames, k, static, inv, spans, r0, c0, hh, apex_arc, clip_neg,
+                   floor_scalar, dark, fo_r, fo_c, dark_scalar, win):
+    """Flatten into ``win`` the pixels of frame ``k`` that the G^2 stencil of ``spans`` reads.
+
+    ``win`` is the window of the frame whose top-left pixel is ``(r0, c0)``, ``hh``
+    rows high. Each row gets the columns that the spans of its own and its two
+    neighbouring rows reach (their pixels and a one-pixel halo), as one run per half
+    of the band (spans before and after ``apex_arc``, the two arms of a pointed
+    nose); the rest of the window is left as it is. The values are those the whole
+    window would get (:func:`photoimpact.stages.flatten._flatten_c`, then float64):
+    ``(frame - static) * inv`` in float32, its positive part with ``clip_neg``, NaN
+    below the dark threshold (the map ``dark``, aligned with the floor's at
+    ``(fo_r, fo_c)``, when ``floor_scalar`` < 0, else ``dark_scalar``).
+
+    The pixels are indexed with unsigned integers rather than sliced: a slice costs
+    ~13 ns in compiled code, there are thousands a frame, and a signed index is
+    checked for wrap-around, which keeps the loop from being vectorised.
+    """
+    lo = np.full((2, hh), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((2, hh), -1, np.int64)
+    for q in range(spans.shape[0]):
+        i = int(spans[q, 0]) - r0
+        a = int(spans[q, 1]) - c0 - 1
+        b = int(spans[q, 2]) - c0 + 1
+        g = 0 if spans[q, 5] < apex_arc else 1
+        for d in range(i - 1, i + 2):
+            lo[g, d] = min(lo[g, d], a)
+            hi[g, d] = max(hi[g, d], b)
+    uc0 = np.uint64(c0)
+    for i in range(hh):
+        ur = np.uint64(r0 + i)
+        ui = np.uint64(i)
+        ud = np.uint64(r0 + i - fo_r)
+        for g in range(2):
+            if hi[g, i] < lo[g, i]:
+                continue
+            ja = np.uint64(lo[g, i])
+            jb = np.uint64(hi[g, i] + 1)
+            if clip_neg and floor_scalar < 0:
+                for j in range(ja, jb):
+                    c = uc0 + j
+                    v = (np.float32(frames[k, ur, c]) - static[ur, c]) * inv[ur, c]
+                    win[ui, j] = v if v > 0 else (
+                        np.nan if v < dark[ud, c - np.uint64(fo_c)] else 0.0)
+            elif clip_neg:
+                for j in range(ja, jb):
+                    c = uc0 + j
+                    v = (np.float32(frames[k, ur, c]) - static[ur, c]) * inv[ur, c]
+                    win[ui, j] = v if v > 0 else (np.nan if v < dark_scalar else 0.0)
+            else:
+                for j in range(ja, jb):
+                    c = uc0 + j
+                    win[ui, j] = (np.float32(frames[k, ur, c]) - static[ur, c]) * inv[ur, c]
+
+
+@njit(cache=True, nogil=True)
 def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th, nbn,
                   apex_arc, left_first, tip_half, npts, nn, na, has_tip, margin, band, clip,
                   clip_neg, dark, dark_scalar, var_per_floor2, method, patch_len, smooth_len,
@@ -1325,30 +1388,11 @@ def _chunk_kernel(frames, static, inv, floor, fo_r, fo_c, floor_scalar, u, r, th
         if npb > 0:
             r0, c0 = bb[0] - 1, bb[2] - 1
             hh, ww = bb[1] - bb[0] + 2, bb[3] - bb[2] + 2
-            w3 = np.empty((1, hh, ww), np.float32)
-            _flatten_c(frames[k:k + 1], r0, c0, static, inv, r0, c0, w3)
-            # in float64, with the positive part taken once per pixel rather than by
-            # each of the stencil's eight reads (the same values: both are exact), and
-            # the dark intruder's pixels NaN (below ``dark``, the map aligned with the
-            # floor's, or ``dark_scalar``; a NaN input is read as 0). The stencil's
-            # vectorised loop must read float64: on float32 input the compiler narrows
-            # the differences of widened values to float32.
+            # only the pixels the stencil reads: the band's box is ~9x its pixels along
+            # a pointed nose
             win = np.empty((hh, ww))
-            for i in range(hh):
-                src = w3[0, i]
-                dst = win[i]
-                if clip_neg and floor_scalar < 0:
-                    dm = dark[r0 + i - fo_r, c0 - fo_c:c0 - fo_c + ww]
-                    for j in range(ww):
-                        v = src[j]
-                        dst[j] = v if v > 0 else (np.nan if v < dm[j] else 0.0)
-                elif clip_neg:
-                    for j in range(ww):
-                        v = src[j]
-                        dst[j] = v if v > 0 else (np.nan if v < dark_scalar else 0.0)
-                else:
-                    for j in range(ww):
-                        dst[j] = src[j]
+            _flatten_reach(frames, k, static, inv, sb, r0, c0, hh, apex_arc, clip_neg,
+                           floor_scalar, dark, fo_r, fo_c, dark_scalar, win)
             res3 = np.zeros((3, 6))
             _nose_force(win, r0, c0, sb, nbn.shape[0] + 1, floor, fo_r, fo_c, floor_scalar,
                         var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
