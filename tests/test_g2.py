@@ -377,8 +377,32 @@ def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):
     assert all(r.force_N == 0.0 and r.n_patches >= 1 for r in res.values())
 
 
+@pytest.fixture(scope="module", params=["triangle_s0", "circle"])
+def other_nose_stack(request, tmp_path_factory):
+    """A short impact of a blunt or a round nose (the force band's arms meet differently)."""
+    from photoimpact.synth.driver import scene_with_overrides, synthesize
+
+    out = tmp_path_factory.mktemp(request.param)
+    scene = scene_with_overrides(load_scene(f"pipelines/{request.param}.toml"), fps=20000.0,
+                                 surface_row=40.0)
+    synthesize(scene, 4.0, 5, out, duration_s=0.012, height_px=300, width_px=256,
+               progress=False)
+    return out
+
+
 def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
     """measure_chunk gives exactly what regions + flatten + region_forces + counts give."""
+    _check_fused_chunk(synth_stack, np.arange(80, 160, 8))
+
+
+def test_fused_chunk_pass_equals_the_per_frame_stages_for_other_noses(other_nose_stack):
+    """The same for a flat and a round nose: the force kernel flattens only the pixels its
+    stencil reads, one run per arm of the band a row."""
+    n = len(pd.read_csv(other_nose_stack / "truth.csv"))
+    _check_fused_chunk(other_nose_stack, np.arange(n // 3, n, max(1, n // 15)))
+
+
+def _check_fused_chunk(synth_stack, ks):
     from photoimpact.regions import default_force_margin_px
     from photoimpact.stages.flatten import bright_mask, flatten
     from photoimpact.stages.g2 import measure_chunk
@@ -386,13 +410,13 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
     scene = load_scene(synth_stack / "scene.toml")
     geom = IntruderGeometry(scene.intruder)
     truth = pd.read_csv(synth_stack / "truth.csv")
-    frames = tifffile.imread(synth_stack / "frames.tif", key=range(0, 160))
-    bg = estimate_background(frames[:45], surface_row=scene.bed.surface_row)
-    floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(frames[:45]))
+    frames = tifffile.imread(synth_stack / "frames.tif")
+    pre = frames[:max(10, int(np.argmax(truth.t_s.to_numpy() >= 0)) - 1)]
+    bg = estimate_background(pre, surface_row=scene.bed.surface_row)
+    floor = g2_floor_map(bg.static, bg.illumination, fit_noise_model(pre))
     photo = Photoelastic(newton_per_g2=0.02, curve_g2=(0.05, 0.4, 2.3, 12.0, 50.0),
                          curve_force_N=(0.3, 0.48, 0.75, 1.2, 1.9), g2_range=(0.05, 50.0),
                          patch_px=10.4)
-    ks = np.arange(80, 160, 8)
     u, r, th = (truth[c].to_numpy()[ks] for c in ("u_com_px", "r_com_px", "theta_rad"))
     m = measure_chunk(frames[ks], u, r, th, geom=geom, m_per_px=M_PER_PX,
                       grain_diameter_m=GRAIN_M, background=bg, calibration=photo,
@@ -408,7 +432,8 @@ def test_fused_chunk_pass_equals_the_per_frame_stages(synth_stack):
         flat = flatten(frames[k], bg, rows, cols)
         res = region_forces(flat, force_regs, photo, origin=(rows.start, cols.start),
                             g2_floor=floor[rows, cols])
-        for name in ("left", "right", "tip"):
+        assert ("tip" in res) == geom.has_tip
+        for name in res:
             assert m[f"F_{name}_N"][j] == pytest.approx(res[name].force_N, abs=1e-12)
             assert m[f"g2_{name}"][j] == pytest.approx(res[name].g2_sum, rel=1e-12)
         assert m["F_z_N"][j] == pytest.approx(sum(x.fz_up_N for x in res.values()), abs=1e-12)
