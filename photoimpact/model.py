@@ -304,6 +304,10 @@ class SubmergedLoad:
             Step of the immersion grid [m].
         """
         n_theta = int(round(2 * tilt_max_rad / tilt_step_rad)) + 1
+        if n_theta < 2 or abs((n_theta - 1) * tilt_step_rad - 2 * tilt_max_rad) \
+                > 1e-9 * tilt_max_rad or not immersion_step_m > 0:
+            raise ValueError("the tilt step must divide [-tilt_max_rad, tilt_max_rad] and "
+                             "the immersion step be > 0")
         thetas = np.linspace(-tilt_max_rad, tilt_max_rad, n_theta)
         h_tip = tip.h_tip_kg_m(geom.intruder.slope) if (tip is not None and geom.has_tip) else 0.0
         per_theta = [_cumulative_submerged(geom, float(th), b0_kg_m2) for th in thetas]

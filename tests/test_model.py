@@ -432,3 +432,6 @@ def test_submerged_load_table_is_the_load_of_the_part_inside(paper_triangle, slo
     assert tab.side_drag(th, e) == pytest.approx(expect, rel=1e-12)
     assert tab.at(th, 0.0) == (0.0, 0.0, 0.0)
     np.testing.assert_array_equal(tab.side_drag([0.0, 0.1], [0.0, -0.01]), [0.0, 0.0])
+    with pytest.raises(ValueError):
+        SubmergedLoad.build(geom, B0, tip, tilt_max_rad=0.4, tilt_step_rad=0.03,
+                            immersion_step_m=1e-3)
