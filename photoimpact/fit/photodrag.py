@@ -219,24 +219,23 @@ class SideModel:
     """
 
     def __init__(self, geom: IntruderGeometry):
-        self.theta = np.linspace(-RATIO_GRID_HALF_RAD, RATIO_GRID_HALF_RAD, RATIO_GRID_POINTS)
-        left, right, vert = [], [], []
+        # the sides' upward force over tilt and the lowest point's immersion (the whole
+        # nose from the top of the grid): the entering nose's drag, and the tilt's
+        self.submerged = SubmergedLoad.build(
+            geom, 1.0, None, tilt_max_rad=RATIO_GRID_HALF_RAD,
+            tilt_step_rad=2 * RATIO_GRID_HALF_RAD / (RATIO_GRID_POINTS - 1),
+            immersion_step_m=IMMERSION_GRID_STEP_M)
+        self.theta = self.submerged.theta_grid
+        left, right = [], []
         for th in self.theta:
             load = collisional_load(geom, float(th), b0_kg_m2=1.0, tip=None)
             left.append(load.fz_left_kg_m / load.fn_left_kg_m if load.fn_left_kg_m > 0 else 0.0)
             right.append(load.fz_right_kg_m / load.fn_right_kg_m
                          if load.fn_right_kg_m > 0 else 0.0)
-            vert.append(load.fz_left_kg_m + load.fz_right_kg_m)
         self.left, self.right = np.array(left), np.array(right)
-        vert = np.array(vert)
+        vert = self.submerged.fz_left[:, -1] + self.submerged.fz_right[:, -1]   # submerged
         zero = float(np.interp(0.0, self.theta, vert))
         self.relative = vert / zero if zero > 0 else np.ones_like(vert)
-        # the same relative to the upright submerged nose while the nose enters, over
-        # tilt and the lowest point's immersion (the whole nose from the top of the grid)
-        self.submerged = SubmergedLoad.build(
-            geom, 1.0, None, tilt_max_rad=RATIO_GRID_HALF_RAD,
-            tilt_step_rad=2 * RATIO_GRID_HALF_RAD / (RATIO_GRID_POINTS - 1),
-            immersion_step_m=IMMERSION_GRID_STEP_M)
         self._zero = zero
 
     def vertical(self, theta_rad, f_left_N, f_right_N) -> np.ndarray:

@@ -73,7 +73,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from scipy.interpolate import PchipInterpolator
 
 from ..regions import NOSE_REGION, Region, _check_covers, _strip_spans  # noqa: F401

@@ -51,7 +51,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import brentq
 
-from ..geometry import SECTION_LEFT, SECTION_RIGHT, SECTION_TAIL, IntruderGeometry
+from ..geometry import IntruderGeometry
 from ..model import PAPER_B0_KG_M2, PAPER_TIP_A_KG_M, PAPER_TIP_B, SubmergedLoad, TipLaw
 
 #: Longest RK4 step [s]. The fastest time scale of the dynamics is the nose entry
