@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -269,6 +270,44 @@ def test_round_nose_with_only_its_arc_in_view(tmp_path_factory, repo_root):
     assert run["fit"].n_fit >= 20
     v0 = run["fit"].v0_px_per_frame * STUDY_M_PER_PX * STUDY_FPS
     assert v0 == pytest.approx(run["v0"], rel=0.005)
+
+
+def test_held_tilt_keeps_no_trend(tmp_path):
+    """A circular nose entering the paper's camera (256 x 584 px, 0.5 mm/px, 40 kHz)
+    with its tail above the frame: its first detection holds the tilt at
+    THETA_HOLD_DEFAULT_RAD, the next frames measure it. A prediction that drew its
+    line through the held tilt turned the held tilt on by 0.6 deg a frame (65 deg at
+    frame 100; the run's v0 read 7.04 m/s for 2.5 and every depth was 19 px off, the
+    paper-scale study's circle f(z) 12-45 % high near the surface). A held tilt must
+    stay within twice its stated uncertainty, a measured one within 0.5 deg, and the
+    impact speed within 0.5 %."""
+    v0 = 2.5
+    sc = load_scene(Path(__file__).resolve().parents[1] / "pipelines" / "circle.toml")
+    synthesize(sc, v0, 1071, tmp_path, height_px=584, width_px=256, duration_s=0.003,
+               progress=False)
+    scene = load_scene(tmp_path / "scene.toml")
+    truth = pd.read_csv(tmp_path / "truth.csv")
+    frames = open_frames(tmp_path / "frames.tif")[:]
+    bg = estimate_background(frames[:201], surface_row=scene.bed.surface_row,
+                             appearance=scene.intruder.appearance)
+    geom = IntruderGeometry(scene.intruder)
+    mpp, fps = scene.camera.m_per_px, scene.camera.fps
+    track = track_pose(frames, geom, mpp, scene.intruder.appearance, background=bg, fps=fps,
+                       surface_row=scene.bed.surface_row)
+    eu, er, et = _errors(track, truth)
+    assert track.visible.sum() >= len(frames) - 2
+    assert track.partly_out[:50].all()
+    vis = track.visible
+    held = vis & track.theta_held
+    assert np.all(np.abs(np.radians(et[held])) <= 2.0 * track.sigma_theta_rad[held])
+    seen = vis & ~track.theta_held
+    # measured: 0.34 deg worst, 0.10 deg RMS (the old prediction: 65 deg worst)
+    assert np.abs(et[seen]).max() <= 0.5
+    assert seen.sum() >= 0.9 * vis.sum() and _rms(et[seen]) <= 0.2
+    assert _rms(er[vis]) <= 0.1 and _rms(eu[vis]) <= 0.2
+    fit = fit_impact(track, geom, mpp, scene.bed.surface_row, fps,
+                     gravity_m_s2=scene.bed.gravity_m_s2)
+    assert fit.v0_px_per_frame * mpp * fps == pytest.approx(v0, rel=0.005)
 
 
 # ---------------------------------------------------------------------------

@@ -1886,6 +1886,7 @@ class PoseTracker:
         self._theta_was_held = False   # the history's last tilt was held, not measured
         self._hist_f: list[int] = []
         self._hist_p: list[np.ndarray] = []
+        self._hist_tf: list[bool] = []      # the tilt was measured, not held
         self._run = 0  # consecutive tracked frames up to the last one
         self._miss = None  # downsampled frame of the last failed detection
         self._miss_age = 0
@@ -1921,25 +1922,50 @@ class PoseTracker:
         fine = [(self.p["fine_half_width_px"], True)] * self.p["fine_iterations"]
         return ([(first_half_width, False)] if first_half_width else []) + fine
 
-    def _remember(self, frames: np.ndarray, poses: np.ndarray) -> None:
-        """Append tracked frames (consecutive, following the history) to the history."""
+    def _remember(self, frames: np.ndarray, poses: np.ndarray, st: _Step) -> None:
+        """Append tracked frames (consecutive, following the history) to the history;
+        ``st`` their step, whose ``held`` flags say which tilts were measured."""
         if self._hist_f and frames[0] != self._hist_f[-1] + 1:
             self._forget()
-        self._run += len(frames)
-        self._hist_f.extend(int(f) for f in frames[-PREDICTION_HISTORY_FRAMES:])
-        self._hist_p.extend(np.asarray(poses, float)[-PREDICTION_HISTORY_FRAMES:])
-        del self._hist_f[:-PREDICTION_HISTORY_FRAMES], self._hist_p[:-PREDICTION_HISTORY_FRAMES]
+        m = len(frames)
+        keep = slice(max(0, m - PREDICTION_HISTORY_FRAMES), m)
+        self._run += m
+        self._hist_f.extend(int(f) for f in frames[keep])
+        self._hist_p.extend(np.asarray(poses, float)[keep])
+        self._hist_tf.extend(((st.held[:m][keep] & HOLD_THETA) == 0).tolist())
+        del (self._hist_f[:-PREDICTION_HISTORY_FRAMES], self._hist_p[:-PREDICTION_HISTORY_FRAMES],
+             self._hist_tf[:-PREDICTION_HISTORY_FRAMES])
 
     def _forget(self) -> None:
-        self._hist_f, self._hist_p, self._run = [], [], 0
+        self._hist_f, self._hist_p, self._hist_tf, self._run = [], [], [], 0
 
     def _predict(self, frames_idx: np.ndarray) -> np.ndarray:
-        """Linear extrapolation of the last tracked frames (constant pose from one frame)."""
+        """Linear extrapolation of the last tracked frames (constant pose from one frame).
+
+        The tilt is extrapolated from the frames in which it was measured only. A held
+        tilt is itself the prediction, and a line through held tilts continues
+        whatever trend the history began with: a circular nose whose tail was out of
+        view, held at the line through a first detection (its tilt held at
+        ``THETA_HOLD_DEFAULT_RAD``) and one measured frame, turned by 66 degrees in 100
+        frames while it truly kept its tilt. With fewer than three measured tilts in
+        the history the last measured one (or, with none, the last held one) is kept.
+        """
         f = np.asarray(self._hist_f, float)
         p = np.asarray(self._hist_p)
-        if len(f) < 3:
-            return np.repeat(p[-1:], len(frames_idx), axis=0)
-        # the least-squares line, written out (numpy's polyfit goes through an SVD)
+        out = self._line(f, p, frames_idx) if len(f) >= 3 else \
+            np.repeat(p[-1:], len(frames_idx), axis=0)
+        free = np.asarray(self._hist_tf, bool)
+        if not free.all():
+            if free.sum() >= 3:
+                out[:, 2] = self._line(f[free], p[free][:, 2:], frames_idx)[:, 0]
+            else:
+                out[:, 2] = p[free][-1, 2] if free.any() else p[-1, 2]
+        return out
+
+    @staticmethod
+    def _line(f: np.ndarray, p: np.ndarray, frames_idx: np.ndarray) -> np.ndarray:
+        """The least-squares line through ``p`` (m, k) at the frames ``f``, at ``frames_idx``."""
+        # written out (numpy's polyfit goes through an SVD)
         x = f - f[-1]
         xm = x.mean()
         pm = p.mean(axis=0)
@@ -2056,7 +2082,7 @@ class PoseTracker:
                 pose, st, good = self._detect_one(frames[i])
                 if good:
                     self._accept(out, i, frames[i:i + 1], pose[None], st, fit, start)
-                    self._remember(np.array([g]), pose[None])
+                    self._remember(np.array([g]), pose[None], st)
                 i += 1
                 continue
             bsz, capture = self._batch_plan(n - i)
@@ -2075,7 +2101,7 @@ class PoseTracker:
                 n_ok = int(held_r[0])
             if n_ok:
                 self._accept(out, i, frames[i:i + n_ok], pose[:n_ok], st, fit, start)
-                self._remember(idx[:n_ok], pose[:n_ok])
+                self._remember(idx[:n_ok], pose[:n_ok], st)
                 i += n_ok
                 continue
             # the first frame of the batch failed: retry it alone with a capture step
@@ -2088,7 +2114,7 @@ class PoseTracker:
                                            theta_prior=not self._theta_was_held)
             if good1[0]:
                 self._accept(out, i, frames[i:i + 1], pose1, st1, fit, start)
-                self._remember(idx[:1], pose1)
+                self._remember(idx[:1], pose1, st1)
             else:
                 self._forget()
             i += 1
