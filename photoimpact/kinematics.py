@@ -106,6 +106,13 @@ KNOT_WINDOW_FRACTIONS = (1.0, 0.7, 0.5, 0.35, 0.25)
 #: Lepski's rule: a window's impact speed must agree with every shorter window's
 #: within this many of the shorter one's standard errors.
 KNOT_AGREEMENT_SIGMAS = 2.5
+#: Bounds of the outlier rejection's passes, as multiples of ``outlier_bound``
+#: (``differentiate(..., outlier_bound=...)``), loosest first: a glitch near a break
+#: bends the knot fit there, and with it the smoothed series by more than the bound over
+#: tens of samples around it; a first pass at the final bound took those good samples
+#: for outliers too. Each pass takes the samples beyond its bound from the series as
+#: measured, replaces them by the last pass's smoothed series and filters again.
+OUTLIER_PASS_FACTORS = (4.0, 2.0, 1.0, 1.0)
 #: Length of the end fit in cutoff periods (1/f_c): the filter's own memory.
 END_WINDOW_PERIODS = 1.0
 #: Length of the polynomial extension in cutoff periods: the filter's start-up
@@ -836,7 +843,8 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
 
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                   accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
-                  order=BUTTER_ORDER, local_cutoff=False, return_info=False):
+                  order=BUTTER_ORDER, local_cutoff=False, return_info=False,
+                  outlier_bound=None):
     """Smoothed series and its first two time derivatives, zero-phase low-passed.
 
     Parameters
@@ -879,7 +887,16 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         Also return a dict with ``cutoff_hz`` (the base cutoff, where the
         acceleration peaks), ``local_cutoff_hz`` (each sample's, shape (n,)),
         ``noise`` (white noise std of y), ``accel_scale`` and ``end_window``
-        (samples in each end fit of the base cutoff).
+        (samples in each end fit of the base cutoff), and with ``outlier_bound``
+        ``outliers`` (bool, shape (n,)).
+    outlier_bound : float or array_like of shape (n,), optional
+        Largest believable distance of a sample from the smoothed series (units of
+        y). Samples beyond it are outliers: they are replaced by the smoothed series
+        and the series is filtered again, with the bounds of
+        :data:`OUTLIER_PASS_FACTORS` in turn (the cutoff chosen afresh each time), so that a short glitch of the measurement
+        (a pose misread for ten frames) is neither differentiated nor lets the
+        knots at the breaks lean on it. The outputs are those of the last pass;
+        ``y`` itself is not changed.
 
     Returns
     -------
@@ -895,6 +912,10 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         When ``t_s`` and ``y`` differ in length or the samples are not uniformly
         spaced at ``1 / fps``.
     """
+    if outlier_bound is not None:
+        return _differentiate_robust(t_s, y, fps, cutoff_hz, outlier_bound, return_info,
+                                     breaks=breaks, accel_noise_fraction=accel_noise_fraction,
+                                     order=order, local_cutoff=local_cutoff)
     t_in = np.asarray(t_s)
     eps_t = np.finfo(t_in.dtype).eps if np.issubdtype(t_in.dtype, np.floating) else 0.0
     y = np.asarray(y, dtype=float)
@@ -999,6 +1020,30 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     ys += offset
     info["cutoff_hz"] = cutoff_hz
     info["end_window"] = n_fit
+    if return_info:
+        return ys, d1, d2, info
+    return ys, d1, d2
+
+
+def _differentiate_robust(t_s, y, fps, cutoff_hz, bound, return_info, **kw):
+    """:func:`differentiate` with its ``outlier_bound``: filter, replace the samples
+    farther than a multiple of ``bound`` from the smoothed series by it, filter again,
+    the multiple shrinking from pass to pass (:data:`OUTLIER_PASS_FACTORS`)."""
+    y = np.asarray(y, dtype=float)
+    bound = np.broadcast_to(np.asarray(bound, dtype=float), y.shape)
+    if np.any(bound[np.isfinite(bound)] <= 0):
+        raise ValueError("outlier_bound must be > 0")
+    out = np.zeros(y.shape, bool)
+    ys, d1, d2, info = differentiate(t_s, y, fps, cutoff_hz, return_info=True, **kw)
+    for factor in OUTLIER_PASS_FACTORS:
+        with np.errstate(invalid="ignore"):
+            far = np.abs(y - ys) > factor * bound     # against the samples as measured
+        if np.array_equal(far, out):
+            continue                                  # nothing changes at this bound
+        out = far
+        ys, d1, d2, info = differentiate(t_s, np.where(out, ys, y), fps, cutoff_hz,
+                                         return_info=True, **kw)
+    info["outliers"] = out
     if return_info:
         return ys, d1, d2, info
     return ys, d1, d2

@@ -52,7 +52,11 @@ extrapolated; present when the forces ran), ``theta_held_frames`` and
 ``r_held_frames`` (frames whose tilt, or depth, the
 tracker held at its prediction instead of measuring it: a circular arc alone in
 view, a flat bottom on the bed surface line; the track's ``theta_held`` and
-``r_held`` flags), ``background`` (how the static scene was made), ``settings``,
+``r_held`` flags), ``depth_outlier_frames`` (the ``[first, stop)`` runs of frames
+whose tracked depth lay farther from its low-passed series than a pose can be off,
+:data:`DEPTH_OUTLIER_PX` or :data:`DEPTH_OUTLIER_SIGMAS` of its standard error: their
+``z_m`` is as tracked, and the derivatives are taken without them), ``background`` (how
+the static scene was made), ``settings``,
 ``workers``, ``notes``, ``warnings`` and ``wall_s``.
 """
 
@@ -88,6 +92,16 @@ from .stages import pose as pose_stage
 #: stack length (a 20,000-frame stack on two workers: peak RSS 443 MB, 500-509 MB with
 #: 256 frames, 411 MB with 64; the time the same within the machine's noise).
 DEFAULT_CHUNK_FRAMES = 128
+#: A tracked depth farther than this from its low-passed series is a misread, not motion
+#: [px]: the low-pass of the synthetic world's true depth stays within 0.03 px of it
+#: (default and paper-scale studies, 124 impacts), while a flat bottom 1.5-3 px into the
+#: bed, whose probes all read the loaded grains under it alike, was read up to 0.77 px
+#: deep for ten frames with a stated error of 0.013 px (and the knot fit at the impact
+#: leaned on it: vz 3.26 m/s at impact for 3.00). Such depths are left out of the
+#: derivatives (:func:`photoimpact.kinematics.differentiate`'s ``outlier_bound``) ...
+DEPTH_OUTLIER_PX = 0.1
+#: ... as are those farther than this many of their own standard errors.
+DEPTH_OUTLIER_SIGMAS = 5.0
 #: Frames after the stop that still get the force and cluster stages (rest, for reference).
 AFTER_STOP_FRAMES = 0
 #: Opening frames whose per-pixel median is the static scene (at most
@@ -554,8 +568,11 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         # derivative the force law reads): vx, vz, az and omega resolve the same times
         # (each frame's cutoff, lowered where the deceleration is below its peak), and
         # run.json's cutoff_hz (the cutoff at the peak) describes every derivative column
+        bound_m = m_per_px * np.maximum(DEPTH_OUTLIER_PX,
+                                        DEPTH_OUTLIER_SIGMAS * np.nan_to_num(track.sigma_r_px))
         _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
-                                        local_cutoff=True, return_info=True)
+                                        local_cutoff=True, return_info=True,
+                                        outlier_bound=bound_m)
         _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks)
         _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["local_cutoff_hz"],
                                     breaks=breaks)
@@ -623,6 +640,7 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "partly_out_frames": partly_out,
         "theta_held_frames": int(np.count_nonzero(track.theta_held & track.visible)),
         "r_held_frames": int(np.count_nonzero(track.r_held & track.visible)),
+        "depth_outlier_frames": frame_ranges(kin_info["outliers"]),
         "background": background.method,
         "settings": settings.describe(),
         **({"force_out_of_range_frames": {

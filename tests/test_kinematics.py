@@ -109,6 +109,44 @@ def test_breaks_beat_plain_filtering_at_the_impact(impact):
     assert err_knot < 0.5 * err_plain
 
 
+def test_a_glitch_after_the_impact_is_left_out(impact):
+    """A depth misread by up to 0.75 px for ten frames, 10-19 frames after the impact
+    (a flat bottom 1.5-3 px into the bed on the paper's camera, where all its probes
+    read the loaded grains under it alike): the knot fit at the impact leans on it
+    (vz at impact off by several %), unless the samples beyond ``outlier_bound`` are
+    left out. Those are found, and a series without outliers is untouched."""
+    rng = np.random.default_rng(11)
+    t, i_imp, breaks = impact["t"], impact["i_imp"], [impact["i_imp"], impact["i_stop"]]
+    z = impact["z"] + rng.normal(0.0, 0.02 * M_PER_PX, len(t))
+    k0 = int(math.ceil(i_imp))
+    bump = np.zeros(len(t))
+    bump[k0 + 10:k0 + 20] = np.array([0.2, 0.3, 0.75, 0.7, 0.6, 0.4, 0.1, 0.3, 0.2, 0.1])
+    zg = z + bump * M_PER_PX
+    bound = 0.1 * M_PER_PX
+    near = (t >= 0) & (t < 0.004)
+
+    def vz_err(vz):
+        return np.abs(vz[near] - impact["v"][near]).max() / V0
+
+    _, vz_clean, az_clean = differentiate(t, z, FPS, breaks=breaks)
+    _, vz_plain, _ = differentiate(t, zg, FPS, breaks=breaks)
+    _, vz_rob, az_rob, info = differentiate(t, zg, FPS, breaks=breaks, outlier_bound=bound,
+                                            return_info=True)
+    assert vz_err(vz_plain) > 0.02                        # the glitch does bend it
+    assert vz_err(vz_rob) < max(2.0 * vz_err(vz_clean), 0.002)
+    big = bump > 0.15
+    assert info["outliers"][big].all()                  # every sample beyond 0.15 px ...
+    assert info["outliers"].sum() <= big.sum() + 2      # ... and hardly any other
+    # without outliers the output is the plain one, bit for bit
+    _, vz_same, az_same, info0 = differentiate(t, z, FPS, breaks=breaks, outlier_bound=bound,
+                                               return_info=True)
+    assert not info0["outliers"].any()
+    np.testing.assert_array_equal(vz_same, vz_clean)
+    np.testing.assert_array_equal(az_same, az_clean)
+    with pytest.raises(ValueError, match="outlier_bound"):
+        differentiate(t, z, FPS, breaks=breaks, outlier_bound=0.0)
+
+
 def test_polynomials_are_exact():
     """A quadratic passes unchanged: the filter and the end extensions are exact on it."""
     t = np.arange(3000) / FPS
