@@ -310,6 +310,34 @@ def test_held_tilt_keeps_no_trend(tmp_path):
     assert fit.v0_px_per_frame * mpp * fps == pytest.approx(v0, rel=0.005)
 
 
+def test_flat_bottom_entering_over_loaded_grains(tmp_path):
+    """A flat nose 1.5-3 px into the bed (frames 10-19 after impact, paper's camera):
+    its bottom's probes alone fix the depth, and the grains under it are loaded. A
+    two-level estimate next to a bright loaded grain used to weigh as its apparent
+    contrast (up to ~15x a clean probe's), so that two such probes carried the depth
+    0.77 px deep with a stated 0.013 px (the knot fit at impact then read vz 3.26 m/s
+    for 3.00). Capped at the unloaded scene's contrast, the depth stays within 0.2 px
+    (measured: 0.13 px) and within 4 of its stated errors (measured: 3.5)."""
+    sc = load_scene(Path(__file__).resolve().parents[1] / "pipelines" / "triangle_s0.toml")
+    synthesize(sc, 3.0, 1002, tmp_path, height_px=584, width_px=256, duration_s=0.006,
+               progress=False)
+    scene = load_scene(tmp_path / "scene.toml")
+    truth = pd.read_csv(tmp_path / "truth.csv")
+    world = json.loads((tmp_path / "world.json").read_text())
+    frames = open_frames(tmp_path / "frames.tif")[:]
+    bg = estimate_background(frames[:32], surface_row=scene.bed.surface_row,
+                             appearance=scene.intruder.appearance)
+    geom = IntruderGeometry(scene.intruder)
+    track = track_pose(frames, geom, scene.camera.m_per_px, scene.intruder.appearance,
+                       background=bg, fps=scene.camera.fps, surface_row=scene.bed.surface_row)
+    _, er, _ = _errors(track, truth)
+    k = int(world["frame"]["impact_frame"])
+    entry = slice(k, k + 40)
+    assert track.visible[entry].all()
+    assert np.abs(er[entry]).max() <= 0.2
+    assert np.all(np.abs(er[entry]) <= 4.0 * track.sigma_r_px[entry])
+
+
 # ---------------------------------------------------------------------------
 # poses chosen by the test, drawn by the synthetic renderer
 

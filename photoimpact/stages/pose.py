@@ -852,6 +852,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
             # the static model can only be used in the bed (and a few rows above it) or
             # where the surface line is within reach (the conditions on ``in_bed`` and
             # ``line`` below): elsewhere it is not evaluated at all
+            cst_static = np.inf     # the unloaded scene's contrast at this edge, if known
             r_min = np.inf
             for j in range(half_width + 1, n_s):
                 r_min = min(r_min, pz + (j - half_width) * nz[i])
@@ -981,6 +982,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # (the surface line's model needs the lit background above it, which
                     # the tracker's record has where it is not NaN)
                     in_bed = line or r_min >= surface_row - STATIC_ABOVE_SURFACE_PX
+                    if in_bed and np.isfinite(out_s):
+                        cst_static = polarity * (out_s - a)
                     # the model fits the profile to within its (photon) noise
                     # near the line the blur's shape matters across its strong step: the
                     # template is a Gaussian, not the camera's own spread; a model error
@@ -1009,6 +1012,12 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                         e_i = e_st
                         # inverse variance in the units of the others' (noise^2 = 1)
                         w_i = info * info / spread if line else info
+            if ok_loc and not use and cst_static < cst:
+                # a loaded grain beyond the edge (the frame brighter there than the
+                # unloaded scene): its fringes make the outside neither uniform nor the
+                # level at the edge, so the extra contrast does not sharpen the
+                # estimate; it weighs what the unloaded scene's contrast gives it
+                w_i = max(cst_static, 0.0) ** 2 / AREA_ESTIMATE_VARIANCE
             ok[i] = ok_loc or use
             if probe_out:
                 out_probe[b, i, 0] = e_i
