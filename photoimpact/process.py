@@ -617,6 +617,11 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         df = {"pose": kin_text, "regions": region_text}     # (their names in the header)
     else:
         df = {c: np.asarray(table[c]) for c in columns}
+    n_outliers = int(np.count_nonzero(kin_info["outliers"]))
+    if n_outliers:
+        warn.append(f"{n_outliers} frames' tracked depth lay farther than {DEPTH_OUTLIER_PX:g} px "
+                    f"(or {DEPTH_OUTLIER_SIGMAS:g} of its standard errors) from the low-passed "
+                    "depth and was left out of the derivatives (run.json: depth_outlier_frames)")
     partly_out = int(np.count_nonzero(track.partly_out))
     if partly_out:
         warn.append(f"{partly_out} frames show the intruder partly out of the frame "

@@ -739,3 +739,27 @@ def test_very_flat_and_very_long_ellipses(ratio):
                                                 rel=4 * ELLIPSE_CHORD_REL)
     _check_roots(row, g.mass_kg)
     assert row["stable"] == (j1 < 0)
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1.0, 1e3])
+def test_outlier_rejection_is_scale_free(scale):
+    """The depth-outlier passes (``differentiate(..., outlier_bound=)``) on a decelerating
+    series with a ten-sample glitch find the same samples, and give the same
+    derivatives to rounding, whatever the unit of the series."""
+    fps = 40000.0
+    t = (np.arange(4000) - 1000) / fps
+    rng = np.random.default_rng(5)
+    y = np.where(t < 0, 3.0 * t + 4.9 * t ** 2, 3.0 * t - 40.0 * t ** 2)
+    y = y + rng.normal(0.0, 1e-5, len(t))
+    y[1020:1030] += 3e-4                       # 30 noise sigmas, ten samples
+    out = {}
+    for s in (1.0, scale):
+        _, v, a, info = differentiate(t, s * y, fps, breaks=[1000.0], outlier_bound=s * 5e-5,
+                                      return_info=True)
+        out[s] = (v / s, a / s, info["outliers"])
+    np.testing.assert_array_equal(out[scale][2], out[1.0][2])
+    assert np.flatnonzero(out[1.0][2]).tolist() == list(range(1020, 1030))
+    assert np.all(np.isfinite(out[scale][0]))
+    np.testing.assert_allclose(out[scale][0], out[1.0][0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out[scale][1], out[1.0][1], rtol=0, atol=1e-2)
+    assert np.abs(out[1.0][0][1000:1100] - (3.0 - 80.0 * t[1000:1100])).max() < 0.01
