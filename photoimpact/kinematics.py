@@ -893,10 +893,10 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         Largest believable distance of a sample from the smoothed series (units of
         y). Samples beyond it are outliers: they are replaced by the smoothed series
         and the series is filtered again, with the bounds of
-        :data:`OUTLIER_PASS_FACTORS` in turn (the cutoff chosen afresh each time), so that a short glitch of the measurement
-        (a pose misread for ten frames) is neither differentiated nor lets the
-        knots at the breaks lean on it. The outputs are those of the last pass;
-        ``y`` itself is not changed.
+        :data:`OUTLIER_PASS_FACTORS` in turn (the cutoff chosen afresh each time),
+        so that a short glitch of the measurement (a pose misread for ten frames) is
+        neither differentiated nor lets the knots at the breaks lean on it. The
+        outputs are those of the last pass; ``y`` itself is not changed.
 
     Returns
     -------

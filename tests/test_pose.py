@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -198,26 +197,35 @@ STUDY_FPS = 2.0e4
 STUDY_WIDTH = 128
 
 
+def _rendered_run(out, sc, v0, seed, *, height, width, duration_s, n_background):
+    """Render an impact of scene ``sc`` into ``out``, estimate its background from the
+    opening ``n_background`` frames (as the driver does) and track it: the scene as
+    rendered, the truth, the geometry, the track and the impact fit."""
+    synthesize(sc, v0, seed, out, height_px=height, width_px=width, duration_s=duration_s,
+               progress=False)
+    scene = load_scene(out / "scene.toml")
+    truth = pd.read_csv(out / "truth.csv")
+    frames = open_frames(out / "frames.tif")[:]
+    bg = estimate_background(frames[:n_background], surface_row=scene.bed.surface_row,
+                             appearance=scene.intruder.appearance)
+    geom = IntruderGeometry(scene.intruder)
+    mpp, fps = scene.camera.m_per_px, scene.camera.fps
+    track = track_pose(frames, geom, mpp, scene.intruder.appearance, background=bg, fps=fps,
+                       surface_row=scene.bed.surface_row)
+    fit = fit_impact(track, geom, mpp, scene.bed.surface_row, fps,
+                     gravity_m_s2=scene.bed.gravity_m_s2)
+    return dict(scene=scene, truth=truth, geom=geom, track=track, fit=fit, v0=v0,
+                n_frames=len(frames))
+
+
 def _study_run(tmp_path_factory, repo_root, name, v0, surface_row, height, duration_s):
     """A short impact at the study's camera, its background estimated the way the
     driver does it: from the opening frames, which here run well past the impact (so
     the static scene shows the intruder just above and below the surface)."""
     sc = scene_with_overrides(load_scene(repo_root / "pipelines" / f"{name}.toml"),
                               fps=STUDY_FPS, m_per_px=STUDY_M_PER_PX, surface_row=surface_row)
-    out = tmp_path_factory.mktemp(f"study_{name}")
-    synthesize(sc, v0, 1, out, height_px=height, width_px=STUDY_WIDTH, duration_s=duration_s,
-               progress=False)
-    scene = load_scene(out / "scene.toml")
-    truth = pd.read_csv(out / "truth.csv")
-    frames = open_frames(out / "frames.tif")[:]
-    bg = estimate_background(frames[:201], surface_row=scene.bed.surface_row,
-                             appearance=scene.intruder.appearance)
-    geom = IntruderGeometry(scene.intruder)
-    track = track_pose(frames, geom, STUDY_M_PER_PX, scene.intruder.appearance, background=bg,
-                       fps=STUDY_FPS, surface_row=scene.bed.surface_row)
-    fit = fit_impact(track, geom, STUDY_M_PER_PX, scene.bed.surface_row, STUDY_FPS,
-                     gravity_m_s2=scene.bed.gravity_m_s2)
-    return dict(scene=scene, truth=truth, geom=geom, track=track, fit=fit, v0=v0)
+    return _rendered_run(tmp_path_factory.mktemp(f"study_{name}"), sc, v0, 1, height=height,
+                         width=STUDY_WIDTH, duration_s=duration_s, n_background=201)
 
 
 def test_flat_bottom_through_the_bed_surface_line(tmp_path_factory, repo_root):
@@ -272,7 +280,7 @@ def test_round_nose_with_only_its_arc_in_view(tmp_path_factory, repo_root):
     assert v0 == pytest.approx(run["v0"], rel=0.005)
 
 
-def test_held_tilt_keeps_no_trend(tmp_path):
+def test_held_tilt_keeps_no_trend(tmp_path, repo_root):
     """A circular nose entering the paper's camera (256 x 584 px, 0.5 mm/px, 40 kHz)
     with its tail above the frame: its first detection holds the tilt at
     THETA_HOLD_DEFAULT_RAD, the next frames measure it. A prediction that drew its
@@ -282,20 +290,11 @@ def test_held_tilt_keeps_no_trend(tmp_path):
     stay within twice its stated uncertainty, a measured one within 0.5 deg, and the
     impact speed within 0.5 %."""
     v0 = 2.5
-    sc = load_scene(Path(__file__).resolve().parents[1] / "pipelines" / "circle.toml")
-    synthesize(sc, v0, 1071, tmp_path, height_px=584, width_px=256, duration_s=0.003,
-               progress=False)
-    scene = load_scene(tmp_path / "scene.toml")
-    truth = pd.read_csv(tmp_path / "truth.csv")
-    frames = open_frames(tmp_path / "frames.tif")[:]
-    bg = estimate_background(frames[:201], surface_row=scene.bed.surface_row,
-                             appearance=scene.intruder.appearance)
-    geom = IntruderGeometry(scene.intruder)
-    mpp, fps = scene.camera.m_per_px, scene.camera.fps
-    track = track_pose(frames, geom, mpp, scene.intruder.appearance, background=bg, fps=fps,
-                       surface_row=scene.bed.surface_row)
+    run = _rendered_run(tmp_path, load_scene(repo_root / "pipelines" / "circle.toml"), v0, 1071,
+                        height=584, width=256, duration_s=0.003, n_background=201)
+    track, truth, sc = run["track"], run["truth"], run["scene"]
     eu, er, et = _errors(track, truth)
-    assert track.visible.sum() >= len(frames) - 2
+    assert track.visible.sum() >= run["n_frames"] - 2
     assert track.partly_out[:50].all()
     vis = track.visible
     held = vis & track.theta_held
@@ -305,12 +304,11 @@ def test_held_tilt_keeps_no_trend(tmp_path):
     assert np.abs(et[seen]).max() <= 0.5
     assert seen.sum() >= 0.9 * vis.sum() and _rms(et[seen]) <= 0.2
     assert _rms(er[vis]) <= 0.1 and _rms(eu[vis]) <= 0.2
-    fit = fit_impact(track, geom, mpp, scene.bed.surface_row, fps,
-                     gravity_m_s2=scene.bed.gravity_m_s2)
-    assert fit.v0_px_per_frame * mpp * fps == pytest.approx(v0, rel=0.005)
+    assert run["fit"].v0_px_per_frame * sc.camera.m_per_px * sc.camera.fps == \
+        pytest.approx(v0, rel=0.005)
 
 
-def test_flat_bottom_entering_over_loaded_grains(tmp_path):
+def test_flat_bottom_entering_over_loaded_grains(tmp_path, repo_root):
     """A flat nose 1.5-3 px into the bed (frames 10-19 after impact, paper's camera):
     its bottom's probes alone fix the depth, and the grains under it are loaded. A
     two-level estimate next to a bright loaded grain used to weigh as its apparent
@@ -318,19 +316,11 @@ def test_flat_bottom_entering_over_loaded_grains(tmp_path):
     0.77 px deep with a stated 0.013 px (the knot fit at impact then read vz 3.26 m/s
     for 3.00). Capped at the unloaded scene's contrast, the depth stays within 0.2 px
     (measured: 0.13 px) and within 4 of its stated errors (measured: 3.5)."""
-    sc = load_scene(Path(__file__).resolve().parents[1] / "pipelines" / "triangle_s0.toml")
-    synthesize(sc, 3.0, 1002, tmp_path, height_px=584, width_px=256, duration_s=0.006,
-               progress=False)
-    scene = load_scene(tmp_path / "scene.toml")
-    truth = pd.read_csv(tmp_path / "truth.csv")
+    run = _rendered_run(tmp_path, load_scene(repo_root / "pipelines" / "triangle_s0.toml"),
+                        3.0, 1002, height=584, width=256, duration_s=0.006, n_background=32)
+    track = run["track"]
     world = json.loads((tmp_path / "world.json").read_text())
-    frames = open_frames(tmp_path / "frames.tif")[:]
-    bg = estimate_background(frames[:32], surface_row=scene.bed.surface_row,
-                             appearance=scene.intruder.appearance)
-    geom = IntruderGeometry(scene.intruder)
-    track = track_pose(frames, geom, scene.camera.m_per_px, scene.intruder.appearance,
-                       background=bg, fps=scene.camera.fps, surface_row=scene.bed.surface_row)
-    _, er, _ = _errors(track, truth)
+    _, er, _ = _errors(track, run["truth"])
     k = int(world["frame"]["impact_frame"])
     entry = slice(k, k + 40)
     assert track.visible[entry].all()

@@ -1955,7 +1955,7 @@ class PoseTracker:
         tilt is itself the prediction, and a line through held tilts continues
         whatever trend the history began with: a circular nose whose tail was out of
         view, held at the line through a first detection (its tilt held at
-        ``THETA_HOLD_DEFAULT_RAD``) and one measured frame, turned by 66 degrees in 100
+        ``THETA_HOLD_DEFAULT_RAD``) and one measured frame, turned by 65 degrees in 100
         frames while it truly kept its tilt. With fewer than three measured tilts in
         the history the last measured one (or, with none, the last held one) is kept.
         """
