@@ -33,8 +33,14 @@ What one run does
    world's values (``world.json``). The *combined error* is the RMS of each error
    over its target (:data:`TARGETS`, the process and fit issues): 1 means "on
    target on average".
-5. **Pareto front** of (seconds per 1,000 frames, combined error), marked ``*``,
-   among the settings that measure every frame. Those that measure the forces and
+5. **Pareto front**, marked ``*``, among the settings that measure every frame: a
+   setting is on it when no other is as fast and at least as accurate in *every*
+   error column (each error over its target). The combined error, which the plot
+   shows against the time, averages the columns: a setting can match another's
+   while it is twice as far off in v0 and 40 % in z (fewer pose probes: their
+   errors are far below their targets, the cluster size and F_z slope near
+   theirs), and a front on the combined error alone counted it as good as the
+   other. Those that measure the forces and
    cluster sizes on every n-th frame only (``region_stride``) are marked ``s`` and
    kept off the front: ``trajectory.csv`` promises a measurement per frame, and
    theirs interpolates three frames in four. The bench cannot see what that
@@ -45,8 +51,8 @@ What one run does
    energy" along the chains (Clark, Petersen & Behringer, Sec. I). A setting beats
    another only by more than the run's resolution: times within the *timing
    resolution* (:func:`timing_resolution`: the median spread of each setting's
-   passes, printed) and combined errors within :data:`COMBINED_ERROR_RESOLUTION`
-   count as equal. A machine whose speed drifts by tens of per cent through a sweep
+   passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
+   targets count as equal. A machine whose speed drifts by tens of per cent through a sweep
    otherwise puts a setting doing the same work as another on or off the front by
    chance. The table goes to ``bench.csv``, the plot to ``bench.png``.
 
@@ -92,8 +98,8 @@ QUICK_SIZE_PX = (288, 128)
 TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct": 0.5,
            "vz_rms_pct": 1.0, "az_rms_pct": 5.0, "fz_slope_err_pct": 5.0,
            "cluster_err_pct": 15.0, "h0_err_pct": 10.0, "lambda_err_pct": 10.0}
-#: Combined errors closer than this count as equal on the Pareto front: the table's
-#: precision, 1 % of the targets' scale (1 = on target on average).
+#: Errors closer than this, in units of their targets, count as equal on the Pareto
+#: front: the table's precision, 1 % of each target (1 = on target).
 COMBINED_ERROR_RESOLUTION = 0.01
 #: Frames dropped at both ends of the motion for the az error [s] (process issue).
 AZ_END_S = 2.0e-3
@@ -277,31 +283,38 @@ def combined_error(errors: dict) -> float:
     return float(np.sqrt(np.mean(np.square(terms)))) if terms else float("nan")
 
 
-def pareto_front(times, errors, time_tol: float = 0.0, error_tol: float = 0.0) -> np.ndarray:
+def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarray:
     """True for the points no other point beats in time and error.
 
-    Point ``j`` beats point ``i`` when it is no worse in either, each within its
-    resolution (``t_j <= t_i (1 + time_tol)``, ``e_j <= e_i + error_tol``), and
-    better in one beyond it (``t_j < t_i (1 - time_tol)`` or ``e_j < e_i -
-    error_tol``). With both tolerances 0 this is the plain front.
+    Point ``j`` beats point ``i`` when it is no worse in time or in any error, each
+    within its resolution (``t_j <= t_i (1 + time_tol)``, ``e_j <= e_i + error_tol``
+    in every error column), and better in one beyond it (``t_j < t_i (1 -
+    time_tol)`` or ``e_j < e_i - error_tol`` in some column). With both tolerances
+    0 and one error column this is the plain front.
 
     Parameters
     ----------
-    times, errors : array_like
-        Each point's time and error (non-finite: never on the front).
+    times : array_like (n,)
+        Each point's time (non-finite: never on the front, beats none).
+    errors : array_like (n,) or (n, m)
+        Each point's error, or its ``m`` errors (NaN in a column: worse than any
+        number there; a point with no finite error is never on the front).
     time_tol : float
         Relative resolution of the times (:func:`timing_resolution`).
-    error_tol : float
-        Absolute resolution of the errors.
+    error_tol : float or array_like (m,)
+        Absolute resolution of the errors (of each column).
     """
     t = np.asarray(times, float)
     e = np.asarray(errors, float)
+    if e.ndim == 1:
+        e = e[:, None]
+    valid = np.isfinite(t) & np.isfinite(e).any(axis=1)
+    e = np.where(np.isfinite(e), e, np.inf)
+    tol = np.broadcast_to(np.asarray(error_tol, float), e.shape[1:])
     front = np.zeros(len(t), bool)
-    for i in range(len(t)):
-        if not (np.isfinite(t[i]) and np.isfinite(e[i])):
-            continue
-        no_worse = (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + error_tol)
-        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - error_tol)
+    for i in np.flatnonzero(valid):
+        no_worse = valid & (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + tol).all(axis=1)
+        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - tol).any(axis=1)
         front[i] = not (no_worse & better).any()
     return front
 
@@ -320,18 +333,30 @@ def timing_resolution(rows) -> float:
     return float(np.median(spreads)) if spreads else 0.0
 
 
+def front_errors(rows) -> np.ndarray:
+    """The error columns the front compares: each error over its target
+    (:data:`TARGETS`; NaN where a row has none), the columns some row has; the
+    combined error alone when no row has any."""
+    keys = [k for k in TARGETS if any(np.isfinite(r.errors.get(k, np.nan)) for r in rows)]
+    if not keys:
+        return np.array([[r.combined] for r in rows], float).reshape(len(rows), 1)
+    return np.array([[r.errors.get(k, np.nan) / TARGETS[k] for k in keys] for r in rows],
+                    float)
+
+
 def mark_front(rows, time_tol: float = 0.0) -> None:
     """Set ``pareto`` on the rows of the front among those that measure every frame
-    (module docstring, step 5), times within ``time_tol`` (relative) and combined
-    errors within :data:`COMBINED_ERROR_RESOLUTION` counting as equal; subsampled
-    rows are never on it."""
+    (module docstring, step 5): a row beats another when it is no slower and no
+    worse in *every* error column (:func:`front_errors`), times within ``time_tol``
+    (relative) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their targets
+    counting as equal; subsampled rows are never on it."""
     every = [r for r in rows if not r.subsampled]
-    front = pareto_front([r.s_per_kframe() for r in every], [r.combined for r in every],
-                         time_tol, COMBINED_ERROR_RESOLUTION)
+    front = pareto_front([r.s_per_kframe() for r in every], front_errors(every), time_tol,
+                         COMBINED_ERROR_RESOLUTION)
     for r in rows:
         r.pareto = False
     for r, p in zip(every, front):
-        r.pareto = bool(p)
+        r.pareto = bool(p) and np.isfinite(r.combined)
 
 
 # --------------------------------------------------------------------------- child processes
@@ -633,7 +658,7 @@ def write_csv(path: Path, rows: list[Row]) -> None:
 
 
 def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
-    """Combined error against seconds per 1,000 frames, the front joined (PNG)."""
+    """Combined error against seconds per 1,000 frames, the front marked (PNG)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -647,9 +672,9 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
     if sub.any():
         ax.scatter(t[sub], e[sub], color="0.55", marker="x",
                    label="forces on every n-th frame (off the front)")
-    ax.scatter(t[front], e[front], color="C3", label="Pareto front (every frame measured)")
-    order = np.argsort(t[front])
-    ax.plot(t[front][order], e[front][order], color="C3", lw=1)
+    # (not joined: the front is over every error column, of which the axis shows the RMS)
+    ax.scatter(t[front], e[front], color="C3",
+               label="Pareto front: no setting as fast and as accurate in every error")
     for r, ti, ei in zip(rows, t, e):
         ax.annotate(r.name, (ti, ei), fontsize=7, xytext=(3, 3), textcoords="offset points",
                     color="k" if r.name != "default" else "C0",
@@ -882,8 +907,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say("")
     say(format_floor(floor, default, pairs))
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
-        f"{max(1, int(rounds))} passes); the front counts times within it, and combined errors "
-        f"within {COMBINED_ERROR_RESOLUTION:g}, as equal")
+        f"{max(1, int(rounds))} passes); the front counts times within it, and errors within "
+        f"{COMBINED_ERROR_RESOLUTION:g} of their targets, as equal, and a setting beats another "
+        "only when it is at least as accurate in every error column")
     say(f"default on the Pareto front: {'yes' if default.pareto else 'NO'}; one-off start-up "
         f"of a fresh process: imports {default.import_s:.2f} s, first run "
         f"{default.cold_wall_s - default.wall_s:+.2f} s (kernels loaded from the cache)")

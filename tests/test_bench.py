@@ -40,6 +40,38 @@ def test_front_among_settings_that_measure_every_frame():
     assert not pareto_front([r.wall_s for r in rows], [r.combined for r in rows])[0]
 
 
+def test_front_compares_every_error_column():
+    """A faster setting whose combined error matches the default's but whose pose errors
+    are worse (the bench's `probes 60` against the default: v0 twice, z 40 % off,
+    behind a combined error set by the cluster size and F_z slope) does not push the
+    default off the front; one no worse in any column does."""
+    from photoimpact.bench import Row, TARGETS, combined_error, mark_front
+
+    base = {"x_rms_px": 0.0080, "z_rms_px": 0.0083, "theta_rms_deg": 0.0043,
+            "v0_err_pct": 0.016, "vz_rms_pct": 0.02, "az_rms_pct": 0.5,
+            "fz_slope_err_pct": 3.2, "cluster_err_pct": 10.9, "h0_err_pct": 0.9,
+            "lambda_err_pct": 4.5}
+    fewer = dict(base, x_rms_px=0.0090, z_rms_px=0.0117, theta_rms_deg=0.0060,
+                 v0_err_pct=0.034, h0_err_pct=1.5, lambda_err_pct=4.4)
+    same = dict(base, lambda_err_pct=4.45)
+
+    def row(name, wall_s, errors):
+        r = Row(name, {}, frames=1000, wall_s=wall_s)
+        r.errors = dict(errors)
+        r.combined = combined_error(r.errors)
+        return r
+
+    rows = [row("default", 0.126, base), row("probes 60", 0.090, fewer)]
+    # the RMS over the targets cannot tell them apart
+    assert abs(rows[0].combined - rows[1].combined) < 0.015
+    mark_front(rows, 0.13)
+    assert [r.pareto for r in rows] == [True, True]
+    rows = [row("default", 0.126, base), row("same work, faster", 0.090, same)]
+    mark_front(rows, 0.13)
+    assert [r.pareto for r in rows] == [False, True]
+    assert set(base) == set(TARGETS)
+
+
 def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
     spread by 15 %: neither beats the other; one faster beyond the spread does."""
