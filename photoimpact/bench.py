@@ -101,6 +101,9 @@ TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct"
 #: Errors closer than this, in units of their targets, count as equal on the Pareto
 #: front: the table's precision, 1 % of each target (1 = on target).
 COMBINED_ERROR_RESOLUTION = 0.01
+#: The plot's lower panel shows the settings whose combined error is within this
+#: fraction of the default's (most of the sweep: they differ in columns the RMS hides).
+PLOT_ZOOM_FRACTION = 0.1
 #: Frames dropped at both ends of the motion for the az error [s] (process issue).
 AZ_END_S = 2.0e-3
 #: Low-pass of the F_z comparison (the tests' 2nd-order Butterworth at 100 Hz).
@@ -658,43 +661,59 @@ def write_csv(path: Path, rows: list[Row]) -> None:
 
 
 def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
-    """Combined error against seconds per 1,000 frames, the front marked (PNG)."""
+    """Combined error against seconds per 1,000 frames, the front marked (PNG); below, the
+    settings near the default's error, zoomed in (most of the sweep lies there)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = np.array([r.s_per_kframe() for r in rows])
     e = np.array([r.combined for r in rows])
-    fig, ax = plt.subplots(figsize=(8.0, 5.5))
     front = np.array([r.pareto for r in rows])
     sub = np.array([r.subsampled for r in rows])
-    ax.scatter(t[~front & ~sub], e[~front & ~sub], color="0.55", label="setting")
-    if sub.any():
-        ax.scatter(t[sub], e[sub], color="0.55", marker="x",
-                   label="forces on every n-th frame (off the front)")
-    # (not joined: the front is over every error column, of which the axis shows the RMS)
-    ax.scatter(t[front], e[front], color="C3",
-               label="Pareto front: no setting as fast and as accurate in every error")
-    for r, ti, ei in zip(rows, t, e):
-        ax.annotate(r.name, (ti, ei), fontsize=7, xytext=(3, 3), textcoords="offset points",
-                    color="k" if r.name != "default" else "C0",
-                    fontweight="bold" if r.name == "default" else "normal")
-    if floor is not None:
-        ax.axvline(floor.read_s_per_kframe, color="C2", ls="--", lw=1,
-                   label=f"read-only floor ({floor.read_s_per_kframe:.3g} s)")
-        ax.axvline(3 * floor.read_s_per_kframe, color="C2", ls=":", lw=1,
-                   label="3x the floor")
-        if np.isfinite(floor.pepe_s_per_kframe):
-            ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
-                       label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
-    ax.set_yscale("log")
-    ax.set_xlim(left=0.0)
-    ax.axhline(1.0, color="0.3", ls=":", lw=1)
-    ax.set_xlabel("seconds per 1,000 frames (whole process, warm)")
-    ax.set_ylabel("combined error (RMS of error / target; 1: on target)")
-    ax.set_title("photoimpact process: run time against error")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    fig, axes = plt.subplots(2, 1, figsize=(8.0, 9.0), gridspec_kw={"height_ratios": [1, 1]})
+    e_def = next((r.combined for r in rows if r.name == "default"), np.nanmin(e))
+    near = np.isfinite(e) & (e <= e_def * (1.0 + PLOT_ZOOM_FRACTION))
+    for k, ax in enumerate(axes):
+        show = np.ones(len(rows), bool) if k == 0 else near
+        ax.scatter(t[show & ~front & ~sub], e[show & ~front & ~sub], color="0.55",
+                   label="setting")
+        if (show & sub).any():
+            ax.scatter(t[show & sub], e[show & sub], color="0.55", marker="x",
+                       label="forces on every n-th frame (off the front)")
+        # (not joined: the front is over every error column, of which the axis shows
+        # the RMS)
+        ax.scatter(t[show & front], e[show & front], color="C3",
+                   label="Pareto front: no setting as fast and as accurate in every error")
+        # labels staggered in height, in order of time, so that neighbours do not overlap
+        for n, i in enumerate(np.flatnonzero(show)[np.argsort(t[show])]):
+            r = rows[i]
+            dy = 3 + (n % 4) * 8 if k == 1 else 3
+            ax.annotate(r.name, (t[i], e[i]), fontsize=7, xytext=(3, dy),
+                        textcoords="offset points",
+                        color="k" if r.name != "default" else "C0",
+                        fontweight="bold" if r.name == "default" else "normal",
+                        arrowprops=dict(arrowstyle="-", lw=0.4, color="0.6") if dy > 3
+                        else None)
+        if floor is not None:
+            ax.axvline(floor.read_s_per_kframe, color="C2", ls="--", lw=1,
+                       label=f"read-only floor ({floor.read_s_per_kframe:.3g} s)")
+            ax.axvline(3 * floor.read_s_per_kframe, color="C2", ls=":", lw=1,
+                       label="3x the floor")
+            if np.isfinite(floor.pepe_s_per_kframe):
+                ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
+                           label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
+        ax.set_xlim(left=0.0)
+        ax.set_xlabel("seconds per 1,000 frames (whole process, warm)")
+        ax.grid(alpha=0.3)
+    axes[0].set_yscale("log")
+    axes[0].axhline(1.0, color="0.3", ls=":", lw=1)
+    axes[0].set_ylabel("combined error (RMS of error / target; 1: on target)")
+    axes[0].set_title("photoimpact process: run time against error")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[1].set_ylabel("combined error")
+    axes[1].set_title(f"the settings within {100 * PLOT_ZOOM_FRACTION:.0f} % of the default's "
+                      "combined error", fontsize=9)
     fig.tight_layout()
     fd, tmp = tempfile.mkstemp(prefix=".bench.png.", suffix=".png", dir=path.parent)
     os.close(fd)
