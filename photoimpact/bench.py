@@ -711,6 +711,7 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
     axes[0].set_ylabel("combined error (RMS of error / target; 1: on target)")
     axes[0].set_title("photoimpact process: run time against error")
     axes[0].legend(fontsize=7, loc="best")
+    axes[1].margins(y=0.12)         # room for the staggered labels of the top points
     axes[1].set_ylabel("combined error")
     axes[1].set_title(f"the settings within {100 * PLOT_ZOOM_FRACTION:.0f} % of the default's "
                       "combined error", fontsize=9)
