@@ -286,6 +286,23 @@ def combined_error(errors: dict) -> float:
     return float(np.sqrt(np.mean(np.square(terms)))) if terms else float("nan")
 
 
+def dominators(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarray:
+    """``out[j, i]`` True when point ``j`` beats point ``i`` (:func:`pareto_front`)."""
+    t = np.asarray(times, float)
+    e = np.asarray(errors, float)
+    if e.ndim == 1:
+        e = e[:, None]
+    valid = np.isfinite(t) & np.isfinite(e).any(axis=1)
+    e = np.where(np.isfinite(e), e, np.inf)
+    tol = np.broadcast_to(np.asarray(error_tol, float), e.shape[1:])
+    out = np.zeros((len(t), len(t)), bool)
+    for i in np.flatnonzero(valid):
+        no_worse = valid & (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + tol).all(axis=1)
+        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - tol).any(axis=1)
+        out[:, i] = no_worse & better
+    return out
+
+
 def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarray:
     """True for the points no other point beats in time and error.
 
@@ -309,17 +326,8 @@ def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndar
     """
     t = np.asarray(times, float)
     e = np.asarray(errors, float)
-    if e.ndim == 1:
-        e = e[:, None]
-    valid = np.isfinite(t) & np.isfinite(e).any(axis=1)
-    e = np.where(np.isfinite(e), e, np.inf)
-    tol = np.broadcast_to(np.asarray(error_tol, float), e.shape[1:])
-    front = np.zeros(len(t), bool)
-    for i in np.flatnonzero(valid):
-        no_worse = valid & (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + tol).all(axis=1)
-        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - tol).any(axis=1)
-        front[i] = not (no_worse & better).any()
-    return front
+    valid = np.isfinite(t) & np.isfinite(e.reshape(len(t), -1)).any(axis=1)
+    return valid & ~dominators(times, errors, time_tol, error_tol).any(axis=0)
 
 
 def timing_resolution(rows) -> float:
@@ -352,14 +360,19 @@ def mark_front(rows, time_tol: float = 0.0) -> None:
     (module docstring, step 5): a row beats another when it is no slower and no
     worse in *every* error column (:func:`front_errors`), times within ``time_tol``
     (relative) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their targets
-    counting as equal; subsampled rows are never on it."""
+    counting as equal; subsampled rows are never on it. ``beaten_by`` lists, for
+    each row, the names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
+    beats = dominators([r.s_per_kframe() for r in every], front_errors(every), time_tol,
+                       COMBINED_ERROR_RESOLUTION)
     front = pareto_front([r.s_per_kframe() for r in every], front_errors(every), time_tol,
                          COMBINED_ERROR_RESOLUTION)
     for r in rows:
         r.pareto = False
-    for r, p in zip(every, front):
+        r.beaten_by = []
+    for i, (r, p) in enumerate(zip(every, front)):
         r.pareto = bool(p) and np.isfinite(r.combined)
+        r.beaten_by = [every[j].name for j in np.flatnonzero(beats[:, i])]
 
 
 # --------------------------------------------------------------------------- child processes
@@ -532,6 +545,7 @@ class Row:
     pareto: bool = False
     error: str = ""
     walls: list = field(default_factory=list)       # wall s of each timing pass
+    beaten_by: list = field(default_factory=list)   # names of the rows that beat it
 
     @property
     def subsampled(self) -> bool:
@@ -930,7 +944,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         f"{max(1, int(rounds))} passes); the front counts times within it, and errors within "
         f"{COMBINED_ERROR_RESOLUTION:g} of their targets, as equal, and a setting beats another "
         "only when it is at least as accurate in every error column")
-    say(f"default on the Pareto front: {'yes' if default.pareto else 'NO'}; one-off start-up "
+    on_front = "yes" if default.pareto else (
+        "NO" + (f" (beaten by {', '.join(default.beaten_by)})" if default.beaten_by else ""))
+    say(f"default on the Pareto front: {on_front}; one-off start-up "
         f"of a fresh process: imports {default.import_s:.2f} s, first run "
         f"{default.cold_wall_s - default.wall_s:+.2f} s (kernels loaded from the cache)")
     if long_frames:

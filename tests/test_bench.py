@@ -66,9 +66,11 @@ def test_front_compares_every_error_column():
     assert abs(rows[0].combined - rows[1].combined) < 0.015
     mark_front(rows, 0.13)
     assert [r.pareto for r in rows] == [True, True]
+    assert rows[0].beaten_by == [] and rows[1].beaten_by == []
     rows = [row("default", 0.126, base), row("same work, faster", 0.090, same)]
     mark_front(rows, 0.13)
     assert [r.pareto for r in rows] == [False, True]
+    assert rows[0].beaten_by == ["same work, faster"]
     assert set(base) == set(TARGETS)
 
 
