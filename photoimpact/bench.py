@@ -363,16 +363,15 @@ def mark_front(rows, time_tol: float = 0.0) -> None:
     counting as equal; subsampled rows are never on it. ``beaten_by`` lists, for
     each row, the names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
-    beats = dominators([r.s_per_kframe() for r in every], front_errors(every), time_tol,
-                       COMBINED_ERROR_RESOLUTION)
-    front = pareto_front([r.s_per_kframe() for r in every], front_errors(every), time_tol,
-                         COMBINED_ERROR_RESOLUTION)
+    times = [r.s_per_kframe() for r in every]
+    beats = dominators(times, front_errors(every), time_tol, COMBINED_ERROR_RESOLUTION)
     for r in rows:
         r.pareto = False
         r.beaten_by = []
-    for i, (r, p) in enumerate(zip(every, front)):
-        r.pareto = bool(p) and np.isfinite(r.combined)
+    for i, r in enumerate(every):
         r.beaten_by = [every[j].name for j in np.flatnonzero(beats[:, i])]
+        # (a row with no finite time or error is never on the front, as in pareto_front)
+        r.pareto = not r.beaten_by and bool(np.isfinite(times[i]) and np.isfinite(r.combined))
 
 
 # --------------------------------------------------------------------------- child processes
@@ -685,7 +684,7 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
     e = np.array([r.combined for r in rows])
     front = np.array([r.pareto for r in rows])
     sub = np.array([r.subsampled for r in rows])
-    fig, axes = plt.subplots(2, 1, figsize=(8.0, 9.0), gridspec_kw={"height_ratios": [1, 1]})
+    fig, axes = plt.subplots(2, 1, figsize=(8.0, 9.0))
     e_def = next((r.combined for r in rows if r.name == "default"), np.nanmin(e))
     near = np.isfinite(e) & (e <= e_def * (1.0 + PLOT_ZOOM_FRACTION))
     for k, ax in enumerate(axes):
