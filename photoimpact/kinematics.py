@@ -540,13 +540,27 @@ class _Sos:
         self.edge = 3 * ntaps
 
 
-#: Pilot cutoff of the default cutoff's fixed point, as a fraction of the frame rate
-#: (200 Hz at 40 kHz).
-PILOT_CUTOFF_FRACTION = 0.005
+#: Pilot cutoff of the default cutoff's fixed point [Hz] (clipped to
+#: ``[MIN_CUTOFF_FRACTION, MAX_CUTOFF_FRACTION] * fps``). The first band noise
+#: (:func:`band_noise`) is measured against the series smoothed at a quarter of it, and
+#: the fixed point only lowers the noise after that step, so the pilot must sit where the
+#: motion's leak into the band is below the pose's own band noise. The leak is the
+#: motion's (an impact lasts tens of ms whatever the camera), not the frame rate's: on
+#: the default study's noise-free true depths (20 kHz) the band reads 44-196 um at
+#: 100 Hz and 1-6 um at 200 Hz, against the tracked depths' 4-16 um at 200 Hz. A pilot
+#: of 0.5 % of the frame rate (100 Hz there) took the leak for noise on 3 of 24 runs
+#: (0.13-0.28 px for a tracked error of 0.005-0.02 px; cutoffs 78-96 Hz instead of
+#: 170-200).
+PILOT_CUTOFF_HZ = 200.0
 #: Filter designs kept (:func:`_sos_design`): the first smoothing of the default
 #: cutoff's fixed point (every series of every trajectory starts with it), for a few
 #: frame rates.
 SOS_CACHE_SIZE = 16
+
+
+def _pilot_hz(fps: float) -> float:
+    """:data:`PILOT_CUTOFF_HZ` within the cutoff bounds of a series sampled at ``fps``."""
+    return float(min(max(PILOT_CUTOFF_HZ, MIN_CUTOFF_FRACTION * fps), MAX_CUTOFF_FRACTION * fps))
 
 
 @functools.lru_cache(maxsize=SOS_CACHE_SIZE)
@@ -561,7 +575,7 @@ def _filter(order: int, cutoff_hz: float, fps: float) -> _Sos:
     ``BAND_SMOOTH_FRACTION`` of the pilot, in every series) from the cache, any other
     cutoff designed afresh (the fixed point's later ones are those of one series)."""
     key = (int(order), float(cutoff_hz), float(fps))
-    if key[1] == BAND_SMOOTH_FRACTION * PILOT_CUTOFF_FRACTION * key[2]:
+    if key[1] == BAND_SMOOTH_FRACTION * _pilot_hz(key[2]):
         return _sos_design(*key)
     return _Sos(*key)
 
@@ -963,7 +977,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         return (*out, info) if return_info else out
     if cutoff_hz is None:
         noise_white = noise = estimate_noise(y, breaks)
-        fc = PILOT_CUTOFF_FRACTION * fps
+        fc = _pilot_hz(fps)
         scale = float("nan")
         for it in range(CUTOFF_ITERATIONS):
             # one smoothing serves both: the band noise's reference and the scale, the

@@ -262,6 +262,23 @@ def test_red_noise_lowers_the_default_cutoff():
     assert err < 2.5 * DEFAULT_ACCEL_NOISE_FRACTION * abs(a0)
 
 
+@pytest.mark.parametrize("v0_m_s", [5.0, 6.0])
+def test_a_nose_entering_is_not_taken_for_noise(v0_m_s):
+    """A pointed nose's drag grows while it enters (h ~ z up to the nose length): at
+    20 kHz the band noise measured against a 25 Hz smoothing read that motion as noise
+    (30-49x the true white noise, cutoff ~70-85 Hz). The pilot is a frequency of the
+    motion, not a fraction of the frame rate: the noise is read within 15 % and the
+    cutoff is the one the true noise gives, within 15 %."""
+    fps, nose_m, sigma_m = 20000.0, 0.0965, 0.005 * 7.5e-4
+    imp = exact_impact(v0_m_s, lambda z: 0.34 * np.minimum(1.0, np.maximum(z, 0.0) / nose_m),
+                       100.0, fps=fps, n_pre=100, n_post=200, impact_offset=IMPACT_OFFSET)
+    z = imp["z"] + np.random.default_rng(3).normal(0.0, sigma_m, len(imp["t"]))
+    _, _, _, info = differentiate(imp["t"], z, fps, breaks=imp["breaks"], return_info=True)
+    assert info["noise"] == pytest.approx(sigma_m, rel=0.15)
+    want = default_cutoff_hz(fps, sigma_m, imp["a_peak"])
+    assert info["cutoff_hz"] == pytest.approx(want, rel=0.15)
+
+
 @pytest.mark.parametrize("cutoff_hz", [50.0, 137.25, 200.0])
 def test_filter_passes_are_scipys_bit_for_bit(cutoff_hz):
     """The compiled zero-phase filter gives ``scipy.signal.sosfiltfilt``'s samples exactly,
