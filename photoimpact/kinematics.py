@@ -1016,7 +1016,8 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     # the windows' slopes with is least squares' for independent samples, which is what
     # the white estimate measures; the band estimate (a white equivalent at the
     # cutoff, which the motion's leak inflates: 50-200 um against the 10-20 um of the
-    # tracked depth's true error on four of the default study's runs) made the rule
+    # tracked depth's true error on four of the default study's runs, with the pilot
+    # then at 100 Hz there) made the rule
     # keep windows that an entry transient had already bent (f(z) bins within 10 % of
     # the truth there: 120 with it, 124 with the white estimate, at the fixed cutoff)
     knot_noise = noise_white if auto else info["noise"]
