@@ -1017,9 +1017,9 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     # the white estimate measures; the band estimate (a white equivalent at the
     # cutoff, which the motion's leak inflates: 50-200 um against the 10-20 um of the
     # tracked depth's true error on four of the default study's runs, with the pilot
-    # then at 100 Hz there) made the rule
-    # keep windows that an entry transient had already bent (f(z) bins within 10 % of
-    # the truth there: 120 with it, 124 with the white estimate, at the fixed cutoff)
+    # then at 100 Hz there) made the rule keep windows that an entry transient had
+    # already bent (f(z) bins within 10 % of the truth there: 120 with it, 124 with the
+    # white estimate, at the fixed cutoff)
     knot_noise = noise_white if auto else info["noise"]
     ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, knot_noise)
     if auto and local_cutoff:
