@@ -166,6 +166,21 @@ LOCAL_SCALE_WINDOW_PERIODS = 1.0
 #: Local cutoff: the octaves of the local cutoff are averaged over this many base
 #: periods, so that the blended filter changes slowly against its own memory.
 LOCAL_SMOOTH_PERIODS = 1.0
+#: Local cutoff, second rule (:func:`ici_steps`, Katkovnik's intersection of confidence
+#: intervals, the ICI form of Lepski's method): down the bank from the base cutoff, a
+#: sample takes the lowest cutoff whose acceleration still agrees with every higher
+#: one's within this many of their noise standard deviations (:func:`derivative_noise`):
+#: where the deceleration changes slowly (late in a pointed nose's run it is still ~75 %
+#: of its peak, so the first rule keeps the base cutoff) the lower cutoffs only remove
+#: noise. 0 turns the rule off. Measured: the bench stacks' az error 0.41-1.21 -> 0.37-0.84 %
+#: of the peak; f(z) bins within 10 %: default study 123 -> 125 of 135, paper-scale
+#: 304 -> 309 of 313, h0 within 1.9 and 2.4 %. (With the cutoff's pilot at 100 Hz, the
+#: default study's noise misread on three runs widened the intervals and the rule moved
+#: h0 of s = 2 and 3 by +5.2 and +4.3 %.)
+LOCAL_ICI_SIGMAS = 1.5
+#: Lowest cutoff of the second rule, as a fraction of the base (two octaves: the bank's
+#: lowest member; the rule's intervals, not this floor, stop it on the bench stacks).
+LOCAL_ICI_MIN_FRACTION = 0.25
 #: Local cutoff: the bank of fixed cutoffs between which the output is interpolated
 #: has this many members per octave (neighbours 19 % apart: their outputs differ by
 #: a small fraction of either's smoothing, so the interpolation is close to a filter of
@@ -772,6 +787,49 @@ def _interior(n: int, runs, fps: float, cutoff_hz: float) -> np.ndarray:
     return interior
 
 
+def _near_breaks(n: int, runs, half: int) -> np.ndarray:
+    """Samples within ``half`` samples of a break between two pieces (not a gap)."""
+    near = np.zeros(n, bool)
+    for j in range(1, len(runs)):
+        if runs[j - 1][1] == runs[j][0]:
+            a = runs[j][0]
+            near[max(0, a - half):min(n, a + half)] = True
+    return near
+
+
+def ici_steps(d2_bank, sigmas, n_sigmas) -> np.ndarray:
+    """Intersection of confidence intervals down a bank of smoothings.
+
+    Parameters
+    ----------
+    d2_bank : sequence of ndarray, shape (n,)
+        The second derivative smoothed at decreasing cutoffs (member 0: the base).
+    sigmas : sequence of float
+        Noise standard deviation of each member's second derivative.
+    n_sigmas : float
+        Half-width of each interval, in standard deviations.
+
+    Returns
+    -------
+    ndarray of int, shape (n,)
+        Per sample, the last member whose interval ``d2 +- n_sigmas sigma`` still
+        intersects the intervals of all the members before it (0 where a member is
+        missing or the first two disagree).
+    """
+    n = len(d2_bank[0])
+    lo = np.full(n, -np.inf)
+    hi = np.full(n, np.inf)
+    alive = np.ones(n, bool)
+    steps = np.zeros(n, np.int64)
+    for k, (a, sig) in enumerate(zip(d2_bank, sigmas)):
+        fin = np.isfinite(a)
+        lo = np.where(fin, np.maximum(lo, a - n_sigmas * sig), lo)
+        hi = np.where(fin, np.minimum(hi, a + n_sigmas * sig), hi)
+        alive &= fin & (lo <= hi)
+        steps[alive] = k
+    return steps
+
+
 def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
                   min_fraction: float = LOCAL_MIN_FRACTION) -> np.ndarray:
     """Per-sample cutoffs that follow the local acceleration scale.
@@ -816,10 +874,7 @@ def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
     # at a break (impact, stop) the acceleration jumps: the jump is the scale there, and
     # the knot's speed at the break keeps the base cutoff's windows (measured on the
     # 40 kHz bench stacks: a lower cutoff there moved one impact speed by 0.6 %)
-    for j in range(1, len(runs)):
-        if runs[j - 1][1] == runs[j][0]:
-            a = runs[j][0]
-            mag[max(0, a - half):min(n, a + half)] = peak
+    mag[_near_breaks(n, runs, half)] = peak
     scale = maximum_filter1d(mag, 2 * half + 1, mode="nearest")
     ratio = np.clip(scale / peak, floor ** (1.0 / LOCAL_SCALE_EXPONENT), 1.0)
     octaves = LOCAL_SCALE_EXPONENT * np.log2(ratio)
@@ -828,7 +883,12 @@ def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
     return float(cutoff_hz) * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
 
 
-def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
+def _bank_cutoff(base_hz: float, k: int, fps: float) -> float:
+    """Cutoff [Hz] of the bank's member ``k`` steps below ``base_hz``."""
+    return max(base_hz * 2.0 ** (-k / LOCAL_STEPS_PER_OCTAVE), MIN_CUTOFF_FRACTION * fps)
+
+
+def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out, bank=None):
     """Filter with per-sample cutoffs: the outputs of a bank of fixed cutoffs,
     :data:`LOCAL_STEPS_PER_OCTAVE` to the octave down from ``base_hz`` (whose
     output ``base_out`` is given), interpolated sample by sample in the octave of
@@ -841,8 +901,11 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
         return base_out
     members = []
     for j in range(lowest, 0):
-        fc = max(base_hz * 2.0 ** (j / LOCAL_STEPS_PER_OCTAVE), MIN_CUTOFF_FRACTION * fps)
-        members.append(_apply(y, dt, fps, fc, runs, order, noise)[:3])
+        if bank is not None and -j in bank:
+            members.append(bank[-j])
+            continue
+        members.append(_apply(y, dt, fps, _bank_cutoff(base_hz, -j, fps), runs, order,
+                              noise)[:3])
     members.append(base_out)
     j0 = np.clip(np.floor(q).astype(int) - lowest, 0, len(members) - 1)
     j1 = np.minimum(j0 + 1, len(members) - 1)
@@ -853,6 +916,33 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out):
         bank = np.stack([m[c] for m in members])
         out.append((1.0 - frac) * bank[j0, idx] + frac * bank[j1, idx])
     return tuple(out)
+
+
+def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoffs):
+    """The local cutoffs ``cutoffs`` lowered where :func:`ici_steps` allows (not within a
+    base period of a break, where the knot's impact speed keeps the base), smoothed in
+    octaves like :func:`local_cutoffs`; also returns the bank it filtered, for
+    :func:`_apply_local` to reuse."""
+    from scipy.ndimage import uniform_filter1d
+    n = len(y)
+    floor = max(LOCAL_ICI_MIN_FRACTION, MIN_CUTOFF_FRACTION * fps / base_hz)
+    k_max = int(math.floor(LOCAL_STEPS_PER_OCTAVE * math.log2(1.0 / floor) + 1e-9))
+    if k_max < 1 or not (np.isfinite(noise) and noise > 0):
+        return cutoffs, None
+    bank = {k: _apply(y, dt, fps, _bank_cutoff(base_hz, k, fps), runs, order,
+                      knot_noise)[:3] for k in range(1, k_max + 1)}
+    sig = [derivative_noise(noise, base_hz, fps, 2, order)] + [
+        derivative_noise(noise, _bank_cutoff(base_hz, k, fps), fps, 2, order)
+        for k in range(1, k_max + 1)]
+    steps = ici_steps([d2] + [bank[k][2] for k in range(1, k_max + 1)], sig,
+                      LOCAL_ICI_SIGMAS).astype(float)
+    period = fps / base_hz
+    steps[_near_breaks(n, runs, max(1, int(round(LOCAL_SCALE_WINDOW_PERIODS * period))))] = 0
+    octaves = -steps / LOCAL_STEPS_PER_OCTAVE
+    octaves = uniform_filter1d(octaves, max(1, int(round(LOCAL_SMOOTH_PERIODS * period))),
+                               mode="nearest")
+    ici = base_hz * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
+    return np.minimum(cutoffs, ici), bank
 
 
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
@@ -1022,13 +1112,17 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     # white estimate, at the fixed cutoff)
     knot_noise = noise_white if auto else info["noise"]
     ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, knot_noise)
+    bank = None
     if auto and local_cutoff:
         cutoffs = local_cutoffs(d2, fps, cutoff_hz, runs)
+        if LOCAL_ICI_SIGMAS > 0:
+            cutoffs, bank = _ici_cutoffs(y, dt, fps, cutoff_hz, runs, order, knot_noise,
+                                         noise, d2, cutoffs)
     if cutoffs is not None:
         if np.any(cutoffs[np.isfinite(cutoffs)] <= 0):
             raise ValueError("per-sample cutoff_hz must be > 0")
         ys, d1, d2 = _apply_local(y, dt, fps, cutoffs, cutoff_hz, runs, order, knot_noise,
-                                  (ys, d1, d2))
+                                  (ys, d1, d2), bank)
         info["local_cutoff_hz"] = np.where(np.isfinite(cutoffs), cutoffs, cutoff_hz)
     else:
         info["local_cutoff_hz"] = np.full(n, cutoff_hz)

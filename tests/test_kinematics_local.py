@@ -80,9 +80,32 @@ def test_local_cutoff_keeps_the_relative_accuracy(impacts):
             err_fixed.append(np.sqrt(np.mean((az_fixed[slow] - a[slow]) ** 2)))
             err_local.append(np.sqrt(np.mean((az[slow] - a[slow]) ** 2)))
         ratios.append(np.mean(err_local) / np.mean(err_fixed))
-    # measured: 0.96, 0.84, 0.78, 0.75 of the fixed cutoff's error at 3, 4, 5, 6 m/s (the
-    # least where the deceleration falls least: at 3 m/s the base cutoff is already 144 Hz)
-    assert max(ratios) < 1.0 and np.mean(ratios) < 0.9
+    # measured: 1.02, 0.74, 0.68, 0.67 of the fixed cutoff's error at 3, 4, 5, 6 m/s (the
+    # least where the deceleration falls least: at 3 m/s the base cutoff is already 144 Hz,
+    # and the intervals of the second rule let a bias of up to their width through)
+    assert max(ratios) < 1.05 and np.mean(ratios) < 0.8
+
+
+def test_intervals_lower_the_noise_where_the_deceleration_is_slow(impacts, monkeypatch):
+    """The second rule (intersection of confidence intervals) against the first alone:
+    on the slow part its acceleration error is lower (measured 0.91 of the first rule's
+    over the four speeds; 1.06, 0.88, 0.88, 0.89 at 3, 4, 5, 6 m/s)."""
+    from photoimpact import kinematics as kin
+    err = {}
+    for sigmas in (0.0, kin.LOCAL_ICI_SIGMAS):
+        monkeypatch.setattr(kin, "LOCAL_ICI_SIGMAS", sigmas)
+        total = []
+        for imp in impacts.values():
+            t, a = imp["t"], imp["a"]
+            moving = (t >= 0) & (t < imp["t_stop"])
+            slow = (moving & (np.abs(a) < 0.5 * np.abs(a[moving]).max())
+                    & (t < imp["t_stop"] - 0.002))
+            for seed in SEEDS:
+                _, _, az = differentiate(t, _noisy(imp, seed), FPS, breaks=imp["breaks"],
+                                         local_cutoff=True)
+                total.append(np.sqrt(np.mean((az[slow] - a[slow]) ** 2)))
+        err[sigmas] = np.mean(total)
+    assert err[kin.LOCAL_ICI_SIGMAS] < 0.95 * err[0.0]
 
 
 def _force_law(impacts, seed, local):
