@@ -52,7 +52,8 @@ What one run does
    another only by more than the run's resolution: times within the *timing
    resolution* (:func:`timing_resolution`: the median spread of each setting's
    passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
-   targets count as equal. A machine whose speed drifts by tens of per cent through a sweep
+   targets count as equal (h0 and lambda+ within the fit's own standard error, when
+   larger: :func:`error_resolution`). A machine whose speed drifts by tens of per cent through a sweep
    otherwise puts a setting doing the same work as another on or off the front by
    chance. The table goes to ``bench.csv``, the plot to ``bench.png``.
 
@@ -101,6 +102,12 @@ TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct"
 #: Errors closer than this, in units of their targets, count as equal on the Pareto
 #: front: the table's precision, 1 % of each target (1 = on target).
 COMBINED_ERROR_RESOLUTION = 0.01
+#: Error columns measured by a fit on a small ensemble, and the key of their standard error
+#: (the fit's own, in the same unit): two settings whose h0 differ by less than the fit
+#: can resolve are not told apart by it. On the bench's five-stack ensemble h0's
+#: standard error is 0.55-1.2 % of h0 (the cutoff settings), against differences of
+#: 0.1-0.2 % between settings that change nothing late in the run.
+FIT_SIGMA_KEYS = {"h0_err_pct": "h0_sigma_pct", "lambda_err_pct": "lambda_sigma_pct"}
 #: The plot's lower panel shows the settings whose combined error is within this
 #: fraction of the default's (most of the sweep: they differ in columns the RMS hides).
 PLOT_ZOOM_FRACTION = 0.1
@@ -274,8 +281,11 @@ def fit_errors(fit_dir: Path, stacks: list[Stack]) -> dict:
         lam = float(rows.lambda_plus_per_m.iloc[0])
         out["h0_kg_m"] = h0
         out["h0_err_pct"] = 100.0 * abs(h0 / world["h0_kg_m"] - 1.0)
+        out["h0_sigma_pct"] = 100.0 * float(rows.h0_err_kg_m.iloc[0]) / world["h0_kg_m"]
         out["lambda_plus_per_m"] = lam
         out["lambda_err_pct"] = 100.0 * abs(lam / world["lambda_plus_model_per_m"] - 1.0)
+        out["lambda_sigma_pct"] = (100.0 * float(rows.lambda_plus_err_per_m.iloc[0])
+                                   / world["lambda_plus_model_per_m"])
     return out
 
 
@@ -344,11 +354,33 @@ def timing_resolution(rows) -> float:
     return float(np.median(spreads)) if spreads else 0.0
 
 
+def _front_keys(rows) -> list[str]:
+    """The error columns (:data:`TARGETS`) that some row has."""
+    return [k for k in TARGETS if any(np.isfinite(r.errors.get(k, np.nan)) for r in rows)]
+
+
+def error_resolution(rows) -> np.ndarray:
+    """Resolution of each column of :func:`front_errors`, in units of its target:
+    :data:`COMBINED_ERROR_RESOLUTION`, or for the fit's columns (:data:`FIT_SIGMA_KEYS`)
+    the median over the rows of the fit's standard error when that is larger."""
+    keys = _front_keys(rows)
+    if not keys:
+        return np.array([COMBINED_ERROR_RESOLUTION])
+    out = np.full(len(keys), COMBINED_ERROR_RESOLUTION)
+    for i, k in enumerate(keys):
+        sig = [r.errors.get(FIT_SIGMA_KEYS[k], np.nan) for r in rows] if k in FIT_SIGMA_KEYS \
+            else []
+        sig = [x for x in sig if np.isfinite(x)]
+        if sig:
+            out[i] = max(out[i], float(np.median(sig)) / TARGETS[k])
+    return out
+
+
 def front_errors(rows) -> np.ndarray:
     """The error columns the front compares: each error over its target
     (:data:`TARGETS`; NaN where a row has none), the columns some row has; the
     combined error alone when no row has any."""
-    keys = [k for k in TARGETS if any(np.isfinite(r.errors.get(k, np.nan)) for r in rows)]
+    keys = _front_keys(rows)
     if not keys:
         return np.array([[r.combined] for r in rows], float).reshape(len(rows), 1)
     return np.array([[r.errors.get(k, np.nan) / TARGETS[k] for k in keys] for r in rows],
@@ -359,12 +391,12 @@ def mark_front(rows, time_tol: float = 0.0) -> None:
     """Set ``pareto`` on the rows of the front among those that measure every frame
     (module docstring, step 5): a row beats another when it is no slower and no
     worse in *every* error column (:func:`front_errors`), times within ``time_tol``
-    (relative) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their targets
-    counting as equal; subsampled rows are never on it. ``beaten_by`` lists, for
-    each row, the names of the rows that beat it."""
+    (relative) and errors within their resolution (:func:`error_resolution`) counting
+    as equal; subsampled rows are never on it. ``beaten_by`` lists, for each row, the
+    names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
     times = [r.s_per_kframe() for r in every]
-    beats = dominators(times, front_errors(every), time_tol, COMBINED_ERROR_RESOLUTION)
+    beats = dominators(times, front_errors(every), time_tol, error_resolution(every))
     for r in rows:
         r.pareto = False
         r.beaten_by = []
@@ -635,7 +667,8 @@ COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
     f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cpu_s_per_kframe",
     "cold_s_per_kframe", "load_average", "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
     "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
-    "lambda_err_pct", "combined_error", "pareto", "overrides", "error")
+    "h0_sigma_pct", "lambda_err_pct", "lambda_sigma_pct", "combined_error", "pareto",
+    "overrides", "error")
 
 
 def row_record(row: Row) -> dict:
@@ -652,7 +685,8 @@ def row_record(row: Row) -> dict:
     rec["load_average"] = row.load
     rec.update(import_s=row.import_s, rss_mb=row.rss_mb, workers_rss_mb=row.workers_rss_mb)
     for k in ("x_rms_px", "z_rms_px", "theta_rms_deg", "v0_err_pct", "vz_rms_pct",
-              "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct", "lambda_err_pct"):
+              "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct", "h0_sigma_pct",
+              "lambda_err_pct", "lambda_sigma_pct"):
         rec[k] = row.errors.get(k, float("nan"))
     rec["combined_error"] = row.combined
     rec["pareto"] = bool(row.pareto)
@@ -939,10 +973,17 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say(format_table(rows, floor))
     say("")
     say(format_floor(floor, default, pairs))
+    fit_res = [f"{k.removesuffix('_err_pct')} {res:.2f}" for k, res in
+               zip(_front_keys([r for r in rows if not r.subsampled]),
+                   error_resolution([r for r in rows if not r.subsampled]))
+               if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
         f"{max(1, int(rounds))} passes); the front counts times within it, and errors within "
-        f"{COMBINED_ERROR_RESOLUTION:g} of their targets, as equal, and a setting beats another "
-        "only when it is at least as accurate in every error column")
+        f"{COMBINED_ERROR_RESOLUTION:g} of their targets"
+        + (f" ({', '.join(fit_res)} for the fit's columns: its median standard error)"
+           if fit_res else "")
+        + ", as equal, and a setting beats another only when it is at least as accurate in "
+        "every error column")
     on_front = "yes" if default.pareto else (
         "NO" + (f" (beaten by {', '.join(default.beaten_by)})" if default.beaten_by else ""))
     say(f"default on the Pareto front: {on_front}; one-off start-up "

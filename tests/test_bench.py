@@ -74,6 +74,34 @@ def test_front_compares_every_error_column():
     assert set(base) == set(TARGETS)
 
 
+def test_fit_columns_are_compared_within_the_fits_standard_error():
+    """h0 from a five-stack fit with a standard error of 0.6-0.8 %: a setting whose h0 is
+    0.2 % closer to the world's does not beat the default by it; with standard errors far
+    below the difference it does."""
+    from photoimpact.bench import (COMBINED_ERROR_RESOLUTION, TARGETS, Row, combined_error,
+                                   error_resolution, mark_front)
+
+    base = {k: 0.5 * v for k, v in TARGETS.items()}
+
+    def row(name, h0_err_pct, h0_sigma_pct):
+        r = Row(name, {}, frames=1000, wall_s=0.12)
+        r.errors = dict(base, h0_err_pct=h0_err_pct, h0_sigma_pct=h0_sigma_pct)
+        r.combined = combined_error(r.errors)
+        return r
+
+    rows = [row("default", 0.91, 0.75), row("cutoff 100 Hz", 0.74, 0.55)]
+    res = error_resolution(rows)
+    keys = list(TARGETS)
+    assert res[keys.index("h0_err_pct")] == 0.65 / TARGETS["h0_err_pct"]
+    assert res[keys.index("z_rms_px")] == COMBINED_ERROR_RESOLUTION
+    mark_front(rows, 0.3)
+    assert [r.pareto for r in rows] == [True, True]
+    rows = [row("default", 0.91, 0.01), row("cutoff 100 Hz", 0.74, 0.01)]
+    mark_front(rows, 0.3)
+    assert [r.pareto for r in rows] == [False, True]
+    assert rows[0].beaten_by == ["cutoff 100 Hz"]
+
+
 def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
     spread by 15 %: neither beats the other; one faster beyond the spread does."""
