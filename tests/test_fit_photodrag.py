@@ -104,6 +104,34 @@ def test_fit_window_shorter_than_two_lowpass_periods_is_left_out(fps):
             assert f"need {int(np.ceil(2.0 / (500.0 / fps)))} (2 periods" in r.reason
 
 
+def test_short_windows_of_several_runs_are_fitted_together():
+    """Windows shorter than one fit needs (3 ms of 4) are left out one by one, but two or
+    more together are one more member of the group's mean; one alone is not. Exact
+    forces of two drags: the pooled slope lies between them, and the mean counts the
+    long run and the pool once each."""
+    fps, h_long, h_short = 40000.0, 0.4, 0.6
+
+    def run(window_s, h):
+        t = np.arange(int(round(0.02 * fps))) / fps
+        vz = np.where(t < window_s, 3.0 + 10.0 * t, 2.0)
+        z = 0.05 + np.cumsum(vz) / fps
+        return photo_drag_run(t, z, vz, f_z_N=h * vz ** 2, has_tip=False)
+
+    long_run, short = run(6.0e-3, h_long), [run(3.0e-3, h_short) for _ in range(3)]
+    assert long_run.reason == "" and all(r.reason and r.pool for r in short)
+    g = photo_drag_group([long_run] + short)
+    assert (g.n_runs, g.n_pooled) == (1, 3)
+    pooled = slope_through_origin(np.concatenate([r.pool["side"][0] for r in short]),
+                                  np.concatenate([r.pool["side"][1] for r in short]))[0]
+    assert pooled == pytest.approx(h_short, rel=0.05)
+    assert g.h_side_kg_m == pytest.approx(0.5 * (long_run.h_side_kg_m + pooled), rel=1e-9)
+    g = photo_drag_group([long_run, short[0]])
+    assert (g.n_runs, g.n_pooled) == (1, 0)
+    assert g.h_side_kg_m == pytest.approx(long_run.h_side_kg_m, rel=1e-9)
+    tiny = run(0.1e-3, h_short)                      # 4 samples: fewer than min_points
+    assert tiny.pool is None
+
+
 def test_lowpass_and_slope():
     t = np.arange(4000) / 40000.0
     slow = np.sin(2 * np.pi * 20 * t)

@@ -639,6 +639,10 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
             reasons = sorted(set(unmeasured.values()))
             res.messages.append(f"photoelastic drag not measured for {len(unmeasured)} of "
                                 f"{len(photo_runs)} run(s): " + "; ".join(reasons))
+        if res.photo.n_pooled:
+            res.messages.append(
+                f"photoelastic drag: the short windows of {res.photo.n_pooled} run(s) fitted "
+                "together, one more member of the group's mean")
         sizes = []
         for run in g.runs:
             if "cluster_size" in run.columns:

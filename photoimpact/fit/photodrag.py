@@ -106,6 +106,11 @@ class PhotoDragRun:
         Fastest speed in the tip's window [m/s].
     reason : str
         Why nothing was measured (empty when measured).
+    pool : dict or None
+        For a window too short for a fit of its own but of at least ``min_points``
+        samples: its regressors and forces (``side``, ``tip``, ``total``: ``(x, y)``
+        arrays or None) and the window length one fit needs (``need``), for
+        :func:`photo_drag_group` to pool with the group's other short windows.
     """
 
     h_total_kg_m: float = math.nan
@@ -121,6 +126,7 @@ class PhotoDragRun:
     tip_n_out_of_range_cut: int = 0
     tip_max_speed_m_s: float = math.nan
     reason: str = ""
+    pool: dict | None = None
 
 
 @dataclass
@@ -135,6 +141,9 @@ class PhotoDragGroup:
         Standard errors of the means (spread / sqrt(n); the fit's own error for one run).
     n_runs : int
         Trajectories measured.
+    n_pooled : int
+        Trajectories whose windows were too short for a fit of their own and were
+        fitted together, as one more member of the means (0: none).
     """
 
     h_total_kg_m: float = math.nan
@@ -144,6 +153,7 @@ class PhotoDragGroup:
     h_side_err_kg_m: float = math.nan
     h_tip_err_kg_m: float = math.nan
     n_runs: int = 0
+    n_pooled: int = 0
 
 
 def lowpass(t_s: np.ndarray, y: np.ndarray, cutoff_hz: float,
@@ -377,16 +387,9 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     # (the duration in samples, rounded up; 1e-9 keeps a whole number of samples whole)
     need = max(int(min_points), int(math.ceil(min_window_periods / (lowpass_hz * dt) - 1e-9))
                if dt > 0 and lowpass_hz > 0 else 0)
-    if n < need:
-        because = (f"; {main_cut} of the {n_fast} fast samples left out, their forces above "
-                   "the calibrated G2 range" if main_cut else "")
-        return PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut, reason=(
-            f"only {n} samples faster than {min_speed_m_s:g} m/s deep enough "
-            f"(z > {z_min_m:.3g} m), need {need} ({min_window_periods:g} periods of the "
-            f"{lowpass_hz:g} Hz low-pass, at least {min_points}){because}"))
-    out = PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut,
-                       max_speed_m_s=float(vz[main_w].max()))
-    if side is not None:
+    tip_measured = tip is not None and has_tip
+    parts = {"side": None, "tip": None, "total": None}
+    if side is not None and int(w_side.sum()):
         v2 = vz[w_side] ** 2
         rel = np.ones_like(v2)
         if side_model is not None and (immersion_m is not None or (
@@ -395,7 +398,23 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
                   is not None else np.zeros(len(v2)))
             rel = side_model.relative_side_drag(
                 th, None if immersion_m is None else np.asarray(immersion_m, float)[w_side])
-        out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(v2 * rel, side[w_side])
+        parts["side"] = (v2 * rel, side[w_side])
+    if tip_measured and int(w_tip.sum()):
+        parts["tip"] = (vz[w_tip] ** 2, tip[w_tip])
+    if not (side is not None and tip is not None) and total is not None and n:
+        parts["total"] = (vz[main_w] ** 2, total[main_w])
+    if n < need:
+        because = (f"; {main_cut} of the {n_fast} fast samples left out, their forces above "
+                   "the calibrated G2 range" if main_cut else "")
+        pool = dict(parts, need=need) if n >= int(min_points) else None
+        return PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut, pool=pool, reason=(
+            f"only {n} samples faster than {min_speed_m_s:g} m/s deep enough "
+            f"(z > {z_min_m:.3g} m), need {need} ({min_window_periods:g} periods of the "
+            f"{lowpass_hz:g} Hz low-pass, at least {min_points}){because}"))
+    out = PhotoDragRun(n_points=n, n_out_of_range_cut=main_cut,
+                       max_speed_m_s=float(vz[main_w].max()))
+    if parts["side"] is not None:
+        out.h_side_kg_m, out.h_side_err_kg_m = slope_through_origin(*parts["side"])
     if tip is not None:
         if not has_tip:
             out.h_tip_kg_m, out.h_tip_err_kg_m = 0.0, 0.0
@@ -403,15 +422,13 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
             out.tip_n_points, out.tip_n_out_of_range_cut = int(w_tip.sum()), cut_tip
             if out.tip_n_points >= need:
                 out.tip_max_speed_m_s = float(vz[w_tip].max())
-                out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(vz[w_tip] ** 2,
-                                                                          tip[w_tip])
+                out.h_tip_kg_m, out.h_tip_err_kg_m = slope_through_origin(*parts["tip"])
     if side is not None and tip is not None:
         # the whole nose of the upright intruder: the two parts' sum
         out.h_total_kg_m = out.h_side_kg_m + out.h_tip_kg_m
         out.h_total_err_kg_m = math.hypot(out.h_side_err_kg_m, out.h_tip_err_kg_m)
-    elif total is not None:
-        out.h_total_kg_m, out.h_total_err_kg_m = slope_through_origin(vz[main_w] ** 2,
-                                                                      total[main_w])
+    elif parts["total"] is not None:
+        out.h_total_kg_m, out.h_total_err_kg_m = slope_through_origin(*parts["total"])
     return out
 
 
@@ -473,14 +490,59 @@ def _mean_err(values: list[float], errors: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
 
 
+def pooled_run(runs: list[PhotoDragRun]) -> PhotoDragRun | None:
+    """One fit through the origin of the short windows of several trajectories together.
+
+    A window shorter than :data:`DEFAULT_PHOTO_MIN_WINDOW_PERIODS` holds too few
+    independent values of the fluctuating force for a slope of its own, but windows of
+    different impacts are independent: together, as long as one fit needs, they are one
+    more member of the group's mean. On the paper-scale study's flat nose the group's
+    window (2.5-2.75 m/s, where its forces stay in the calibrated range, below the h0
+    plateau's start) leaves 96-149 samples to each run against the 160 one fit needs, and
+    its sides' drag came from one or three runs as that start moved by one bin.
+
+    Returns
+    -------
+    PhotoDragRun or None
+        None unless at least two trajectories pooled reach the window one fit needs.
+    """
+    short = [r for r in runs if r.reason and r.pool]
+    if len(short) < 2:
+        return None
+    need = max(r.pool["need"] for r in short)
+
+    def fit(part):
+        xs = [r.pool[part] for r in short if r.pool.get(part) is not None]
+        if len(xs) < 2 or sum(len(x) for x, _ in xs) < need:
+            return math.nan, math.nan
+        return slope_through_origin(np.concatenate([x for x, _ in xs]),
+                                    np.concatenate([y for _, y in xs]))
+
+    out = PhotoDragRun(n_points=sum(r.n_points for r in short))
+    out.h_side_kg_m, out.h_side_err_kg_m = fit("side")
+    out.h_tip_kg_m, out.h_tip_err_kg_m = fit("tip")
+    if math.isfinite(out.h_side_kg_m) and math.isfinite(out.h_tip_kg_m):
+        out.h_total_kg_m = out.h_side_kg_m + out.h_tip_kg_m
+        out.h_total_err_kg_m = math.hypot(out.h_side_err_kg_m, out.h_tip_err_kg_m)
+    else:
+        out.h_total_kg_m, out.h_total_err_kg_m = fit("total")
+    if not any(math.isfinite(v) for v in (out.h_side_kg_m, out.h_tip_kg_m, out.h_total_kg_m)):
+        return None
+    return out
+
+
 def photo_drag_group(runs: list[PhotoDragRun]) -> PhotoDragGroup:
-    """Average the per-trajectory coefficients of a group (plain mean, as the paper does)."""
+    """Average the per-trajectory coefficients of a group (plain mean, as the paper does),
+    the short windows' pooled fit (:func:`pooled_run`) counting as one more member."""
     measured = [r for r in runs if not r.reason]
-    g = PhotoDragGroup(n_runs=len(measured))
-    g.h_total_kg_m, g.h_total_err_kg_m = _mean_err([r.h_total_kg_m for r in measured],
-                                                   [r.h_total_err_kg_m for r in measured])
-    g.h_side_kg_m, g.h_side_err_kg_m = _mean_err([r.h_side_kg_m for r in measured],
-                                                 [r.h_side_err_kg_m for r in measured])
-    g.h_tip_kg_m, g.h_tip_err_kg_m = _mean_err([r.h_tip_kg_m for r in measured],
-                                               [r.h_tip_err_kg_m for r in measured])
+    pooled = pooled_run(runs)
+    members = measured + ([pooled] if pooled is not None else [])
+    g = PhotoDragGroup(n_runs=len(measured), n_pooled=(
+        sum(1 for r in runs if r.reason and r.pool) if pooled is not None else 0))
+    g.h_total_kg_m, g.h_total_err_kg_m = _mean_err([r.h_total_kg_m for r in members],
+                                                   [r.h_total_err_kg_m for r in members])
+    g.h_side_kg_m, g.h_side_err_kg_m = _mean_err([r.h_side_kg_m for r in members],
+                                                 [r.h_side_err_kg_m for r in members])
+    g.h_tip_kg_m, g.h_tip_err_kg_m = _mean_err([r.h_tip_kg_m for r in members],
+                                               [r.h_tip_err_kg_m for r in members])
     return g
