@@ -19,8 +19,9 @@ What one run does
    and the peak resident memory (the process's own and its workers' largest).
    The sweep is passed ``rounds`` times, every other pass backwards (a machine
    whose speed drifts through the sweep then favours neither end of it), and the
-   floor is timed again just before and just after the default in every pass; each
-   setting and the floor keep their fastest. The ratio to the floor is printed twice:
+   read-only floor is timed just before every setting (its yardstick: the setting's
+   *floor time* is the median over the passes of its time over that floor) and just
+   after the default too; each setting and the floor keep their fastest. The ratio to the floor is printed twice:
    the fastest default over the fastest floor, and paired, each pass's default over
    the mean of the two floor passes around it (the median over the passes): this
    machine's speed drifts by tens of per cent within minutes, and a pair is timed at
@@ -49,9 +50,9 @@ What one run does
    so interpolating even lowers the per-frame error), while in a real bed "the force
    is spatio-temporally highly fluctuating due to intermittent emission of acoustic
    energy" along the chains (Clark, Petersen & Behringer, Sec. I). A setting beats
-   another only by more than the run's resolution: times within the *timing
-   resolution* (:func:`timing_resolution`: the median spread of each setting's
-   passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
+   another only by more than the run's resolution: floor times (the drift moves the
+   floor with the setting) within the *timing resolution* (:func:`timing_resolution`:
+   the median spread of each setting's passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
    targets count as equal (h0 and lambda+ within the fit's own standard error, when
    larger: :func:`error_resolution`). A machine whose speed drifts by tens of per cent through a sweep
    otherwise puts a setting doing the same work as another on or off the front by
@@ -343,15 +344,27 @@ def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndar
 def timing_resolution(rows) -> float:
     """Relative resolution of the table's times: the median over the settings timed in
     more than one pass of the spread of their passes, ``(slowest - fastest) /
-    fastest`` (0 when no setting was timed twice: the plain front).
+    fastest`` (0 when no setting was timed twice: the plain front), of their times over
+    the read-only floor timed just before each (:meth:`Row.floor_time`) when every row
+    has them, else of their wall times.
 
     The same setting timed in two passes of a sweep differs by the machine's drift
     and the other load on it; a setting that is faster than another by less than
-    that is not measurably faster.
+    that is not measurably faster. The drift moves the floor with it: on this
+    machine four passes of the default took 0.163-0.216 s per 1,000 frames (33 %
+    apart) but 3.09-3.23 floors (4.5 %), and `probes 240` 0.181-0.242 s but
+    3.32-3.68 floors, 9 % above the default's.
     """
-    spreads = [(max(r.walls) - min(r.walls)) / min(r.walls) for r in rows
-               if not r.error and len(r.walls) > 1 and min(r.walls) > 0]
+    times = [r.floor_ratios if _by_floor(rows) else r.walls for r in rows if not r.error]
+    spreads = [(max(w) - min(w)) / min(w) for w in times if len(w) > 1 and min(w) > 0]
     return float(np.median(spreads)) if spreads else 0.0
+
+
+def _by_floor(rows) -> bool:
+    """Whether the front compares the rows' floor-relative times (:meth:`Row.floor_time`):
+    when every row that ran was timed against the floor."""
+    ok = [r for r in rows if not r.error]
+    return bool(ok) and all(np.isfinite(r.floor_time()) for r in ok)
 
 
 def _front_keys(rows) -> list[str]:
@@ -395,7 +408,8 @@ def mark_front(rows, time_tol: float = 0.0) -> None:
     as equal; subsampled rows are never on it. ``beaten_by`` lists, for each row, the
     names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
-    times = [r.s_per_kframe() for r in every]
+    by_floor = _by_floor(every)
+    times = [r.floor_time() if by_floor else r.s_per_kframe() for r in every]
     beats = dominators(times, front_errors(every), time_tol, error_resolution(every))
     for r in rows:
         r.pareto = False
@@ -492,7 +506,7 @@ def _child_floor(job: dict) -> dict:
         read_all()
         best.append(time.perf_counter() - t)
     out = {"frames": n, "read_s": min(best)}
-    g2, how = load_pepe_gsquared()
+    g2, how = (None, "not timed") if job.get("read_only") else load_pepe_gsquared()
     out["pepe"] = how
     if g2 is not None:
         m = min(n, int(job.get("pepe_frames", n)))
@@ -576,12 +590,20 @@ class Row:
     pareto: bool = False
     error: str = ""
     walls: list = field(default_factory=list)       # wall s of each timing pass
+    #: each pass's s per 1,000 frames over the read-only floor timed just before it
+    floor_ratios: list = field(default_factory=list)
     beaten_by: list = field(default_factory=list)   # names of the rows that beat it
 
     @property
     def subsampled(self) -> bool:
         """Forces and cluster sizes measured on every n-th frame only (off the front)."""
         return int(self.settings.get("region_stride", 1)) > 1
+
+    def floor_time(self) -> float:
+        """Median over the passes of the time over the floor timed just before it (NaN
+        when not timed so)."""
+        r = [x for x in self.floor_ratios if np.isfinite(x)]
+        return float(np.median(r)) if r else float("nan")
 
     def s_per_kframe(self, stage: str | None = None) -> float:
         s = self.wall_s if stage is None else self.seconds.get(stage, float("nan"))
@@ -654,11 +676,13 @@ def _faster_floor(a: Floor, b: Floor) -> Floor:
     return Floor(read.frames, read.read_s, pepe.pepe, pepe.pepe_s, pepe.pepe_frames)
 
 
-def measure_floor(stack: Stack, pepe_frames: int | None = None) -> Floor:
-    """Step 2 of the module docstring, in a fresh process."""
+def measure_floor(stack: Stack, pepe_frames: int | None = None, *,
+                  read_only: bool = False) -> Floor:
+    """Step 2 of the module docstring, in a fresh process (``read_only``: the read pass
+    alone, the yardstick timed before each setting)."""
     warm_page_cache(stack.frames)
     res = _child({"kind": "floor", "frames": str(stack.frames), "repeats": 3,
-                  "pepe_frames": pepe_frames or stack.n_frames()})
+                  "pepe_frames": pepe_frames or stack.n_frames(), "read_only": read_only})
     return Floor(res["frames"], res["read_s"], res["pepe"], res.get("pepe_s", float("nan")),
                  res.get("pepe_frames", 0))
 
@@ -667,7 +691,8 @@ COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
     f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cpu_s_per_kframe",
     "cold_s_per_kframe", "load_average", "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
     "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
-    "h0_sigma_pct", "lambda_err_pct", "lambda_sigma_pct", "combined_error", "pareto",
+    "h0_sigma_pct", "lambda_err_pct", "lambda_sigma_pct", "floor_time", "combined_error",
+    "pareto",
     "overrides", "error")
 
 
@@ -688,6 +713,7 @@ def row_record(row: Row) -> dict:
               "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct", "h0_sigma_pct",
               "lambda_err_pct", "lambda_sigma_pct"):
         rec[k] = row.errors.get(k, float("nan"))
+    rec["floor_time"] = row.floor_time()
     rec["combined_error"] = row.combined
     rec["pareto"] = bool(row.pareto)
     rec["overrides"] = json.dumps(row.settings, sort_keys=True)
@@ -772,7 +798,7 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
 
 def format_table(rows: list[Row], floor: Floor | None) -> str:
     """The table printed on the terminal."""
-    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'cpu':>5} {'bg':>5} {'pose':>5} {'kin':>5} "
+    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'x fl':>5} {'cpu':>5} {'bg':>5} {'pose':>5} {'kin':>5} "
             f"{'force':>5} {'clust':>5} {'RSS':>5} {'x px':>6} {'z px':>6} {'th deg':>6} "
             f"{'v0 %':>5} {'vz %':>5} {'az %':>5} {'Fz sl':>6} {'cl %':>5}")
     extra = any("h0_err_pct" in r.errors for r in rows)
@@ -789,7 +815,8 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
             continue
         e = r.errors
         line = (f"{r.name:<18} {f(r.s_per_kframe(), '6.3f')} "
-                f"{f(r.frames / r.wall_s, '6.0f')} {f(1000.0 * r.cpu_s / r.frames, '5.3f')} "
+                f"{f(r.frames / r.wall_s, '6.0f')} {f(r.floor_time(), '5.2f')} "
+                f"{f(1000.0 * r.cpu_s / r.frames, '5.3f')} "
                 + " ".join(f(r.s_per_kframe(s), "5.3f") for s in
                            ("background", "pose", "kinematics", "forces", "clusters"))
                 + f" {f(r.rss_mb, '5.0f')} {f(e.get('x_rms_px'), '6.4f')} "
@@ -802,7 +829,9 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
         line += f" {f(r.combined, '5.2f')}  {'*' if r.pareto else 's' if r.subsampled else ''}"
         lines.append(line)
     lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
-                 "from run.json, overlapping ones each counted); cpu: CPU seconds per 1,000 "
+                 "from run.json, overlapping ones each counted); x fl: the time over the "
+                 "read-only floor timed just before it (median of the passes; the front "
+                 "compares these); cpu: CPU seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front (*) of the settings that "
                  "measure every frame; s: forces on every n-th frame only, off the front")
@@ -926,9 +955,11 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     pairs = []                 # per pass: default s/kframe, floor just before and after it
     for name in chosen:
         say(f"  {name} ...")
+        yardstick = measure_floor(stacks[0], read_only=True)
         try:
             rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
                                     repeats=repeats))
+            rows[-1].floor_ratios = [rows[-1].s_per_kframe() / yardstick.read_s_per_kframe]
         except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
             say(f"    failed: {exc}")
             rows.append(Row(name, settings[name], error=str(exc)))
@@ -940,26 +971,27 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     for k in range(1, max(1, int(rounds))):
         say(f"  timing pass {k + 1} of {rounds} ...")
         # every other pass backwards, so that a machine that speeds up or slows down
-        # through the sweep favours no end of it; the floor again just before and just
-        # after the default, each keeping its fastest
+        # through the sweep favours no end of it; the read-only floor just before every
+        # setting (the yardstick of its floor_time), and just after the default too
         order = list(enumerate(chosen))
         if k % 2:
             order.reverse()
         for i, name in order:
             if rows[i].error:
                 continue
-            before = measure_floor(stacks[0]) if name == "default" else None
+            before = measure_floor(stacks[0], read_only=name != "default")
             try:
                 again = run_setting(name, settings[name], stacks, work, repeats=repeats)
             except (RuntimeError, OSError, ValueError) as exc:
                 say(f"    {name} failed: {exc}")
                 continue
             rows[i].walls.append(again.wall_s)
+            rows[i].floor_ratios.append(again.s_per_kframe() / before.read_s_per_kframe)
             if again.wall_s < rows[i].wall_s:
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
-            if before is not None:
+            if name == "default":
                 after = measure_floor(stacks[0])
                 pairs.append((again.s_per_kframe(), before.read_s_per_kframe,
                               after.read_s_per_kframe))
@@ -978,7 +1010,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                    error_resolution([r for r in rows if not r.subsampled]))
                if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
-        f"{max(1, int(rounds))} passes); the front counts times within it, and errors within "
+        f"{max(1, int(rounds))} passes, each timed against the read-only floor just before "
+        "it); the front counts times within it, and errors within "
         f"{COMBINED_ERROR_RESOLUTION:g} of their targets"
         + (f" ({', '.join(fit_res)} for the fit's columns: its median standard error)"
            if fit_res else "")

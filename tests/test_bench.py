@@ -102,6 +102,40 @@ def test_fit_columns_are_compared_within_the_fits_standard_error():
     assert rows[0].beaten_by == ["cutoff 100 Hz"]
 
 
+def test_front_times_are_taken_against_the_floor_timed_before_each_setting():
+    """Passes measured on this machine: the default 0.163-0.216 s per 1,000 frames but
+    3.09-3.23 floors, `probes 240` (more pose work, better x) 0.181-0.242 s but
+    3.32-3.68 floors. By wall time the drift (33 %) hides its cost and it beats the
+    default; by floor time it is 10 % slower, beyond the 8 % resolution, and does not."""
+    from photoimpact.bench import TARGETS, Row, combined_error, mark_front, timing_resolution
+
+    base = {k: 0.5 * v for k, v in TARGETS.items()}
+
+    def row(name, walls, ratios, errors):
+        r = Row(name, {}, frames=1000, wall_s=min(walls))
+        r.walls, r.floor_ratios = list(walls), list(ratios)
+        r.errors = dict(errors)
+        r.combined = combined_error(r.errors)
+        return r
+
+    def rows(with_floor):
+        return [row("default", [0.206, 0.163, 0.216], [3.16, 3.13, 3.23] if with_floor else [],
+                    base),
+                row("probes 240", [0.181, 0.190, 0.242], [3.37, 3.68, 3.43] if with_floor
+                    else [], dict(base, x_rms_px=0.03))]
+
+    by_wall = rows(False)
+    tol = timing_resolution(by_wall)
+    assert tol > 0.3
+    mark_front(by_wall, tol)
+    assert by_wall[0].beaten_by == ["probes 240"]
+    by_floor = rows(True)
+    tol = timing_resolution(by_floor)
+    assert 0.05 < tol < 0.1
+    mark_front(by_floor, tol)
+    assert [r.pareto for r in by_floor] == [True, True]
+
+
 def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
     spread by 15 %: neither beats the other; one faster beyond the spread does."""
