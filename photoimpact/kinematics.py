@@ -567,10 +567,11 @@ class _Sos:
 #: (0.13-0.28 px for a tracked error of 0.005-0.02 px; cutoffs 78-96 Hz instead of
 #: 170-200).
 PILOT_CUTOFF_HZ = 200.0
-#: Filter designs kept (:func:`_sos_design`): the first smoothing of the default
-#: cutoff's fixed point (every series of every trajectory starts with it), for a few
-#: frame rates.
-SOS_CACHE_SIZE = 16
+#: Filter designs kept (:func:`_sos_design`): the fixed point's first smoothing (every
+#: series of every trajectory starts with it) and a run's bank of local cutoffs, which the
+#: depth, x and theta share (:func:`_apply_local`, :func:`_ici_cutoffs`: up to nine
+#: cutoffs a run). Designing them took ~40 % of the derivatives' time, 1-2 ms a design.
+SOS_CACHE_SIZE = 64
 
 
 def _pilot_hz(fps: float) -> float:
@@ -586,13 +587,8 @@ def _sos_design(order: int, cutoff_hz: float, fps: float) -> _Sos:
 
 
 def _filter(order: int, cutoff_hz: float, fps: float) -> _Sos:
-    """The low-pass of :func:`_apply`: the fixed point's first smoothing (at
-    ``BAND_SMOOTH_FRACTION`` of the pilot, in every series) from the cache, any other
-    cutoff designed afresh (the fixed point's later ones are those of one series)."""
-    key = (int(order), float(cutoff_hz), float(fps))
-    if key[1] == BAND_SMOOTH_FRACTION * _pilot_hz(key[2]):
-        return _sos_design(*key)
-    return _Sos(*key)
+    """The low-pass of :func:`_apply`, from the cache of designs (:func:`_sos_design`)."""
+    return _sos_design(int(order), float(cutoff_hz), float(fps))
 
 
 @njit(cache=True, nogil=True)
