@@ -955,7 +955,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     pairs = []                 # per pass: default s/kframe, floor just before and after it
     for name in chosen:
         say(f"  {name} ...")
-        yardstick = measure_floor(stacks[0], read_only=True)
+        # (the first setting's yardstick is the floor just timed above)
+        yardstick = floor if not rows else measure_floor(stacks[0], read_only=True)
         try:
             rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
                                     repeats=repeats))
@@ -1005,9 +1006,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say(format_table(rows, floor))
     say("")
     say(format_floor(floor, default, pairs))
+    every = [r for r in rows if not r.subsampled]
     fit_res = [f"{k.removesuffix('_err_pct')} {res:.2f}" for k, res in
-               zip(_front_keys([r for r in rows if not r.subsampled]),
-                   error_resolution([r for r in rows if not r.subsampled]))
+               zip(_front_keys(every), error_resolution(every))
                if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
         f"{max(1, int(rounds))} passes, each timed against the read-only floor just before "

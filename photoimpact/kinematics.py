@@ -855,7 +855,7 @@ def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
         Local cutoffs [Hz], within ``[min_fraction, 1] * cutoff_hz`` (and not below
         :data:`MIN_CUTOFF_FRACTION` of the frame rate).
     """
-    from scipy.ndimage import maximum_filter1d, uniform_filter1d
+    from scipy.ndimage import maximum_filter1d
 
     n = len(d2)
     period = fps / cutoff_hz
@@ -873,10 +873,19 @@ def local_cutoffs(d2: np.ndarray, fps: float, cutoff_hz: float, runs,
     mag[_near_breaks(n, runs, half)] = peak
     scale = maximum_filter1d(mag, 2 * half + 1, mode="nearest")
     ratio = np.clip(scale / peak, floor ** (1.0 / LOCAL_SCALE_EXPONENT), 1.0)
-    octaves = LOCAL_SCALE_EXPONENT * np.log2(ratio)
+    return _smoothed_cutoffs(LOCAL_SCALE_EXPONENT * np.log2(ratio), cutoff_hz, period, floor)
+
+
+def _smoothed_cutoffs(octaves: np.ndarray, base_hz: float, period: float,
+                      floor: float) -> np.ndarray:
+    """Per-sample cutoffs [Hz] ``base_hz * 2**octaves``, the octaves averaged over
+    :data:`LOCAL_SMOOTH_PERIODS` base periods (``period`` samples each) and kept within
+    ``[floor, 1]`` of the base."""
+    from scipy.ndimage import uniform_filter1d
+
     width = max(1, int(round(LOCAL_SMOOTH_PERIODS * period)))
-    octaves = uniform_filter1d(octaves, width, mode="nearest")
-    return float(cutoff_hz) * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
+    octaves = uniform_filter1d(np.asarray(octaves, float), width, mode="nearest")
+    return float(base_hz) * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
 
 
 def _bank_cutoff(base_hz: float, k: int, fps: float) -> float:
@@ -919,7 +928,6 @@ def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoff
     base period of a break, where the knot's impact speed keeps the base), smoothed in
     octaves like :func:`local_cutoffs`; also returns the bank it filtered, for
     :func:`_apply_local` to reuse."""
-    from scipy.ndimage import uniform_filter1d
     n = len(y)
     floor = max(LOCAL_ICI_MIN_FRACTION, MIN_CUTOFF_FRACTION * fps / base_hz)
     k_max = int(math.floor(LOCAL_STEPS_PER_OCTAVE * math.log2(1.0 / floor) + 1e-9))
@@ -927,17 +935,13 @@ def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoff
         return cutoffs, None
     bank = {k: _apply(y, dt, fps, _bank_cutoff(base_hz, k, fps), runs, order,
                       knot_noise)[:3] for k in range(1, k_max + 1)}
-    sig = [derivative_noise(noise, base_hz, fps, 2, order)] + [
-        derivative_noise(noise, _bank_cutoff(base_hz, k, fps), fps, 2, order)
-        for k in range(1, k_max + 1)]
+    sig = [derivative_noise(noise, base_hz if k == 0 else _bank_cutoff(base_hz, k, fps), fps,
+                            2, order) for k in range(k_max + 1)]
     steps = ici_steps([d2] + [bank[k][2] for k in range(1, k_max + 1)], sig,
                       LOCAL_ICI_SIGMAS).astype(float)
     period = fps / base_hz
     steps[_near_breaks(n, runs, max(1, int(round(LOCAL_SCALE_WINDOW_PERIODS * period))))] = 0
-    octaves = -steps / LOCAL_STEPS_PER_OCTAVE
-    octaves = uniform_filter1d(octaves, max(1, int(round(LOCAL_SMOOTH_PERIODS * period))),
-                               mode="nearest")
-    ici = base_hz * 2.0 ** np.clip(octaves, math.log2(floor), 0.0)
+    ici = _smoothed_cutoffs(-steps / LOCAL_STEPS_PER_OCTAVE, base_hz, period, floor)
     return np.minimum(cutoffs, ici), bank
 
 

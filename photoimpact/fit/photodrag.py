@@ -387,7 +387,6 @@ def photo_drag_run(t_s, z_m, vz_m_s, *, f_z_N=None, f_tip_N=None, f_left_N=None,
     # (the duration in samples, rounded up; 1e-9 keeps a whole number of samples whole)
     need = max(int(min_points), int(math.ceil(min_window_periods / (lowpass_hz * dt) - 1e-9))
                if dt > 0 and lowpass_hz > 0 else 0)
-    tip_measured = tip is not None and has_tip
     parts = {"side": None, "tip": None, "total": None}
     if side is not None and int(w_side.sum()):
         v2 = vz[w_side] ** 2
@@ -490,6 +489,11 @@ def _mean_err(values: list[float], errors: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v)))
 
 
+def _short_windows(runs: list[PhotoDragRun]) -> list[PhotoDragRun]:
+    """The runs left out for a window too short of their own that can be pooled."""
+    return [r for r in runs if r.reason and r.pool]
+
+
 def pooled_run(runs: list[PhotoDragRun]) -> PhotoDragRun | None:
     """One fit through the origin of the short windows of several trajectories together.
 
@@ -506,7 +510,7 @@ def pooled_run(runs: list[PhotoDragRun]) -> PhotoDragRun | None:
     PhotoDragRun or None
         None unless at least two trajectories pooled reach the window one fit needs.
     """
-    short = [r for r in runs if r.reason and r.pool]
+    short = _short_windows(runs)
     if len(short) < 2:
         return None
     need = max(r.pool["need"] for r in short)
@@ -537,8 +541,8 @@ def photo_drag_group(runs: list[PhotoDragRun]) -> PhotoDragGroup:
     measured = [r for r in runs if not r.reason]
     pooled = pooled_run(runs)
     members = measured + ([pooled] if pooled is not None else [])
-    g = PhotoDragGroup(n_runs=len(measured), n_pooled=(
-        sum(1 for r in runs if r.reason and r.pool) if pooled is not None else 0))
+    g = PhotoDragGroup(n_runs=len(measured),
+                       n_pooled=len(_short_windows(runs)) if pooled is not None else 0)
     g.h_total_kg_m, g.h_total_err_kg_m = _mean_err([r.h_total_kg_m for r in members],
                                                    [r.h_total_err_kg_m for r in members])
     g.h_side_kg_m, g.h_side_err_kg_m = _mean_err([r.h_side_kg_m for r in members],
