@@ -328,6 +328,26 @@ def test_flat_bottom_entering_over_loaded_grains(tmp_path, repo_root):
     assert np.all(np.abs(er[entry]) <= 4.0 * track.sigma_r_px[entry])
 
 
+def test_flat_bottom_through_the_grain_layers(tmp_path, repo_root):
+    """A flat nose 3-50 px into the bed at the default study's camera (0.75 mm/px, ~7 px
+    a grain): beyond its bottom the bed changes within the blur at every grain edge,
+    and the packing is layered under the flat surface, so the bias of a model that
+    takes the scene as constant across the edge came back with every layer. The
+    static model's first-order term in the scene's slope takes it out: on the default
+    study's four flat-nose runs the depth error's RMS about its mean went from
+    0.020-0.023 to 0.013-0.014 px; this run must stay below 0.017 px."""
+    sc = scene_with_overrides(load_scene(repo_root / "pipelines" / "triangle_s0.toml"),
+                              fps=2.0e4, m_per_px=7.5e-4, surface_row=100.0)
+    run = _rendered_run(tmp_path, sc, 4.0, 2, height=420, width=176, duration_s=0.02,
+                        n_background=201)
+    _, er, _ = _errors(run["track"], run["truth"])
+    depth_px = run["truth"].z_m.to_numpy() / 7.5e-4
+    deep = (depth_px > 3.0) & (depth_px < 50.0)
+    assert deep.sum() > 100
+    spread = float(np.sqrt(np.nanmean((er[deep] - np.nanmean(er[deep])) ** 2)))
+    assert spread <= 0.017, spread
+
+
 # ---------------------------------------------------------------------------
 # poses chosen by the test, drawn by the synthetic renderer
 

@@ -26,9 +26,16 @@ intensity edges of the frame:
 3. **Against the unloaded scene.** In the bed, grains and gaps just outside the
    edge make ``b`` a poor guess of what lies right at the edge. A static scene
    ``B`` models the profile instead: ``p_j = a + (B_j - a) o(j - e)``, ``o`` a
-   blurred-step template; one Gauss-Newton step gives ``e``, weighted by
-   ``sum_j (B_j - a)^2 o'_j^2``, so a dark gap behind the edge counts little
-   instead of pulling it. It is used only where ``B`` matches the frame outside
+   blurred-step template of width ``sigma``, plus the scene's slope along the
+   profile to first order: a scene ``R`` that varies within the blur adds
+   ``sigma^2 B'_j o'(j - e)`` (for a linear ``R`` exactly, since ``int G(j - y)
+   (y - j) dy`` over the visible side is ``sigma^2 G(j - e)``), and inside the
+   edge ``B`` is extrapolated from the first sample beyond. Without that term a
+   grain's rim or a gap right beyond the edge biased it, and, under a flat surface
+   the packing is layered, so a flat bottom's depth erred by +-0.02-0.04 px with
+   every grain layer it passed. One Gauss-Newton step gives ``e``, weighted by
+   ``sum_j (R_j - a)^2 o'_j^2`` (``R_j`` the scene extrapolated to the edge), so a
+   dark gap behind the edge counts little instead of pulling it. It is used only where ``B`` matches the frame outside
    the edge, differs from the intruder inside it, and fits the profile within the
    noise (no loaded or moved grain). ``B`` is the tracker's own record of the scene
    around the bed surface where it has one (``_SceneRecord``: the mean of the
@@ -951,11 +958,38 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # what lies behind the intruder does not show through the blur: up
                     # to the trial edge the model takes the level of the first sample
                     # beyond: p_j = a + (B_j - a) o_j
+                    # (to first order in the scene's slope along the profile, B'_j: a
+                    # scene varying within the blur beyond the edge adds
+                    # sigma^2 B'_j o'_j, and the levels inside extrapolate B from the
+                    # first sample beyond)
+                    # (not across the bed surface line: a step that strong, ~1500
+                    # counts, is no slope, and the line model or the plain one above
+                    # handles it)
+                    s2 = EDGE_TEMPLATE_SIGMA_PX * EDGE_TEMPLATE_SIGMA_PX
+                    reach = half_width * abs(nz[i]) + LINE_LEVEL_OFFSET_PX
+                    if has_surface and abs(pz - surface_row) <= reach:
+                        s2 = 0.0
+                    j1 = half_width + 1
+                    sl1 = stat[j1 + 1] - stat[j1] if j1 + 1 < n_s else 0.0
+                    if not np.isfinite(sl1) or s2 == 0.0:
+                        sl1 = 0.0
                     for j in range(n_s):
-                        bj = stat[j] if j > half_width else stat[half_width + 1]
-                        cj = bj - a
-                        mod[j] = a + cj * tmpl[j]
-                        cd[j] = cj * dtmpl[j]
+                        oj = float(j - half_width)
+                        if j > half_width:
+                            if j == j1 or j + 1 >= n_s:
+                                slj = (stat[j] - stat[j - 1] if j + 1 >= n_s
+                                       else stat[j + 1] - stat[j])
+                            else:
+                                slj = 0.5 * (stat[j + 1] - stat[j - 1])
+                            if not np.isfinite(slj) or s2 == 0.0:
+                                slj = 0.0
+                            cj = stat[j] - a
+                            mod[j] = a + cj * tmpl[j] + s2 * slj * dtmpl[j]
+                            cd[j] = (cj - slj * oj) * dtmpl[j]
+                        else:
+                            cj = stat[j1] - a
+                            mod[j] = a + cj * tmpl[j] + sl1 * (s2 * dtmpl[j] + (oj - 1.0) * tmpl[j])
+                            cd[j] = (cj - sl1) * dtmpl[j]
                 info = 0.0
                 num = 0.0
                 for j in range(n_s):
