@@ -35,14 +35,15 @@ intensity edges of the frame:
    the packing is layered, so a flat bottom's depth erred by +-0.02-0.04 px with
    every grain layer it passed. One Gauss-Newton step gives ``e``, weighted by
    ``sum_j (R_j - a)^2 o'_j^2`` (``R_j`` the scene extrapolated to the edge), so a
-   dark gap behind the edge counts little instead of pulling it. It is used only where ``B`` matches the frame outside
-   the edge, differs from the intruder inside it, and fits the profile within the
-   noise (no loaded or moved grain). ``B`` is the tracker's own record of the scene
-   around the bed surface where it has one (``_SceneRecord``: the mean of the
-   frames tracked before contact, the pixels near the tracked outline left out),
-   else the :class:`~photoimpact.stages.flatten.Background`'s static scene (a
-   median of opening frames, which, when they run past the impact, still shows the
-   intruder just above and below the surface).
+   dark gap behind the edge counts little instead of pulling it. It is used only
+   where ``B`` matches the frame outside the edge, differs from the intruder inside
+   it, and fits the profile within the noise (no loaded or moved grain). ``B`` is
+   the tracker's own record of the scene around the bed surface where it has one
+   (``_SceneRecord``: the mean of the frames tracked before contact, the pixels
+   near the tracked outline left out), else the
+   :class:`~photoimpact.stages.flatten.Background`'s static scene (a median of
+   opening frames, which, when they run past the impact, still shows the intruder
+   just above and below the surface).
 4. **The bed surface line.** Where the line crosses a steep fine profile (a flat
    or gently sloping bottom near the surface), the scene is lit background on one
    side and bed on the other, a step far stronger than the intruder's edge against
@@ -988,7 +989,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                             cd[j] = (cj - slj * oj) * dtmpl[j]
                         else:
                             cj = stat[j1] - a
-                            mod[j] = a + cj * tmpl[j] + sl1 * (s2 * dtmpl[j] + (oj - 1.0) * tmpl[j])
+                            mod[j] = (a + cj * tmpl[j]
+                                      + sl1 * (s2 * dtmpl[j] + (oj - 1.0) * tmpl[j]))
                             cd[j] = (cj - sl1) * dtmpl[j]
                 info = 0.0
                 num = 0.0
