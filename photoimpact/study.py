@@ -279,6 +279,33 @@ MAIN_FIGURES = {
 }
 
 
+def kinematic_line(b0, tip) -> str:
+    """The report's line on B0 and the tip law from the groups' h0 alone.
+
+    Parameters
+    ----------
+    b0 : photoimpact.fit.B0Fit
+        B0 of ``h0 = B0 I + a (1 - e^(-b s))`` over every group with an h0
+        (:func:`photoimpact.fit.fit_h0_decomposition`).
+    tip : photoimpact.fit.TipFit or None
+        Its tip law (None without a tipped group).
+
+    Returns
+    -------
+    str
+        A Markdown list item.
+    """
+    text = (f"- cross-check from the trajectories alone, h0 = B0 I + a (1 − e^(−b s)) over every "
+            f"group with an h0 (no photoelastic input): B0 = {_num(b0.value, fmt='.3f')} ± "
+            f"{_num(b0.stderr, fmt='.3f')} kg/m²")
+    if tip is not None:
+        text += (f", a = {_num(tip.a, fmt='.3f')} ± {_num(tip.a_stderr, fmt='.3f')} kg/m, "
+                 f"b = {_num(tip.b, fmt='.2f')}" + (" (fixed)" if tip.b_fixed else ""))
+    return text + (". The B0 above takes the tipped triangles' sides from their photoelastic "
+                   "drag, as the paper does; with a few runs a nose it scatters with their "
+                   "collisions.")
+
+
 def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: float,
                  n_failed: int = 0) -> Path:
     """Write ``OUT/report.md``: what was run, the summary table, the model constants, figures."""
@@ -314,6 +341,8 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
                      f" ± {_num(tip.get('b_stderr'), fmt='.2f')} (paper: 0.2 and 2).")
     else:
         lines.append("- tip law: no group with a pointed tip.")
+    if report.result.kinematic is not None:
+        lines.append(kinematic_line(*report.result.kinematic))
     truth = _synthetic_truth(out, recipe)
     if truth:
         lines += ["", "## Synthetic ground truth (for validation; the pipeline never reads it)", "",

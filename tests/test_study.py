@@ -172,6 +172,29 @@ def test_study_photoelastic_drag_against_the_truths_chain_forces(tiny_study):
     assert "B0 by the fit's own route from the truth" in (out / "report.md").read_text()
 
 
+def test_report_line_gives_b0_from_the_trajectories_alone():
+    """Next to the paper's B0 (photoelastic sides for the tipped triangles) the report
+    gives the cross-check that needs no force reading, h0 = B0 I + a (1 - e^(-b s))
+    over the groups' h0: on exact h0 of a world with B0 = 9 and a = 0.3, b = 1.5 the
+    fit gives them back and the line prints the fit's own numbers."""
+    import math
+    from photoimpact.fit import fit_h0_decomposition
+    from photoimpact.study import kinematic_line
+    slopes = [0.0, 0.0, 0.5, 1.0, 1.5, 2.0, 3.0]
+    I_m = [0.0965, 0.0643, 0.0772, 0.04825, 0.0297, 0.0193, 0.00965]
+    has_tip = [False, False, True, True, True, True, True]
+    h0 = [9.0 * i + (0.3 * -math.expm1(-1.5 * s) if t else 0.0)
+          for i, s, t in zip(I_m, slopes, has_tip)]
+    b0, tip = fit_h0_decomposition(I_m, slopes, has_tip, h0, [1e-4 * h for h in h0])
+    assert b0.value == pytest.approx(9.0, rel=1e-6) and tip.a == pytest.approx(0.3, rel=1e-5)
+    assert tip.b == pytest.approx(1.5, rel=1e-4) and not tip.b_fixed
+    line = kinematic_line(b0, tip)
+    assert line.startswith("- cross-check from the trajectories alone")
+    assert f"B0 = {b0.value:.3f} ± {b0.stderr:.3f} kg/m²" in line and "B0 = 9.000" in line
+    assert "a = 0.300" in line and "b = 1.50" in line and "(fixed)" not in line
+    assert "a = " not in kinematic_line(b0, None)
+
+
 def test_study_reports_where_the_reading_and_f_of_z_fall_short(tiny_study):
     """The report's two diagnostics: the photoelastic reading by true force level
     (the calibrated middle reads near 1, the weakest sections low: the dead zone),
