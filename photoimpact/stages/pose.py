@@ -962,17 +962,19 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # (to first order in the scene's slope along the profile, B'_j: a
                     # scene varying within the blur beyond the edge adds
                     # sigma^2 B'_j o'_j, and the levels inside extrapolate B from the
-                    # first sample beyond)
-                    # (not across the bed surface line: a step that strong, ~1500
-                    # counts, is no slope, and the line model or the plain one above
-                    # handles it)
+                    # first sample beyond; not near the bed surface line, a ~1500-count
+                    # step that is no slope, and faded in over LINE_LEVEL_OFFSET_PX
+                    # beyond the profile's reach of it, so that a probe moving away
+                    # from the line changes smoothly)
                     s2 = EDGE_TEMPLATE_SIGMA_PX * EDGE_TEMPLATE_SIGMA_PX
-                    reach = half_width * abs(nz[i]) + LINE_LEVEL_OFFSET_PX
-                    if has_surface and abs(pz - surface_row) <= reach:
-                        s2 = 0.0
+                    fade = 1.0
+                    if has_surface:
+                        reach = half_width * abs(nz[i]) + LINE_LEVEL_OFFSET_PX
+                        fade = min(max((abs(pz - surface_row) - reach)
+                                       / LINE_LEVEL_OFFSET_PX, 0.0), 1.0)
                     j1 = half_width + 1
-                    sl1 = stat[j1 + 1] - stat[j1] if j1 + 1 < n_s else 0.0
-                    if not np.isfinite(sl1) or s2 == 0.0:
+                    sl1 = fade * (stat[j1 + 1] - stat[j1]) if j1 + 1 < n_s else 0.0
+                    if not np.isfinite(sl1):
                         sl1 = 0.0
                     for j in range(n_s):
                         oj = float(j - half_width)
@@ -982,7 +984,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                                        else stat[j + 1] - stat[j])
                             else:
                                 slj = 0.5 * (stat[j + 1] - stat[j - 1])
-                            if not np.isfinite(slj) or s2 == 0.0:
+                            slj *= fade
+                            if not np.isfinite(slj):
                                 slj = 0.0
                             cj = stat[j] - a
                             mod[j] = a + cj * tmpl[j] + s2 * slj * dtmpl[j]
