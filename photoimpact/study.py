@@ -295,12 +295,9 @@ def kinematic_line(b0, tip) -> str:
     str
         A Markdown list item.
     """
-    text = (f"- cross-check from the trajectories alone, h0 = B0 I + a (1 − e^(−b s)) over every "
-            f"group with an h0 (no photoelastic input): B0 = {_num(b0.value, fmt='.3f')} ± "
-            f"{_num(b0.stderr, fmt='.3f')} kg/m²")
-    if tip is not None:
-        text += (f", a = {_num(tip.a, fmt='.3f')} ± {_num(tip.a_stderr, fmt='.3f')} kg/m, "
-                 f"b = {_num(tip.b, fmt='.2f')}" + (" (fixed)" if tip.b_fixed else ""))
+    from .fit import kinematic_text
+    text = ("- cross-check from the trajectories alone, h0 = B0 I + a (1 − e^(−b s)) over "
+            "every group with an h0 (no photoelastic input): " + kinematic_text(b0, tip))
     return text + (". The B0 above takes the tipped triangles' sides from their photoelastic "
                    "drag, as the paper does; with a few runs a nose it scatters with their "
                    "collisions.")

@@ -41,8 +41,8 @@ from .photodrag import PhotoDragRun, photo_drag_group, photo_drag_run
 from .rotation import RotationFit, RotationParams, fit_rotation, lambda_error
 
 __all__ = ["run_fit", "FitReport", "fit_runs", "FitParams", "FitResult", "GroupResult",
-           "B0Fit", "TipFit", "fit_b0", "fit_tip_law", "fit_h0_decomposition", "ForceLaw",
-           "TrajectorySamples",
+           "B0Fit", "TipFit", "fit_b0", "fit_tip_law", "fit_h0_decomposition",
+           "kinematic_text", "ForceLaw", "TrajectorySamples",
            "fit_force_law", "linear_fit", "Run", "Group", "read_run", "load_runs", "group_runs",
            "PhotoDragRun", "photo_drag_run", "photo_drag_group", "RotationFit",
            "RotationParams", "fit_rotation", "lambda_error", "csv_text", "summary_text"]
@@ -131,14 +131,20 @@ def summary_text(result: FitResult, problems: list[str] = ()) -> str:
     else:
         lines.append("tip law: none (no group has a measured tip)")
     if result.kinematic is not None:
-        kb, kt = result.kinematic
-        text = (f"cross-check from h0 alone (h0 = B0 I + tip law): B0 = {_fmt(kb.value, '.4g')} "
-                f"± {_fmt(kb.stderr, '.2g')} kg/m^2")
-        if kt is not None:
-            text += (f", a = {_fmt(kt.a, '.3g')} ± {_fmt(kt.a_stderr, '.1g')} kg/m, "
-                     f"b = {_fmt(kt.b, '.3g')}" + (" (fixed)" if kt.b_fixed else ""))
-        lines.append(text)
+        lines.append("cross-check from h0 alone (h0 = B0 I + tip law): "
+                     + kinematic_text(*result.kinematic))
     return "\n".join(lines)
+
+
+def kinematic_text(b0: B0Fit, tip: TipFit | None) -> str:
+    """B0 and the tip law from the groups' h0 alone (:func:`fit_h0_decomposition`), as
+    ``B0 = ... ± ... kg/m², a = ... ± ... kg/m, b = ...`` (the tip law left out without a
+    tipped group)."""
+    text = f"B0 = {_fmt(b0.value, '.3f')} ± {_fmt(b0.stderr, '.3f')} kg/m²"
+    if tip is not None:
+        text += (f", a = {_fmt(tip.a, '.3f')} ± {_fmt(tip.a_stderr, '.3f')} kg/m, "
+                 f"b = {_fmt(tip.b, '.2f')}" + (" (fixed)" if tip.b_fixed else ""))
+    return text
 
 
 def log_text(result: FitResult, problems: list[str]) -> str:
