@@ -8,9 +8,13 @@ What one run does
    triangle at 3.55 and 3.0 m/s; ``quick`` renders small stacks (1 mm/px, 10 kHz,
    288 x 128 px) instead.
 2. **Floor.** In a fresh process, page cache warm: one pass that only reads every
-   frame (memory-mapped chunks of :func:`photoimpact.frames.open_frames`, every
-   byte loaded as uint64 words and summed: the physical floor of a job that must
-   see every frame), and the peer a lab would use today, pepe-granular's G2
+   frame, every byte loaded as uint64 words and summed (the physical floor of a job
+   that must see every frame), timed two ways and the faster kept: memory-mapped
+   chunks of :func:`photoimpact.frames.open_frames`, and positional reads
+   (:meth:`~photoimpact.frames.FrameStack.read_rows` of whole frames,
+   :data:`FLOOR_READ_FRAMES` at a time, into one buffer), which the pipeline uses
+   for the rows around the intruder and which on this machine cost less than mapping
+   the pages; and the peer a lab would use today, pepe-granular's G2
    (``gSquared``) on the same whole frames, as read.
 3. **Sweep.** For every setting of :data:`SWEEP` a fresh process runs
    :func:`photoimpact.process.process_stack` on each stack twice and reports the
@@ -94,6 +98,9 @@ FIT_STACKS = ((4.5, 11), (5.25, 12), (6.0, 13))
 #: Small stacks of ``quick``: the tests' camera (1 mm/px, 5 px per grain, 10 kHz).
 QUICK_CAMERA = dict(fps=10000.0, m_per_px=1.0e-3, surface_row=60.0)
 QUICK_SIZE_PX = (288, 128)
+#: Frames a positional read of the floor takes at a time: a buffer that stays in the
+#: caches (16 frames of 584 x 256 uint16 read 25-30 % faster than 128 on this machine).
+FLOOR_READ_FRAMES = 16
 #: Targets of the process issue (x, z: 0.1 px; theta: 0.05 deg; v0: 0.5 %; vz: 1 % of
 #: v0; az: 5 % of the peak; F_z slope: 5 %; cluster size: 15 %) and of the fit issue
 #: (h0 and lambda+ from the fit: 10 %); the combined error divides by these.
@@ -494,18 +501,31 @@ def _child_floor(job: dict) -> dict:
     n = len(stack)
     chunk = int(job.get("chunk", 256))
 
-    def read_all():
+    def mapped():
         total = 0
         for _, c in stack.chunks(chunk):
             total += int(c.reshape(len(c), -1).view(np.uint64).sum(dtype=np.uint64))
         return total
 
-    best = []
+    whole = slice(0, stack.shape[0])
+    buf = np.empty((FLOOR_READ_FRAMES,) + stack.shape, stack.dtype)
+
+    def positional():
+        total = 0
+        for i in range(0, n, FLOOR_READ_FRAMES):
+            c = stack.read_rows(i, min(n, i + FLOOR_READ_FRAMES), whole, buf)
+            total += int(c.reshape(len(c), -1).view(np.uint64).sum(dtype=np.uint64))
+        return total
+
+    best = {"memory-mapped": [], "positional reads": []}
     for _ in range(int(job.get("repeats", 3))):
-        t = time.perf_counter()
-        read_all()
-        best.append(time.perf_counter() - t)
-    out = {"frames": n, "read_s": min(best)}
+        for how, read_all in (("memory-mapped", mapped), ("positional reads", positional)):
+            t = time.perf_counter()
+            read_all()
+            best[how].append(time.perf_counter() - t)
+    how = min(best, key=lambda k: min(best[k]))
+    out = {"frames": n, "read_s": min(best[how]), "read_how": how,
+           "read_s_each": {k: min(v) for k, v in best.items()}}
     g2, how = (None, "not timed") if job.get("read_only") else load_pepe_gsquared()
     out["pepe"] = how
     if g2 is not None:
@@ -659,6 +679,9 @@ class Floor:
     pepe: str
     pepe_s: float = float("nan")
     pepe_frames: int = 0
+    #: how the fastest read went, and each way's fastest pass [s]
+    read_how: str = "memory-mapped"
+    read_s_each: dict = field(default_factory=dict)
 
     @property
     def read_s_per_kframe(self) -> float:
@@ -673,7 +696,10 @@ def _faster_floor(a: Floor, b: Floor) -> Floor:
     """The floor with each of its two timings the faster of ``a``'s and ``b``'s."""
     read = b if b.read_s_per_kframe < a.read_s_per_kframe else a
     pepe = b if b.pepe_s_per_kframe < a.pepe_s_per_kframe else a
-    return Floor(read.frames, read.read_s, pepe.pepe, pepe.pepe_s, pepe.pepe_frames)
+    each = {k: min(x for x in (a.read_s_each.get(k), b.read_s_each.get(k)) if x is not None)
+            for k in {*a.read_s_each, *b.read_s_each}}
+    return Floor(read.frames, read.read_s, pepe.pepe, pepe.pepe_s, pepe.pepe_frames,
+                 read.read_how, each)
 
 
 def measure_floor(stack: Stack, pepe_frames: int | None = None, *,
@@ -684,7 +710,8 @@ def measure_floor(stack: Stack, pepe_frames: int | None = None, *,
     res = _child({"kind": "floor", "frames": str(stack.frames), "repeats": 3,
                   "pepe_frames": pepe_frames or stack.n_frames(), "read_only": read_only})
     return Floor(res["frames"], res["read_s"], res["pepe"], res.get("pepe_s", float("nan")),
-                 res.get("pepe_frames", 0))
+                 res.get("pepe_frames", 0), res.get("read_how", "memory-mapped"),
+                 res.get("read_s_each", {}))
 
 
 COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
@@ -862,8 +889,11 @@ def paired_floor_ratios(pairs) -> list[float]:
 
 def format_floor(floor: Floor, default: Row | None, pairs=()) -> str:
     """The floor lines and our ratios to it (``pairs``: :func:`paired_floor_ratios`'s input)."""
+    each = "; ".join(f"{k} {1000.0 * v / floor.frames:.4f} s" for k, v in
+                     sorted(floor.read_s_each.items()))
     lines = [f"read-only floor: {floor.read_s_per_kframe:.4f} s per 1,000 frames "
-             f"({floor.frames / floor.read_s:.0f} frames/s; memory-mapped, every byte read)"]
+             f"({floor.frames / floor.read_s:.0f} frames/s; every byte read, the faster of "
+             f"two ways: {each or floor.read_how})"]
     if np.isfinite(floor.pepe_s_per_kframe):
         lines.append(f"pepe-granular G2 alone, whole frames: {floor.pepe_s_per_kframe:.4f} s per "
                      f"1,000 frames ({1000.0 / floor.pepe_s_per_kframe:.0f} frames/s; "

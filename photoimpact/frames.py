@@ -44,6 +44,16 @@ process's mapping (``madvise(MADV_DONTNEED)``; the data stay in the page cache)
 once the consumer asks for the next chunk, so the resident set stays flat
 however long the stack is.
 
+Rows only
+---------
+:meth:`FrameStack.read_rows` serves a caller that needs only some rows of each
+frame (the pose and force passes of ``photoimpact process``: the rows around the
+intruder): a memory-mapped stack reads them with one positional read (``pread``) a
+frame into the caller's buffer, and maps nothing. Mapping a page of the page cache
+costs more than copying it (the kernel's page-table and accounting work, then the
+release): on this 2-core machine, reading every byte of a 584 x 256 uint16 frame
+took 56-80 us memory-mapped and 28-42 us by positional reads.
+
 Errors
 ------
 Every problem with the input raises :class:`~photoimpact.errors.InputError`
@@ -214,6 +224,31 @@ class FrameStack:
             self._release(i, j)
             i = j
 
+    def read_rows(self, start: int, stop: int, rows: slice, out: np.ndarray) -> np.ndarray:
+        """Frames ``[start, stop)`` of which only the rows ``rows`` are needed.
+
+        Parameters
+        ----------
+        start, stop : int
+            Frame range.
+        rows : slice
+            The rows the caller will look at (step 1, within the frame).
+        out : ndarray, shape (>= stop - start, H, W)
+            A buffer in the stack's dtype that the frames may be read into; it is
+            reused from call to call.
+
+        Returns
+        -------
+        ndarray, shape (stop - start, H, W)
+            Rows ``rows`` of the frames; the other rows are whatever the stack found
+            cheapest to return (stale rows of ``out``, or the frames' own). A
+            memory-mapped stack reads the rows alone into ``out`` (one ``pread`` a
+            frame: no page of the file is mapped, so nothing needs releasing); the
+            other readers return whole frames.
+        """
+        self._check_open()
+        return self._read_range(start, stop)
+
     def close(self) -> None:
         """Release the file. Arrays handed out earlier stay valid."""
         self._closed = True
@@ -288,6 +323,7 @@ class _MappedStack(FrameStack):
             raise InputError(f"{file_path}: empty file")
         with open(file_path, "rb") as fh:
             self._mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        self._file = open(file_path, "rb", buffering=0)   # read_rows' positional reads
         # every view is built on this byte array, which holds a buffer export of the
         # map: the map cannot be closed under an array still in use
         self._bytes = np.frombuffer(self._mm, np.uint8)
@@ -317,6 +353,28 @@ class _MappedStack(FrameStack):
             return self._array[idx]
         return super()._read_indices(idx)
 
+    def read_rows(self, start, stop, rows, out):
+        self._check_open()
+        r0, r1, step = rows.indices(self.shape[0])
+        n = stop - start
+        if step != 1 or not hasattr(os, "preadv") or out.dtype != self.dtype \
+                or out.shape[1:] != self.shape or len(out) < n or not out.flags.c_contiguous:
+            return self._read_range(start, stop)
+        row_bytes = self.shape[1] * self.dtype.itemsize
+        view = memoryview(out.reshape(-1).view(np.uint8))
+        fd = self._file.fileno()
+        for k in range(n):
+            # mapping a page costs more than copying it (the kernel's page table and
+            # accounting work, ~0.5 us a 4 kB page here): a positional read of the rows
+            # alone copies only what is needed, and maps nothing
+            a = k * self._frame_bytes + r0 * row_bytes
+            want = (r1 - r0) * row_bytes
+            if os.preadv(fd, [view[a:a + want]], int(self._offsets[start + k])
+                         + r0 * row_bytes) != want:
+                raise InputError(f"{self._file_path}: frame {start + k} could not be read "
+                                 "(the file changed since it was opened)")
+        return out[:n]
+
     def _release(self, i, j):
         if not hasattr(mmap, "MADV_DONTNEED") or j <= i:
             return
@@ -330,6 +388,9 @@ class _MappedStack(FrameStack):
     def close(self):
         super().close()
         self._array = self._views = self._bytes = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
         try:
             self._mm.close()
         except BufferError:

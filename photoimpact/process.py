@@ -35,6 +35,18 @@ default: the stages' compiled kernels release the GIL): the pieces depend on
 the frames and ``segments`` only, never on ``workers`` or the backend, so a run on one core
 writes byte for byte what a run on two writes.
 
+Rows around the intruder
+------------------------
+Both passes read only the rows they can touch (:meth:`FrameStack.read_rows`, about
+half of a 584-row frame for the paper's s = 1.5 triangle): the pose pass those of
+the outline at the chunk's predicted poses (:meth:`PoseTracker.rows_needed
+<photoimpact.stages.pose.PoseTracker.rows_needed>`; whole frames for a chunk that
+starts with a search), and tracks the chunk again from whole frames should its
+poses leave them (:meth:`~photoimpact.stages.pose.PoseTracker.within_rows`); the
+force and cluster pass those of the chunk's regions (``_RegionMeasure.rows_needed``).
+What is read is what would be looked at, so the report is byte for byte that of
+whole frames (``tests/test_process.py::test_windows_of_rows_change_nothing``).
+
 ``run.json``
 ------------
 The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s``,
@@ -67,6 +79,7 @@ import math
 import os
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -104,6 +117,9 @@ DEPTH_OUTLIER_PX = 0.1
 DEPTH_OUTLIER_SIGMAS = 5.0
 #: Frames after the stop that still get the force and cluster stages (rest, for reference).
 AFTER_STOP_FRAMES = 0
+#: Rows read beyond a chunk's regions as its poses move them (``_RegionMeasure.rows_needed``)
+#: [px]: a shifted region's pixel centres fall up to a pixel beyond the shifted box.
+REGION_ROWS_SLACK_PX = 3.0
 #: Opening frames whose per-pixel median is the static scene (at most
 #: ``flatten.MAX_BACKGROUND_FRAMES``). The median of n frames has pi / (2 n) of one
 #: frame's noise variance (5 % for 32, which the G2 noise floor allows for); on the
@@ -432,6 +448,18 @@ def pose_costs(stack: FrameStack, background, appearance: str, area_px: float) -
     return 1.0 + POSE_COST_PER_VISIBLE * v
 
 
+_ROW_BUFFERS = threading.local()
+
+
+def _row_buffer(stack: FrameStack, n: int) -> np.ndarray:
+    """A buffer of at least ``n`` of the stack's frames for :meth:`FrameStack.read_rows`,
+    one per thread and kept: a fresh one would fault in (and zero) its pages again."""
+    buf = getattr(_ROW_BUFFERS, "buf", None)
+    if buf is None or len(buf) < n or buf.shape[1:] != stack.shape or buf.dtype != stack.dtype:
+        buf = _ROW_BUFFERS.buf = np.empty((n,) + stack.shape, stack.dtype)
+    return buf
+
+
 class _Reader:
     """The stack for one piece of work: the shared memory map, or a reader of its own.
 
@@ -702,9 +730,23 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
                                          scene.intruder.appearance, background, **params)
         parts = []
         with _Reader(stack, workers > 1) as st:
-            for s, arr in st.chunks(settings.chunk_frames, start=w, stop=e):
-                parts.append(tracker.update(arr, s))
-                tick(max(0, min(b, s + len(arr)) - max(a, s)))
+            for s in range(w, e, settings.chunk_frames):
+                k = min(settings.chunk_frames, e - s)
+                rows = tracker.rows_needed(s, s + k, st.shape)
+                part = None
+                if rows is not None:
+                    # only the rows around the predicted outline (FrameStack.read_rows);
+                    # a chunk that strays from them is tracked again from whole frames
+                    before = tracker.state()
+                    part = tracker.update(st.read_rows(s, s + k, rows, _row_buffer(st, k)), s)
+                    if not tracker.within_rows(part, rows, st.shape):
+                        tracker.restore(before)
+                        part = None
+                if part is None:
+                    for _, arr in st.chunks(k, start=s, stop=s + k):
+                        part = tracker.update(arr, s)
+                parts.append(part)
+                tick(max(0, min(b, s + k) - max(a, s)))
         return pose_stage.PoseTrack.concatenate(parts)
 
     costs = None
@@ -905,6 +947,48 @@ class _RegionMeasure:
             busy["clusters"] += time.perf_counter() - tb
         return out, oor, busy
 
+    def rows_needed(self, pose: np.ndarray, shape: tuple[int, int]) -> slice | None:
+        """Rows that the regions of a chunk's frames (poses (n, 3), NaN: not measured)
+        can touch, or None for whole frames.
+
+        The regions of the chunk's middle measured frame are placed
+        (:meth:`~photoimpact.regions.RegionTemplate.place`), and their rows widened by
+        how far the others' poses move them: the depth's range, the tilt's range times
+        the regions' farthest pixel from the centre of mass, and
+        :data:`REGION_ROWS_SLACK_PX` for where a shifted outline's pixel centres fall.
+        """
+        from .regions import union_window
+        ok = np.flatnonzero(np.isfinite(pose).all(axis=1))
+        if not len(ok):
+            return None
+        ref = pose[ok[len(ok) // 2]]
+        lo, hi, reach = math.inf, -math.inf, 0.0
+        # as measured: the force band keeps to the bed, the cluster zones do not
+        for tpl, names, halo, top in ((self.tpl_force, self.force_names, 1, self.surface_row),
+                                      (self.tpl_zone, ["edge", "cluster"], 0, None)):
+            if (tpl is self.tpl_force and not self.forces) or \
+                    (tpl is self.tpl_zone and not self.clusters):
+                continue
+            regs = tpl.place(*ref, shape, names, surface_row=top)
+            rows, cols = union_window(regs, shape, halo=halo)
+            if rows.stop <= rows.start:
+                continue
+            lo, hi = min(lo, rows.start), max(hi, rows.stop)
+            corners = np.array([[rows.start, cols.start], [rows.start, cols.stop],
+                                [rows.stop, cols.start], [rows.stop, cols.stop]], float)
+            reach = max(reach, float(np.hypot(corners[:, 0] - ref[1],
+                                              corners[:, 1] - ref[0]).max()))
+        if not math.isfinite(lo):
+            return None
+        d_r = pose[ok, 1] - ref[1]
+        turn = float(np.abs(pose[ok, 2] - ref[2]).max()) * reach
+        r0 = int(math.floor(lo + d_r.min() - turn - REGION_ROWS_SLACK_PX))
+        r1 = int(math.ceil(hi + d_r.max() + turn + REGION_ROWS_SLACK_PX))
+        r0, r1 = max(r0, 0), min(r1, int(shape[0]))
+        if r1 <= r0 or r1 - r0 > pose_stage.WINDOW_MAX_FRACTION * shape[0]:
+            return None
+        return slice(r0, r1)
+
     def _forces_of(self, frame: np.ndarray, pose) -> dict:
         from .regions import union_window
         regions = self.tpl_force.place(*pose, frame.shape, self.force_names,
@@ -1002,8 +1086,13 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     def piece(rng, tick):
         a, b = rng
         with _Reader(stack, workers > 1) as st:
-            for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, then released
-                res = meas.chunk(frames, pose[a:b])
+            rows = meas.rows_needed(pose[a:b], st.shape)
+            if rows is not None:
+                # the rows of the chunk's regions alone (FrameStack.read_rows)
+                res = meas.chunk(st.read_rows(a, b, rows, _row_buffer(st, b - a)), pose[a:b])
+            else:
+                for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, released
+                    res = meas.chunk(frames, pose[a:b])
         if text_idx is not None:    # its text too, beside the other worker's compiled pass
             res = res + (join_columns({j: res[0][j] for j in text_idx}),)
         tick(b - a)

@@ -298,6 +298,22 @@ def test_indexing(any_stack):
         stack[[0, 13]]
 
 
+def test_read_rows_gives_the_rows_asked_for(any_stack):
+    """A memory-mapped stack reads the rows alone into the buffer; the others return
+    whole frames."""
+    stack, data = any_stack
+    buf = np.full((8, H, W), 7, stack.dtype)
+    got = stack.read_rows(3, 9, slice(2, 5), buf)
+    assert got.shape == (6, H, W)
+    np.testing.assert_array_equal(got[:, 2:5], data[3:9, 2:5])
+    if stack.backend == "memmap":
+        assert np.shares_memory(got, buf)
+        assert (got[:, :2] == 7).all() and (got[:, 5:] == 7).all()   # nothing else read
+        assert (buf[6:] == 7).all()
+    else:
+        np.testing.assert_array_equal(got, data[3:9])
+
+
 def test_pickle_reopens_by_path(any_stack):
     stack, data = any_stack
     again = pickle.loads(pickle.dumps(stack))

@@ -277,6 +277,38 @@ def test_output_folder_that_cannot_be_written(stacks, tmp_path, capsys):
                        out), out, where=str(blocker))
 
 
+def test_windows_of_rows_change_nothing(stacks, tmp_path, monkeypatch):
+    """Frames read as windows of rows around the intruder (``FrameStack.read_rows``) give
+    the report of whole frames byte for byte, and so does a chunk tracked again from whole
+    frames after its poses left the window."""
+    from photoimpact import frames as frames_mod
+    from photoimpact import process as process_mod
+    from photoimpact.stages import pose as pose_stage
+
+    windows = []
+    read_rows = frames_mod._MappedStack.read_rows
+
+    def counted(self, start, stop, rows, out):
+        windows.append(rows.stop - rows.start)
+        return read_rows(self, start, stop, rows, out)
+
+    monkeypatch.setattr(frames_mod._MappedStack, "read_rows", counted)
+    a = stacks["triangle"]
+    assert _process(a, tmp_path / "windows") == 0
+    # both passes read windows, and a window leaves out a good part of the frame
+    assert len(windows) >= 4 and max(windows) < 0.8 * HEIGHT_PX
+    monkeypatch.setattr(pose_stage.PoseTracker, "within_rows", lambda *a: False)
+    assert _process(a, tmp_path / "strayed") == 0
+    monkeypatch.setattr(pose_stage.PoseTracker, "rows_needed", lambda *a: None)
+    monkeypatch.setattr(process_mod._RegionMeasure, "rows_needed", lambda *a: None)
+    n_windows = len(windows)
+    assert _process(a, tmp_path / "whole") == 0
+    assert len(windows) == n_windows
+    whole = (tmp_path / "whole" / "trajectory.csv").read_bytes()
+    assert (tmp_path / "windows" / "trajectory.csv").read_bytes() == whole
+    assert (tmp_path / "strayed" / "trajectory.csv").read_bytes() == whole
+
+
 def test_many_stacks_on_a_pool_match_the_serial_run(stacks, tmp_path):
     """Two stacks with two workers give byte-identical reports to one-by-one runs; a re-run
     skips both; a failing stack does not stop the other."""

@@ -106,6 +106,7 @@ Examples
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, fields
 from typing import Iterator
@@ -316,6 +317,19 @@ DEFAULT_MAX_ACCEL_M_S2 = 800.0
 MAX_PREDICTION_ERROR_PX = 1.5
 #: Frames of history used to extrapolate the pose.
 PREDICTION_HISTORY_FRAMES = 8
+#: A chunk that follows a tracked frame needs only the rows around the outline
+#: (:meth:`PoseTracker.rows_needed`): those the predicted outline covers, a capture
+#: profile's reach beyond them and this much more [px] (the prediction's linear
+#: extrapolation overshoots a decelerating intruder by ~8 px over 128 frames at
+#: ``DEFAULT_MAX_ACCEL_M_S2``, and an undershoot is bounded by the last tracked pose,
+#: which the window also covers) ...
+WINDOW_SLACK_PX = 12.0
+#: ... and the tracked poses must keep a capture profile's reach plus this much [px]
+#: inside it (:meth:`PoseTracker.within_rows`); a chunk that does not is tracked again
+#: from whole frames.
+WINDOW_CHECK_SLACK_PX = 4.0
+#: A window of more than this fraction of the frame's rows is read whole.
+WINDOW_MAX_FRACTION = 0.8
 #: Coarse detection works on frames downsampled so the intruder is about this wide [px].
 DETECT_WIDTH_PX = 40.0
 #: Least visible area, as a fraction of the intruder's, for a detection.
@@ -1986,6 +2000,79 @@ class PoseTracker:
 
     def _forget(self) -> None:
         self._hist_f, self._hist_p, self._hist_tf, self._run = [], [], [], 0
+
+    # ------------------------------------------------------- windows of rows
+    def _outline_rows(self, poses: np.ndarray) -> tuple[float, float]:
+        """Lowest and highest row of the outline over poses (k, 3), a profile's reach
+        included (the capture profile: ``capture_half_width_px`` plus the bilinear
+        sample's neighbour)."""
+        hull = self._fitter._hull if self._fitter is not None else self.probes.vertices
+        r = _rotate(hull, poses[:, 2])[..., 1] + poses[:, 1:2]
+        reach = float(self.p["capture_half_width_px"]) + 2.0
+        return float(r.min()) - reach, float(r.max()) + reach
+
+    def rows_needed(self, start: int, stop: int, shape: tuple[int, int]) -> slice | None:
+        """The rows the tracker will read in frames ``[start, stop)``, or None for all.
+
+        Only a chunk that continues a tracked run (its first frame follows the last
+        tracked one) is tracked from its prediction alone; its rows are those of the
+        outline at the predicted and the last tracked pose, a capture profile's reach
+        and :data:`WINDOW_SLACK_PX` around them, and, while the scene around the
+        surface is still being recorded, that band's rows. A chunk that starts with a
+        detection reads whole frames. Whether the window held is checked afterwards
+        (:meth:`within_rows`).
+        """
+        h = int(shape[0])
+        if not (self._hist_f and self._hist_f[-1] == start - 1) or stop <= start \
+                or not all(np.all(np.isfinite(p)) for p in self._hist_p[-1:]):
+            return None
+        pred = self._predict(np.arange(start, stop, dtype=float))
+        poses = np.concatenate([pred, np.asarray(self._hist_p[-1:], float)])
+        lo, hi = self._outline_rows(poses)
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            return None
+        r0 = int(math.floor(lo - WINDOW_SLACK_PX))
+        r1 = int(math.ceil(hi + WINDOW_SLACK_PX)) + 1
+        rec = self._scene
+        if rec is not None and not rec.frozen:
+            r0, r1 = min(r0, rec.row0), max(r1, rec.row1)
+        r0, r1 = max(r0, 0), min(r1, h)
+        if r1 <= r0 or r1 - r0 > WINDOW_MAX_FRACTION * h:
+            return None
+        return slice(r0, r1)
+
+    def within_rows(self, track: "PoseTrack", rows: slice, shape: tuple[int, int]) -> bool:
+        """Whether a chunk tracked from the rows ``rows`` alone kept to them: every
+        frame tracked (a lost frame is searched for over the whole frame) and the
+        outline, a capture profile's reach and :data:`WINDOW_CHECK_SLACK_PX` around
+        it, inside the rows (or the window reaching the frame's edge)."""
+        if len(track) == 0:
+            return True
+        if not track.visible.all():
+            return False
+        lo, hi = self._outline_rows(np.stack([track.u_px, track.r_px, track.theta_rad], 1))
+        return ((rows.start == 0 or lo - WINDOW_CHECK_SLACK_PX >= rows.start)
+                and (rows.stop == int(shape[0]) or hi + WINDOW_CHECK_SLACK_PX < rows.stop - 1))
+
+    def state(self) -> dict:
+        """What tracking a chunk changes, for :meth:`restore` (a chunk tracked again)."""
+        rec = self._scene
+        return {"hist": (list(self._hist_f), list(self._hist_p), list(self._hist_tf)),
+                "scalars": (self._run, self._miss, self._miss_age, self.next_frame,
+                            self._last_depth_frame, self._theta_was_held),
+                "scene": rec if rec is None or rec.frozen else copy.deepcopy(rec),
+                "fitter": self._fitter}
+
+    def restore(self, state: dict) -> None:
+        """Return to a :meth:`state`."""
+        self._hist_f, self._hist_p, self._hist_tf = (list(x) for x in state["hist"])
+        (self._run, self._miss, self._miss_age, self.next_frame, self._last_depth_frame,
+         self._theta_was_held) = state["scalars"]
+        self._fitter = state["fitter"]
+        rec = self._scene = state["scene"]
+        if rec is not None and self._fitter is not None and not rec.frozen:
+            self._scene = copy.deepcopy(rec)      # the state stays as it was
+            self._fitter.set_static(self._scene.static)
 
     def _predict(self, frames_idx: np.ndarray) -> np.ndarray:
         """Linear extrapolation of the last tracked frames (constant pose from one frame).
