@@ -74,6 +74,7 @@ the static scene was made), ``settings``,
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -448,16 +449,41 @@ def pose_costs(stack: FrameStack, background, appearance: str, area_px: float) -
     return 1.0 + POSE_COST_PER_VISIBLE * v
 
 
-_ROW_BUFFERS = threading.local()
+class _RowBuffers:
+    """Buffers for :meth:`FrameStack.read_rows`, kept from piece to piece and run to run.
+
+    A fresh buffer would have its pages faulted in (and zeroed) by the kernel again,
+    which costs about what mapping the frames does; the thread pools of the passes
+    are made anew for each pass, so the buffers are pooled, not kept per thread.
+    """
+
+    def __init__(self, keep: int):
+        self.keep = keep
+        self.free: list[np.ndarray] = []
+        self.lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def get(self, stack: FrameStack, n: int):
+        """A buffer of at least ``n`` of the stack's frames, for the ``with`` block."""
+        with self.lock:
+            fits = [b for b in self.free if len(b) >= n and b.shape[1:] == stack.shape
+                    and b.dtype == stack.dtype]
+            buf = min(fits, key=len) if fits else None
+            if buf is not None:
+                self.free.remove(buf)
+        if buf is None:
+            buf = np.empty((n,) + stack.shape, stack.dtype)
+        try:
+            yield buf
+        finally:
+            with self.lock:
+                self.free.append(buf)
+                del self.free[:-self.keep]
 
 
-def _row_buffer(stack: FrameStack, n: int) -> np.ndarray:
-    """A buffer of at least ``n`` of the stack's frames for :meth:`FrameStack.read_rows`,
-    one per thread and kept: a fresh one would fault in (and zero) its pages again."""
-    buf = getattr(_ROW_BUFFERS, "buf", None)
-    if buf is None or len(buf) < n or buf.shape[1:] != stack.shape or buf.dtype != stack.dtype:
-        buf = _ROW_BUFFERS.buf = np.empty((n,) + stack.shape, stack.dtype)
-    return buf
+#: Row buffers of the passes: one per worker in flight (two cores here; a third for the
+#: pose pass's trial of a tracker beside them).
+ROW_BUFFERS = _RowBuffers(keep=3)
 
 
 class _Reader:
@@ -738,7 +764,8 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
                     # only the rows around the predicted outline (FrameStack.read_rows);
                     # a chunk that strays from them is tracked again from whole frames
                     before = tracker.state()
-                    part = tracker.update(st.read_rows(s, s + k, rows, _row_buffer(st, k)), s)
+                    with ROW_BUFFERS.get(st, settings.chunk_frames) as buf:
+                        part = tracker.update(st.read_rows(s, s + k, rows, buf), s)
                     if not tracker.within_rows(part, rows, st.shape):
                         tracker.restore(before)
                         part = None
@@ -1089,7 +1116,8 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
             rows = meas.rows_needed(pose[a:b], st.shape)
             if rows is not None:
                 # the rows of the chunk's regions alone (FrameStack.read_rows)
-                res = meas.chunk(st.read_rows(a, b, rows, _row_buffer(st, b - a)), pose[a:b])
+                with ROW_BUFFERS.get(st, settings.chunk_frames) as buf:
+                    res = meas.chunk(st.read_rows(a, b, rows, buf), pose[a:b])
             else:
                 for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, released
                     res = meas.chunk(frames, pose[a:b])
