@@ -9,7 +9,11 @@ synthetic renderer: grains, lit background, intruder, noise) to a folder in
   frame through :func:`photoimpact.frames.open_frames` (memory-mapped chunks,
   each summed as uint64 words so that every byte is loaded and nothing is
   written; also with two threads, copied into a buffer, and the cost of the page
-  faults alone), a plain ``readinto`` of the file for comparison, and **page by
+  faults alone), the same by positional reads into one reused buffer
+  (:meth:`~photoimpact.frames.FrameStack.read_rows`, 16 and 128 frames at a time;
+  ``photoimpact bench`` takes the faster of these and the mapped pass as its
+  floor) and of half the rows only (the window the pose and force passes read), a
+  plain ``readinto`` of the file for comparison, and **page by
   page** (tifffile decoding every page of the same uncompressed file, and our
   reader on a deflate-compressed copy);
 * the resident memory before and after the memory-mapped pass (flat: chunks
@@ -155,6 +159,16 @@ def main() -> None:
         with ThreadPoolExecutor(2) as pool:
             list(pool.map(work, range(len(starts))))
 
+    def positional(block, rows):
+        def run():
+            for i in range(0, n, block):
+                c = stack.read_rows(i, min(n, i + block), rows, buf)
+                c[:, rows].reshape(len(c), -1).view(np.uint64).sum()
+        return run
+
+    every_row = slice(0, HEIGHT_PX)
+    half = slice(HEIGHT_PX // 4, HEIGHT_PX // 4 + HEIGHT_PX // 2)
+
     def plain_readinto():
         raw = memoryview(buf).cast("B")
         with open(plain, "rb", buffering=0) as fh:
@@ -181,7 +195,7 @@ def main() -> None:
 
     rss0 = rss_mb()
     results = [
-        ("memmap, every byte read (the floor)", best_rate(memmap_read, n, args.repeats)),
+        ("memmap, every byte read", best_rate(memmap_read, n, args.repeats)),
     ]
     rss1, peak1 = rss_mb(), peak_rss_mb()
     results += [
@@ -190,6 +204,12 @@ def main() -> None:
         ("memmap, every byte copied to a buffer", best_rate(memmap_copy, n, args.repeats)),
         ("memmap, page faults only (1 value / 4 kB)", best_rate(memmap_touch, n,
                                                                args.repeats)),
+        ("positional reads, every byte, 16 frames at a time",
+         best_rate(positional(16, every_row), n, args.repeats)),
+        ("positional reads, every byte, 128 frames at a time",
+         best_rate(positional(128, every_row), n, args.repeats)),
+        ("positional reads, half the rows, 128 frames at a time",
+         best_rate(positional(128, half), n, args.repeats)),
         ("plain readinto() of the file", best_rate(plain_readinto, n, args.repeats)),
         ("page by page: tifffile decodes each page (uncompressed)",
          best_rate(tifffile_pages(min(n, 2000)), min(n, 2000), args.repeats)),

@@ -121,6 +121,10 @@ AFTER_STOP_FRAMES = 0
 #: Rows read beyond a chunk's regions as its poses move them (``_RegionMeasure.rows_needed``)
 #: [px]: a shifted region's pixel centres fall up to a pixel beyond the shifted box.
 REGION_ROWS_SLACK_PX = 3.0
+#: Frames the force and cluster pass reads and measures at a time: its kernels took 45 us
+#: a frame on 16 frames held in the cache, 66 us on 128 (the paper's 584 x 256 frames),
+#: and a call costs ~50 us of set-up.
+REGION_READ_FRAMES = 16
 #: Opening frames whose per-pixel median is the static scene (at most
 #: ``flatten.MAX_BACKGROUND_FRAMES``). The median of n frames has pi / (2 n) of one
 #: frame's noise variance (5 % for 32, which the G2 noise floor allows for); on the
@@ -1115,9 +1119,16 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         with _Reader(stack, workers > 1) as st:
             rows = meas.rows_needed(pose[a:b], st.shape)
             if rows is not None:
-                # the rows of the chunk's regions alone (FrameStack.read_rows)
-                with ROW_BUFFERS.get(st, settings.chunk_frames) as buf:
-                    res = meas.chunk(st.read_rows(a, b, rows, buf), pose[a:b])
+                # the rows of the chunk's regions alone (FrameStack.read_rows), a few
+                # frames at a time so that they are still in the cache when measured
+                parts = []
+                with ROW_BUFFERS.get(st, REGION_READ_FRAMES) as buf:
+                    for j in range(a, b, REGION_READ_FRAMES):
+                        k = min(j + REGION_READ_FRAMES, b)
+                        parts.append(meas.chunk(st.read_rows(j, k, rows, buf), pose[j:k]))
+                res = (np.concatenate([p[0] for p in parts], axis=1),
+                       np.concatenate([p[1] for p in parts]),
+                       {key: sum(p[2][key] for p in parts) for key in parts[0][2]})
             else:
                 for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, released
                     res = meas.chunk(frames, pose[a:b])
