@@ -470,11 +470,9 @@ class _RowBuffers:
     def get(self, stack: FrameStack, n: int):
         """A buffer of at least ``n`` of the stack's frames, for the ``with`` block."""
         with self.lock:
-            fits = [b for b in self.free if len(b) >= n and b.shape[1:] == stack.shape
-                    and b.dtype == stack.dtype]
-            buf = min(fits, key=len) if fits else None
-            if buf is not None:
-                self.free.remove(buf)
+            fits = [i for i, b in enumerate(self.free) if len(b) >= n
+                    and b.shape[1:] == stack.shape and b.dtype == stack.dtype]
+            buf = self.free.pop(min(fits, key=lambda i: len(self.free[i]))) if fits else None
         if buf is None:
             buf = np.empty((n,) + stack.shape, stack.dtype)
         try:
