@@ -247,7 +247,9 @@ class FrameStack:
             other readers return whole frames.
         """
         self._check_open()
-        return self._read_range(start, stop)
+        frames = self._read_range(start, stop)
+        self._release(start, stop)       # (a packed 12-bit MRAW unpacks from a map)
+        return frames
 
     def close(self) -> None:
         """Release the file. Arrays handed out earlier stay valid."""
@@ -359,7 +361,7 @@ class _MappedStack(FrameStack):
         n = stop - start
         if step != 1 or not hasattr(os, "preadv") or out.dtype != self.dtype \
                 or out.shape[1:] != self.shape or len(out) < n or not out.flags.c_contiguous:
-            return self._read_range(start, stop)
+            return FrameStack.read_rows(self, start, stop, rows, out)
         row_bytes = self.shape[1] * self.dtype.itemsize
         view = memoryview(out.reshape(-1).view(np.uint8))
         fd = self._file.fileno()

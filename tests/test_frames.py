@@ -234,6 +234,12 @@ def test_packed_12bit_mraw_round_trip(tmp_path):
         np.testing.assert_array_equal(stack[4], data[4])
         got = np.concatenate([c for _, c in stack.chunks(3)])
         np.testing.assert_array_equal(got, data)
+        # rows asked for: whole frames, unpacked, and the packed map's pages released
+        released = []
+        stack._mapped._release = lambda i, j: released.append((i, j))
+        got = stack.read_rows(2, 7, slice(1, 4), np.empty((5, H, W), np.uint16))
+        np.testing.assert_array_equal(got, data[2:7])
+        assert released == [(2, 7)]
 
 
 # ---------------------------------------------------------------------------------------------
