@@ -985,6 +985,19 @@ class _RegionMeasure:
         how far the others' poses move them: the depth's range, the tilt's range times
         the regions' farthest pixel from the centre of mass, and
         :data:`REGION_ROWS_SLACK_PX` for where a shifted outline's pixel centres fall.
+
+        Parameters
+        ----------
+        pose : ndarray, shape (n, 3)
+            The chunk's poses (u, r [px], theta [rad]); NaN rows are not measured.
+        shape : tuple (H, W)
+            Frame shape.
+
+        Returns
+        -------
+        slice or None
+            The rows, or None when no frame is measured or the rows would be more than
+            :data:`~photoimpact.stages.pose.WINDOW_MAX_FRACTION` of the frame's.
         """
         from .regions import union_window
         ok = np.flatnonzero(np.isfinite(pose).all(axis=1))

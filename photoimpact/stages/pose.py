@@ -2021,6 +2021,19 @@ class PoseTracker:
         surface is still being recorded, that band's rows. A chunk that starts with a
         detection reads whole frames. Whether the window held is checked afterwards
         (:meth:`within_rows`).
+
+        Parameters
+        ----------
+        start, stop : int
+            The chunk's frames ``[start, stop)``.
+        shape : tuple (H, W)
+            Frame shape.
+
+        Returns
+        -------
+        slice or None
+            The rows (step 1, within the frame), or None when the chunk needs whole
+            frames or the rows would be more than :data:`WINDOW_MAX_FRACTION` of them.
         """
         h = int(shape[0])
         if not (self._hist_f and self._hist_f[-1] == start - 1) or stop <= start \
@@ -2045,7 +2058,23 @@ class PoseTracker:
         """Whether a chunk tracked from the rows ``rows`` alone kept to them: every
         frame tracked (a lost frame is searched for over the whole frame) and the
         outline, a capture profile's reach and :data:`WINDOW_CHECK_SLACK_PX` around
-        it, inside the rows (or the window reaching the frame's edge)."""
+        it, inside the rows (or the window reaching the frame's edge).
+
+        Parameters
+        ----------
+        track : PoseTrack
+            What :meth:`update` returned for the chunk.
+        rows : slice
+            The rows the chunk was read with (:meth:`rows_needed`).
+        shape : tuple (H, W)
+            Frame shape.
+
+        Returns
+        -------
+        bool
+            False when the chunk must be tracked again from whole frames (after
+            :meth:`restore` to the :meth:`state` before it).
+        """
         if len(track) == 0:
             return True
         if not track.visible.all():
