@@ -24,7 +24,8 @@ Formats
 - **Photron recording**: a ``.cihx``/``.cih`` header (parsed with pyMRAW) with
   its ``.mraw`` beside it. 8- and 16-bit MRAW are memory-mapped; packed 12-bit
   MRAW is unpacked chunk by chunk (pyMRAW's own reader unpacks the whole file
-  into memory at once, which a stack larger than memory cannot afford).
+  into memory at once, which a stack larger than memory cannot afford), or only
+  the rows a caller needs (:meth:`FrameStack.read_rows`).
 
 Full scale
 ----------
@@ -49,7 +50,8 @@ Rows only
 :meth:`FrameStack.read_rows` serves a caller that needs only some rows of each
 frame (the pose and force passes of ``photoimpact process``: the rows around the
 intruder): a memory-mapped stack reads them with one positional read (``pread``) a
-frame into the caller's buffer, and maps nothing. Mapping a page of the page cache
+frame into the caller's buffer, and maps nothing (a packed 12-bit MRAW reads the
+rows' packed bytes the same way and unpacks them into the buffer). Mapping a page of the page cache
 costs more than copying it (the kernel's page-table and accounting work, then the
 release): on this 2-core machine, reading every byte of a 584 x 256 uint16 frame
 took 56-80 us memory-mapped and 28-42 us by positional reads.
@@ -243,8 +245,9 @@ class FrameStack:
             Rows ``rows`` of the frames; the other rows are whatever the stack found
             cheapest to return (stale rows of ``out``, or the frames' own). A
             memory-mapped stack reads the rows alone into ``out`` (one ``pread`` a
-            frame: no page of the file is mapped, so nothing needs releasing); the
-            other readers return whole frames.
+            frame: no page of the file is mapped, so nothing needs releasing), and so
+            does a packed 12-bit MRAW (its rows unpacked into ``out``) when a row is a
+            whole number of bytes; the other readers return whole frames.
         """
         self._check_open()
         frames = self._read_range(start, stop)
@@ -492,6 +495,30 @@ class _Mraw12Stack(FrameStack):
 
     def _release(self, i, j):
         self._mapped._release(i, j)
+
+    def read_rows(self, start, stop, rows, out):
+        self._check_open()
+        r0, r1, step = rows.indices(self.shape[0])
+        n = stop - start
+        w = self.shape[1]
+        if step != 1 or w % 2 or r1 <= r0 or not hasattr(os, "preadv") or out.dtype != np.uint16 \
+                or out.shape[1:] != self.shape or len(out) < n or not out.flags.c_contiguous:
+            return FrameStack.read_rows(self, start, stop, rows, out)
+        # an even row is a whole number of 3-byte pairs: the rows' packed bytes are read
+        # alone (as _MappedStack.read_rows does) and unpacked into the buffer
+        row_bytes = w * 3 // 2
+        want = (r1 - r0) * row_bytes
+        packed = np.empty(n * want, np.uint8)
+        view = memoryview(packed)
+        fd = self._mapped._file.fileno()
+        for k in range(n):
+            if os.preadv(fd, [view[k * want:(k + 1) * want]],
+                         int(self._mapped._offsets[start + k]) + r0 * row_bytes) != want:
+                raise InputError(f"{self._mapped._file_path}: frame {start + k} could not be "
+                                 "read (the file changed since it was opened)")
+        packed.flags.writeable = False
+        out[:n, r0:r1] = _unpack_uint12(packed).reshape(n, r1 - r0, w)
+        return out[:n]
 
     def close(self):
         super().close()

@@ -234,10 +234,27 @@ def test_packed_12bit_mraw_round_trip(tmp_path):
         np.testing.assert_array_equal(stack[4], data[4])
         got = np.concatenate([c for _, c in stack.chunks(3)])
         np.testing.assert_array_equal(got, data)
-        # rows asked for: whole frames, unpacked, and the packed map's pages released
+        # rows asked for: those rows' packed bytes alone, unpacked into the buffer
+        buf = np.full((6, H, W), 7, np.uint16)
+        got = stack.read_rows(2, 7, slice(1, 4), buf)
+        assert got.shape == (5, H, W) and np.shares_memory(got, buf)
+        np.testing.assert_array_equal(got[:, 1:4], data[2:7, 1:4])
+        assert (got[:, :1] == 7).all() and (got[:, 4:] == 7).all() and (buf[5] == 7).all()
+
+
+def test_packed_12bit_mraw_of_odd_width_reads_whole_frames(tmp_path):
+    """A row of an odd width ends inside a 3-byte pair: rows asked for come as whole
+    frames, unpacked, and the packed map's pages are released."""
+    data = make_frames(np.uint16, h=H, w=W + 1, high=4095)
+    _, cih = pyMRAW.save_mraw(data, str(tmp_path / "rec.cih"), bit_depth=16)
+    text = open(cih).read().replace("Color Bit : 16", "Color Bit : 12")
+    open(cih, "w").write(text)
+    (tmp_path / "rec.mraw").write_bytes(_pack12(data))
+    with open_frames(cih) as stack:
+        assert stack.backend == "mraw12" and stack.shape == (H, W + 1)
         released = []
         stack._mapped._release = lambda i, j: released.append((i, j))
-        got = stack.read_rows(2, 7, slice(1, 4), np.empty((5, H, W), np.uint16))
+        got = stack.read_rows(2, 7, slice(1, 4), np.empty((5, H, W + 1), np.uint16))
         np.testing.assert_array_equal(got, data[2:7])
         assert released == [(2, 7)]
 
