@@ -483,9 +483,10 @@ class _RowBuffers:
                 del self.free[:-self.keep]
 
 
-#: Row buffers of the passes: one per worker in flight (two cores here; a third for the
-#: pose pass's trial of a tracker beside them).
-ROW_BUFFERS = _RowBuffers(keep=3)
+#: Row buffers of the passes, kept for as many workers as there are usable cores plus
+#: one (a chunk's buffer is ~38 MB for 128 of the paper's frames, resident as its rows
+#: are touched).
+ROW_BUFFERS = _RowBuffers(keep=default_workers() + 1)
 
 
 class _Reader:
