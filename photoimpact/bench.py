@@ -13,8 +13,8 @@ What one run does
    chunks of :func:`photoimpact.frames.open_frames`, and positional reads
    (:meth:`~photoimpact.frames.FrameStack.read_rows` of whole frames,
    :data:`FLOOR_READ_FRAMES` at a time, into one buffer), which the pipeline uses
-   for the rows around the intruder and which on this machine cost less than mapping
-   the pages; and the peer a lab would use today, pepe-granular's G2
+   for the rows around the intruder and which on this machine usually cost less than
+   mapping the pages; and the peer a lab would use today, pepe-granular's G2
    (``gSquared``) on the same whole frames, as read.
 3. **Sweep.** For every setting of :data:`SWEEP` a fresh process runs
    :func:`photoimpact.process.process_stack` on each stack twice and reports the
@@ -99,7 +99,7 @@ FIT_STACKS = ((4.5, 11), (5.25, 12), (6.0, 13))
 QUICK_CAMERA = dict(fps=10000.0, m_per_px=1.0e-3, surface_row=60.0)
 QUICK_SIZE_PX = (288, 128)
 #: Frames a positional read of the floor takes at a time: a buffer that stays in the
-#: caches (16 frames of 584 x 256 uint16 read 25-30 % faster than 128 on this machine).
+#: caches (16 frames of 584 x 256 uint16 read ~35 % faster than 128 on this machine).
 FLOOR_READ_FRAMES = 16
 #: Targets of the process issue (x, z: 0.1 px; theta: 0.05 deg; v0: 0.5 %; vz: 1 % of
 #: v0; az: 5 % of the peak; F_z slope: 5 %; cluster size: 15 %) and of the fit issue

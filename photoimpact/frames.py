@@ -51,10 +51,11 @@ Rows only
 frame (the pose and force passes of ``photoimpact process``: the rows around the
 intruder): a memory-mapped stack reads them with one positional read (``pread``) a
 frame into the caller's buffer, and maps nothing (a packed 12-bit MRAW reads the
-rows' packed bytes the same way and unpacks them into the buffer). Mapping a page of the page cache
-costs more than copying it (the kernel's page-table and accounting work, then the
-release): on this 2-core machine, reading every byte of a 584 x 256 uint16 frame
-took 56-80 us memory-mapped and 28-42 us by positional reads.
+rows' packed bytes the same way and unpacks them into the buffer). Mapping a page
+of the page cache costs about as much as copying it, often more (the kernel's
+page-table and accounting work, then the release): on this 2-core machine, reading
+every byte of a 584 x 256 uint16 frame took 55-80 us memory-mapped and 28-42 us by
+positional reads in most runs, 31.5 and 39.1 us in one.
 
 Errors
 ------
@@ -366,19 +367,24 @@ class _MappedStack(FrameStack):
                 or out.shape[1:] != self.shape or len(out) < n or not out.flags.c_contiguous:
             return FrameStack.read_rows(self, start, stop, rows, out)
         row_bytes = self.shape[1] * self.dtype.itemsize
-        view = memoryview(out.reshape(-1).view(np.uint8))
+        self._pread(start, stop, r0 * row_bytes, (r1 - r0) * row_bytes,
+                    memoryview(out.reshape(-1).view(np.uint8)), self._frame_bytes,
+                    r0 * row_bytes)
+        return out[:n]
+
+    def _pread(self, start: int, stop: int, skip: int, nbytes: int, dst: memoryview,
+               dst_stride: int, dst_skip: int = 0) -> None:
+        """Bytes ``[skip, skip + nbytes)`` of each frame ``[start, stop)`` into ``dst``
+        (frame k at ``k * dst_stride + dst_skip``), one positional read a frame: mapping
+        a page costs about as much as copying it, often more (the kernel's page-table and
+        accounting work, then the release), and this copies only what is asked for."""
         fd = self._file.fileno()
-        for k in range(n):
-            # mapping a page costs more than copying it (the kernel's page table and
-            # accounting work, ~0.5 us a 4 kB page here): a positional read of the rows
-            # alone copies only what is needed, and maps nothing
-            a = k * self._frame_bytes + r0 * row_bytes
-            want = (r1 - r0) * row_bytes
-            if os.preadv(fd, [view[a:a + want]], int(self._offsets[start + k])
-                         + r0 * row_bytes) != want:
+        for k in range(stop - start):
+            a = k * dst_stride + dst_skip
+            if os.preadv(fd, [dst[a:a + nbytes]],
+                         int(self._offsets[start + k]) + skip) != nbytes:
                 raise InputError(f"{self._file_path}: frame {start + k} could not be read "
                                  "(the file changed since it was opened)")
-        return out[:n]
 
     def _release(self, i, j):
         if not hasattr(mmap, "MADV_DONTNEED") or j <= i:
@@ -509,13 +515,7 @@ class _Mraw12Stack(FrameStack):
         row_bytes = w * 3 // 2
         want = (r1 - r0) * row_bytes
         packed = np.empty(n * want, np.uint8)
-        view = memoryview(packed)
-        fd = self._mapped._file.fileno()
-        for k in range(n):
-            if os.preadv(fd, [view[k * want:(k + 1) * want]],
-                         int(self._mapped._offsets[start + k]) + r0 * row_bytes) != want:
-                raise InputError(f"{self._mapped._file_path}: frame {start + k} could not be "
-                                 "read (the file changed since it was opened)")
+        self._mapped._pread(start, stop, r0 * row_bytes, want, memoryview(packed), want)
         packed.flags.writeable = False
         out[:n, r0:r1] = _unpack_uint12(packed).reshape(n, r1 - r0, w)
         return out[:n]

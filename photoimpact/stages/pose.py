@@ -2093,15 +2093,14 @@ class PoseTracker:
                 "fitter": self._fitter}
 
     def restore(self, state: dict) -> None:
-        """Return to a :meth:`state`."""
+        """Return to a :meth:`state` (once: the state's scene record is taken over)."""
         self._hist_f, self._hist_p, self._hist_tf = (list(x) for x in state["hist"])
         (self._run, self._miss, self._miss_age, self.next_frame, self._last_depth_frame,
          self._theta_was_held) = state["scalars"]
         self._fitter = state["fitter"]
         rec = self._scene = state["scene"]
         if rec is not None and self._fitter is not None and not rec.frozen:
-            self._scene = copy.deepcopy(rec)      # the state stays as it was
-            self._fitter.set_static(self._scene.static)
+            self._fitter.set_static(rec.static)
 
     def _predict(self, frames_idx: np.ndarray) -> np.ndarray:
         """Linear extrapolation of the last tracked frames (constant pose from one frame).
