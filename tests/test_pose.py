@@ -314,8 +314,12 @@ def test_flat_bottom_entering_over_loaded_grains(tmp_path, repo_root):
     two-level estimate next to a bright loaded grain used to weigh as its apparent
     contrast (up to ~15x a clean probe's), so that two such probes carried the depth
     0.77 px deep with a stated 0.013 px (the knot fit at impact then read vz 3.26 m/s
-    for 3.00). Capped at the unloaded scene's contrast, the depth stays within 0.2 px
-    (measured: 0.13 px) and within 4 of its stated errors (measured: 3.5)."""
+    for 3.00). Capped at the unloaded scene's contrast, the depth stayed within 0.2 px
+    (0.13 px, 3.5 of its stated errors): the loaded grains' fringes ramp up across the
+    profile's outer samples (~200 counts a pixel), which the two-level estimate takes
+    for the level at the edge (+0.3-0.5 px a probe). With that ramp's bias in each
+    such probe's variance (pose.OUTSIDE_RAMP_BIAS) the depth must stay within 0.08 px
+    and 3 of its stated errors (measured: 0.055 px, 2.65)."""
     run = _rendered_run(tmp_path, load_scene(repo_root / "pipelines" / "triangle_s0.toml"),
                         3.0, 1002, height=584, width=256, duration_s=0.006, n_background=32)
     track = run["track"]
@@ -324,8 +328,8 @@ def test_flat_bottom_entering_over_loaded_grains(tmp_path, repo_root):
     k = int(world["frame"]["impact_frame"])
     entry = slice(k, k + 40)
     assert track.visible[entry].all()
-    assert np.abs(er[entry]).max() <= 0.2
-    assert np.all(np.abs(er[entry]) <= 4.0 * track.sigma_r_px[entry])
+    assert np.abs(er[entry]).max() <= 0.08
+    assert np.all(np.abs(er[entry]) <= 3.0 * track.sigma_r_px[entry])
 
 
 def test_flat_bottom_through_the_grain_layers(tmp_path, repo_root):
@@ -335,7 +339,12 @@ def test_flat_bottom_through_the_grain_layers(tmp_path, repo_root):
     takes the scene as constant across the edge came back with every layer. The
     static model's first-order term in the scene's slope takes it out: on the default
     study's four flat-nose runs the depth error's RMS about its mean went from
-    0.020-0.023 to 0.013-0.014 px; this run must stay below 0.017 px."""
+    0.020-0.023 to 0.013-0.014 px; this run must stay below 0.017 px. Its first 3 px
+    (the bottom just under the surface line, whose top layer of curved grain tops and
+    gaps is darker than the bed below it) must stay within 0.07 px: the line model
+    took one level for the whole bed beyond the edge (measured: 0.104 px; with each
+    sample's own level from the static scene, and probes whose trial edge is on the
+    line left out, 0.044 px)."""
     sc = scene_with_overrides(load_scene(repo_root / "pipelines" / "triangle_s0.toml"),
                               fps=2.0e4, m_per_px=7.5e-4, surface_row=100.0)
     run = _rendered_run(tmp_path, sc, 4.0, 2, height=420, width=176, duration_s=0.02,
@@ -346,6 +355,8 @@ def test_flat_bottom_through_the_grain_layers(tmp_path, repo_root):
     assert deep.sum() > 100
     spread = float(np.sqrt(np.nanmean((er[deep] - np.nanmean(er[deep])) ** 2)))
     assert spread <= 0.017, spread
+    entry = (depth_px > 0.0) & (depth_px < 3.0)
+    assert entry.sum() >= 5 and np.nanmax(np.abs(er[entry])) <= 0.07
 
 
 # ---------------------------------------------------------------------------

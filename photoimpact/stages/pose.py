@@ -37,7 +37,10 @@ intensity edges of the frame:
    ``sum_j (R_j - a)^2 o'_j^2`` (``R_j`` the scene extrapolated to the edge), so a
    dark gap behind the edge counts little instead of pulling it. It is used only
    where ``B`` matches the frame outside the edge, differs from the intruder inside
-   it, and fits the profile within the noise (no loaded or moved grain). ``B`` is
+   it, and fits the profile within the noise (no loaded or moved grain); next to a
+   loaded grain the two-level estimate is used, weighed as the unloaded scene's
+   contrast gives it and with the bias of the fringes' ramp across its outer samples
+   in its variance (``OUTSIDE_RAMP_BIAS``). ``B`` is
    the tracker's own record of the scene around the bed surface where it has one
    (``_SceneRecord``: the mean of the frames tracked before contact, the pixels
    near the tracked outline left out), else the
@@ -50,7 +53,10 @@ intensity edges of the frame:
    the bed. The profile is then modelled as the static scene minus what the
    intruder hides (two constant pieces, lit background and bed, blurred), fitted
    within the probe (``_line_model``): exact for an edge above the line, where
-   only lit background is hidden. A probe whose edge lies on the line itself
+   only lit background is hidden; for an edge below it, each sample beyond the line
+   takes the bed's own level from ``B`` less the line's blurred lit background (the
+   bed's top layer is darker than the bed a few rows down). A probe whose edge lies
+   on the line itself
    (within ``LINE_AMBIGUOUS_PX``) is not used: there the dark bed below the line
    looks like a dark intruder, and the edge's position would rest on the blur's
    shape alone.
@@ -218,7 +224,10 @@ LINE_MODEL_ERROR_WIDTH_PX = 1.0
 #: the blur (~0.7 px) of the line the two edges are not told apart (the bed just below
 #: the line is about as dark as a dark intruder, and the edge's position would rest
 #: on the blur of the hidden lit background alone); the depth is then held at the
-#: prediction where no other probe fixes it.
+#: prediction where no other probe fixes it. Both the probe's fitted edge and its trial
+#: edge are tested: the bed's top layer (curved grain tops, gaps) is darker than the
+#: bed's level in the model, and it pulls the fit of an edge just below the line
+#: outward, off the line.
 LINE_AMBIGUOUS_PX = 0.7
 #: A probe's own fit against the line model: the best of a grid of offsets within
 #: +-``LINE_FIT_GRID_STEPS * LINE_FIT_GRID_PX`` of the trial edge, then at most
@@ -231,6 +240,16 @@ STATIC_FIT_SIGMAS = 3.0
 #: Variance of the two-level area estimate in units of (noise / contrast)^2:
 #: 3 central samples plus 1.5^2 / 2 for each of the two levels.
 AREA_ESTIMATE_VARIANCE = 5.25
+#: A loaded grain beyond the edge is not uniform: where its fringes ramp up or down
+#: across the profile's outer samples, the two-level area estimate, which takes the
+#: level there for the level at the edge, errs by about this factor times the step
+#: between the two outermost samples over the contrast [px] (a linear ramp of slope g
+#: per px beyond the edge shifts it by (2.5 x 1/2 + 1.5) g / contrast with K = 3:
+#: the samples at 0 and +1 px fall short of the outer level by 2.5 g and 1.5 g). It
+#: enters the probe's variance, so such a probe weighs what it is worth (a flat
+#: bottom just past the bed surface, on the surface grains that light up as it lands:
+#: +0.3-0.5 px from a ramp of ~200 counts per px on a contrast of ~1,200).
+OUTSIDE_RAMP_BIAS = 2.75
 #: Largest disagreement between the area and the 50 %-crossing edge estimates [px].
 MAX_ESTIMATE_DISAGREEMENT_PX = 0.5
 #: Huber tuning constant (95 % efficiency for Gaussian residuals; Huber 1964).
@@ -675,7 +694,10 @@ def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, d
     frame is): ``p_j = S_j - H_j + a (1 - o(j - e))``, ``H_j`` the blurred hidden
     pieces; on and inside the edge too where only lit background is hidden (smooth,
     so that is exact); else (hidden grain texture would enter ``S_j``)
-    ``p_j = a (1 - o(j - e)) + V_j``, ``V_j`` the blurred visible pieces. ``c_s`` and
+    ``p_j = a (1 - o(j - e)) + V_j``, ``V_j`` the blurred visible pieces; with the line
+    inside the edge, a sample beyond the line takes the visible piece's level as its
+    own, ``(S_j - lv_lo (1 - o(j - s0))) / o(j - s0)`` (the bed's top layer, curved
+    grain tops and gaps, is darker than ``lv_hi``, read two rows further). ``c_s`` and
     ``c_e`` are the template ``o`` at ``j - s0`` and ``j - e``. Writes the model into
     ``mod`` and, with ``deriv``, ``-d mod / d e`` into ``cd``.
     """
@@ -686,18 +708,27 @@ def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, d
     lv_edge = lv_lo if beyond else lv_hi  # what the edge uncovers as it moves
     for j in range(n_s):
         oj = float(j - half_width)
+        lv_j = lv_edge
         if beyond:
             hid = lv_lo * (1.0 - c_e[j])
             shown = lv_lo * (c_e[j] - c_s[j]) + lv_hi * c_s[j]
         else:
             hid = lv_lo * (1.0 - c_s[j]) + lv_hi * (c_s[j] - c_e[j])
             shown = lv_hi * c_e[j]
+            if oj >= s0 and np.isfinite(stat[j]):
+                # the bed's own level at this sample, the line's blurred lit background
+                # taken out of the static scene, instead of one level for the whole bed:
+                # its top layer (curved grain tops, gaps) is darker than the bed a few
+                # rows down, and the sample at the edge reads it (an edge ~1 px below
+                # the line otherwise erred by +0.1-0.5 px per probe, outward)
+                lv_j = (stat[j] - lv_lo * (1.0 - c_s[j])) / c_s[j]
+                shown = lv_j * c_e[j]
         if (oj >= e + 1.0 or hid_air) and np.isfinite(stat[j]):
             mod[j] = stat[j] - hid + a * (1.0 - c_e[j])
         else:
             mod[j] = a * (1.0 - c_e[j]) + shown
         if deriv:
-            cd[j] = (lv_edge - a) * norm * math.exp(
+            cd[j] = (lv_j - a) * norm * math.exp(
                 -0.5 * ((oj - e) / EDGE_TEMPLATE_SIGMA_PX) ** 2)
 
 
@@ -968,7 +999,10 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # an edge on the line itself is not told from it: there the bed
                     # beyond is about as dark as a dark intruder, and what is left, the
                     # blur of the hidden lit background, depends on the blur's shape
-                    near_line = abs(e_ln - s0) < LINE_AMBIGUOUS_PX
+                    # (the trial edge too: a fit pulled off the line by the bed's dark top
+                    # layer would otherwise escape the test)
+                    near_line = (abs(e_ln - s0) < LINE_AMBIGUOUS_PX
+                                 or abs(s0) < LINE_AMBIGUOUS_PX)
                 else:
                     # what lies behind the intruder does not show through the blur: up
                     # to the trial edge the model takes the level of the first sample
@@ -1071,6 +1105,12 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                 # level at the edge, so the extra contrast does not sharpen the
                 # estimate; it weighs what the unloaded scene's contrast gives it
                 w_i = max(cst_static, 0.0) ** 2 / AREA_ESTIMATE_VARIANCE
+                # ... and its ramp across the outer samples biases the estimate
+                # (OUTSIDE_RAMP_BIAS; the step's own noise, 2 noise^2, taken out)
+                step2 = (prof[i, n_s - 1] - prof[i, n_s - 2]) ** 2 - 2.0 * noise * noise
+                if w_i > 0.0 and step2 > 0.0 and noise > 0.0:
+                    bias2 = OUTSIDE_RAMP_BIAS * OUTSIDE_RAMP_BIAS * step2 / (cst * cst)
+                    w_i = 1.0 / (1.0 / w_i + bias2 / (noise * noise))
             ok[i] = ok_loc or use
             if probe_out:
                 out_probe[b, i, 0] = e_i
