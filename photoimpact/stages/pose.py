@@ -719,8 +719,9 @@ def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, d
                 # the bed's own level at this sample, the line's blurred lit background
                 # taken out of the static scene, instead of one level for the whole bed:
                 # its top layer (curved grain tops, gaps) is darker than the bed a few
-                # rows down, and the sample at the edge reads it (an edge ~1 px below
-                # the line otherwise erred by +0.1-0.5 px per probe, outward)
+                # rows down, and the sample at the edge reads it (at the true pose of a
+                # flat bottom 0.9-1.1 px below the line, default study's camera: probes
+                # read +0.04 to +0.12 px outward with one level, -0.07 to +0.05 with this)
                 lv_j = (stat[j] - lv_lo * (1.0 - c_s[j])) / c_s[j]
                 shown = lv_j * c_e[j]
         if (oj >= e + 1.0 or hid_air) and np.isfinite(stat[j]):
