@@ -683,8 +683,26 @@ def _median_of(x, n):
 
 
 @njit(cache=True, nogil=True)
-def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, deriv, mod,
-                cd):
+def _bed_levels(stat, s0, lv_lo, lv_hi, half_width, c_s, out):
+    """The level of the bed piece at each sample of a profile crossed by the surface line at
+    ``s0`` (``c_s``: the template ``o`` at ``j - s0``), for :func:`_line_model`: beyond
+    the line the static scene less the line's blurred lit background,
+    ``(S_j - lv_lo (1 - o(j - s0))) / o(j - s0)``, instead of one level for the whole
+    bed (its top layer, curved grain tops and gaps, is darker than ``lv_hi``, read two
+    rows further, and the sample at the edge reads it: at the true pose of a flat bottom
+    0.9-1.1 px below the line, default study's camera, probes read +0.04 to +0.12 px
+    outward with one level, -0.07 to +0.05 with this); ``lv_hi`` elsewhere. Depends on
+    the probe alone, not on the trial edge, so it is computed once a probe."""
+    for j in range(2 * half_width + 1):
+        if float(j - half_width) >= s0 and np.isfinite(stat[j]):
+            out[j] = (stat[j] - lv_lo * (1.0 - c_s[j])) / c_s[j]
+        else:
+            out[j] = lv_hi
+
+
+@njit(cache=True, nogil=True)
+def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, lv_bed, half_width, c_s, c_e, deriv,
+                mod, cd):
     """Profile model of an edge at offset ``e`` near the bed surface line at ``s0``.
 
     On either side of the line the scene is air (lit background) and bed, so what
@@ -695,9 +713,8 @@ def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, d
     pieces; on and inside the edge too where only lit background is hidden (smooth,
     so that is exact); else (hidden grain texture would enter ``S_j``)
     ``p_j = a (1 - o(j - e)) + V_j``, ``V_j`` the blurred visible pieces; with the line
-    inside the edge, a sample beyond the line takes the visible piece's level as its
-    own, ``(S_j - lv_lo (1 - o(j - s0))) / o(j - s0)`` (the bed's top layer, curved
-    grain tops and gaps, is darker than ``lv_hi``, read two rows further). ``c_s`` and
+    inside the edge, each sample takes the visible piece's level ``lv_bed[j]``
+    (:func:`_bed_levels`). ``c_s`` and
     ``c_e`` are the template ``o`` at ``j - s0`` and ``j - e``. Writes the model into
     ``mod`` and, with ``deriv``, ``-d mod / d e`` into ``cd``.
     """
@@ -714,16 +731,8 @@ def _line_model(stat, a, e, s0, air_first, lv_lo, lv_hi, half_width, c_s, c_e, d
             shown = lv_lo * (c_e[j] - c_s[j]) + lv_hi * c_s[j]
         else:
             hid = lv_lo * (1.0 - c_s[j]) + lv_hi * (c_s[j] - c_e[j])
-            shown = lv_hi * c_e[j]
-            if oj >= s0 and np.isfinite(stat[j]):
-                # the bed's own level at this sample, the line's blurred lit background
-                # taken out of the static scene, instead of one level for the whole bed:
-                # its top layer (curved grain tops, gaps) is darker than the bed a few
-                # rows down, and the sample at the edge reads it (at the true pose of a
-                # flat bottom 0.9-1.1 px below the line, default study's camera: probes
-                # read +0.04 to +0.12 px outward with one level, -0.07 to +0.05 with this)
-                lv_j = (stat[j] - lv_lo * (1.0 - c_s[j])) / c_s[j]
-                shown = lv_j * c_e[j]
+            lv_j = lv_bed[j]
+            shown = lv_j * c_e[j]
         if (oj >= e + 1.0 or hid_air) and np.isfinite(stat[j]):
             mod[j] = stat[j] - hid + a * (1.0 - c_e[j])
         else:
@@ -768,6 +777,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
     cd = np.empty(n_s)
     c_s = np.empty(n_s)
     c_e = np.empty(n_s)
+    lv_bed = np.empty(n_s)
     # the template at the line fit's grid of offsets, by whole grid steps
     grid_per_px = int(round(1.0 / LINE_FIT_GRID_PX))
     grid_mid = half_width * grid_per_px + LINE_FIT_GRID_STEPS
@@ -958,6 +968,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     e_ln = 0.0
                     best = np.inf
                     _template_at(half_width, s0, c_s)
+                    _bed_levels(stat, s0, lv_lo, lv_hi, half_width, c_s, lv_bed)
                     # (a second minimum only where the line is within the grid's reach)
                     n_grid = LINE_FIT_GRID_STEPS if abs(s0) <= LINE_FIT_GRID_STEPS \
                         * LINE_FIT_GRID_PX + LINE_AMBIGUOUS_PX else -1
@@ -967,7 +978,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                         # whole multiples of the grid step)
                         for j in range(n_s):
                             c_e[j] = grid_tmpl[(j - half_width) * grid_per_px - g + grid_mid]
-                        _line_model(stat, a, e_g, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
+                        _line_model(stat, a, e_g, s0, nz[i] > 0.0, lv_lo, lv_hi, lv_bed, half_width,
                                     c_s, c_e, False, mod, cd)
                         sse = 0.0
                         for j in range(n_s):
@@ -977,8 +988,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                             e_ln = e_g
                     for it in range(LINE_FIT_ITERATIONS):
                         _template_at(half_width, e_ln, c_e)
-                        _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
-                                    c_s, c_e, True, mod, cd)
+                        _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, lv_bed,
+                                    half_width, c_s, c_e, True, mod, cd)
                         inf_l = 0.0
                         num_l = 0.0
                         for j in range(n_s):
@@ -991,7 +1002,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                         if abs(step) < 1e-3:
                             break
                     _template_at(half_width, e_ln, c_e)
-                    _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, half_width,
+                    _line_model(stat, a, e_ln, s0, nz[i] > 0.0, lv_lo, lv_hi, lv_bed, half_width,
                                 c_s, c_e, True, mod, cd)
                     # as a model about the trial edge, linear in the offset, whose
                     # estimate below is the converged one
