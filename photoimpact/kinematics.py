@@ -342,7 +342,8 @@ def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
     return origin, n_fit, c
 
 
-class _KnotMoments:
+@njit(cache=True, nogil=True)
+def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree):  # pragma: no cover
     """Power sums of the samples on both sides of a break, nearest the break first.
 
     The C1-knot model's normal equations for any window (the ``n`` samples nearest
@@ -351,40 +352,46 @@ class _KnotMoments:
     Lepski search of :func:`_knot_fit` solves eleven 6 x 6 systems instead of eleven
     least-squares problems of up to ~3,000 rows (with ``x`` within [-1, 1] and
     degree 3 the normal equations lose nothing: condition ~1e5).
+
+    The left side is ``y[l0:l1]`` read from ``l1 - 1`` down, the right ``y[r0:r1]``
+    from ``r0`` up, each at most ``n_max`` samples; ``x = (i - knot) / scale``.
+    Returns ``sxx0, sxy0, sxx1, sxy1``: row ``q`` holds the sums over the ``q + 1``
+    samples nearest the break of ``x^0 .. x^(2 degree)`` and of ``x^0 .. x^degree``
+    times ``y``. Compiled, with numpy's operations in numpy's order (``np.vander``'s
+    running products, ``np.cumsum``'s running sums): the same sums, bit for bit.
     """
-
-    def __init__(self, y, left, right, knot, n_max, scale, degree):
-        self.degree = degree
-        self.sides = []
-        for idx in (np.arange(left[1] - 1, max(left[0], left[1] - n_max) - 1, -1),
-                    np.arange(right[0], min(right[1], right[0] + n_max))):
-            x = (idx - knot) / scale
-            xp = np.vander(x, 2 * degree + 1, increasing=True)   # x^0 .. x^(2 degree)
-            self.sides.append((np.cumsum(xp, axis=0),
-                               np.cumsum(xp[:, :degree + 1] * y[idx][:, None], axis=0)))
-
-    def solve(self, n_left, n_right, noise):
-        """Coefficients, their slots, the slope at the knot [1/scale] and its standard error.
-
-        ``None`` when the window has no more samples than the model has coefficients.
-        """
-        (sxx0, sxy0), (sxx1, sxy1) = self.sides
-        m0, m1 = min(int(n_left), len(sxx0)), min(int(n_right), len(sxx1))
-        n_cols = 2 + max(0, min(self.degree, m0 - 1) - 1) + max(0, min(self.degree, m1 - 1) - 1)
-        if m0 + m1 <= n_cols:
-            return None
-        coef, cov11, powers, sides = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, self.degree)
-        se = 0.0
-        if np.isfinite(noise) and noise > 0:
-            se = noise * math.sqrt(max(cov11, 0.0))
-        slots = [(0, 0), (0, 1)] + [(int(sd), int(pw)) for pw, sd in zip(powers[2:], sides[2:])]
-        return coef, slots, coef[1], se
+    n_pow = 2 * degree + 1
+    m0 = l1 - max(l0, l1 - n_max)
+    m1 = min(r1, r0 + n_max) - r0
+    sxx0 = np.empty((max(m0, 0), n_pow))
+    sxy0 = np.empty((max(m0, 0), degree + 1))
+    sxx1 = np.empty((max(m1, 0), n_pow))
+    sxy1 = np.empty((max(m1, 0), degree + 1))
+    for side in range(2):
+        m = m0 if side == 0 else m1
+        sxx = sxx0 if side == 0 else sxx1
+        sxy = sxy0 if side == 0 else sxy1
+        for q in range(m):
+            i = l1 - 1 - q if side == 0 else r0 + q
+            x = (float(i) - knot) / scale
+            yi = y[i]
+            p = 1.0
+            for k in range(n_pow):
+                if k == 1:
+                    p = x
+                elif k > 1:
+                    p = p * x
+                sxx[q, k] = p if q == 0 else sxx[q - 1, k] + p
+                if k <= degree:
+                    py = p * yi
+                    sxy[q, k] = py if q == 0 else sxy[q - 1, k] + py
+    return sxx0, sxy0, sxx1, sxy1
 
 
 @njit(cache=True, nogil=True)
 def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
     """Normal equations of the C1-knot model over the ``m0`` / ``m1`` samples nearest the
-    break (running sums of :class:`_KnotMoments`), solved.
+    break (running sums of :func:`_knot_moments`), solved.
 
     Columns: ``x^0`` and ``x^1`` on both sides, then ``x^k`` (k >= 2) left, then right.
     Compiled: as numpy calls on 6 x 6 arrays the eleven solves of a knot cost ~0.6 ms.
@@ -432,7 +439,7 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: 
     The right side first (the left at its longest), then the left: for each window
     length in ``ns`` (longest first) that leaves more samples than coefficients, the
     slope at the knot and its standard error from :func:`_knot_system` (the running
-    sums of :class:`_KnotMoments`), then Lepski's rule: the longest window whose
+    sums of :func:`_knot_moments`), then Lepski's rule: the longest window whose
     slope agrees with every shorter one's within ``KNOT_AGREEMENT_SIGMAS`` of the
     shorter one's standard error (the shortest if none does). Compiled: as Python
     around the compiled solves, ten solves cost ~0.25 ms a knot (42 knots a
@@ -477,8 +484,8 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: 
     return n_left, n_right
 
 
-def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot: float,
-              n_fit: int, degree: int, noise: float = float("nan")):
+@njit(cache=True, nogil=True)
+def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, left_c, right_c):  # pragma: no cover
     """Joint fit across a break where only the second derivative may jump (C1 knot).
 
     Model, with ``x = (i - knot) / n_fit``: ``c0 + c1 x + sum_k cL_k x^k`` left of the
@@ -486,45 +493,42 @@ def _knot_fit(y: np.ndarray, left: tuple[int, int], right: tuple[int, int], knot
     slope shared). Sharing the value and slope halves the noise of the velocity at
     the break (the impact speed) compared with one-sided fits.
 
-    Each side's window is chosen by Lepski's rule among :data:`KNOT_WINDOW_FRACTIONS`
-    of ``n_fit`` (the right side first, with the left at full length, then the
-    left): the longest window whose slope at the knot agrees with the slope of every
-    shorter window within :data:`KNOT_AGREEMENT_SIGMAS` of the shorter one's
-    standard error (from the white ``noise``). A long window beats the noise down;
-    it is given up on the side where the signal changes faster than the polynomial
-    follows (the drag transient of a flat nose relaxes within ~2 ms of impact),
-    while the other side (free fall, rest) keeps its long window.
+    Each side's window is chosen by Lepski's rule among the lengths ``ns``
+    (:data:`KNOT_WINDOW_FRACTIONS` of ``n_fit``; the right side first, with the left
+    at full length, then the left; :func:`_knot_windows`): the longest window whose
+    slope at the knot agrees with the slope of every shorter window within
+    :data:`KNOT_AGREEMENT_SIGMAS` of the shorter one's standard error (from the white
+    ``noise``; NaN: the longest windows). A long window beats the noise down; it is
+    given up on the side where the signal changes faster than the polynomial follows
+    (the drag transient of a flat nose relaxes within ~2 ms of impact), while the
+    other side (free fall, rest) keeps its long window.
 
-    Returns
-    -------
-    (origin, scale, coeffs_left), (origin, scale, coeffs_right)
-        The extensions of the left piece beyond its end and of the right piece
-        before its start.
+    The left piece is ``y[l0:l1]``, the right ``y[r0:r1]``. Writes the coefficients
+    of the extensions, in ``x``, of the left piece beyond its end into ``left_c`` and
+    of the right piece before its start into ``right_c`` (``degree + 1`` each).
     """
-    ns = [max(MIN_END_SAMPLES, int(round(f * n_fit))) for f in KNOT_WINDOW_FRACTIONS]
-    n_left, n_right = ns[0], ns[0]
-    moments = _KnotMoments(y, left, right, knot, max(ns), n_fit, degree)
-
-    def solve(nl, nr):
-        res = moments.solve(nl, nr, noise)
-        if res is None:
-            return None
-        coef, slots, slope, se = res
-        return coef, slots, slope / n_fit, se / n_fit
-
-    if np.isfinite(noise) and noise > 0:
-        (sxx0, sxy0), (sxx1, sxy1) = moments.sides
-        n_left, n_right = _knot_windows(sxx0, sxy0, sxx1, sxy1, np.array(ns, np.int64),
-                                        int(degree), int(n_fit), float(noise))
-    res = solve(n_left, n_right)
-    coef, slots = res[0], res[1]
-    out = np.zeros((2, degree + 1))
-    for (side, k), c in zip(slots, coef):
+    n_max = ns[0]
+    for q in range(ns.shape[0]):
+        n_max = max(n_max, ns[q])
+    sxx0, sxy0, sxx1, sxy1 = _knot_moments(y, l0, l1, r0, r1, knot, n_max, n_fit, degree)
+    n_left = ns[0]
+    n_right = ns[0]
+    if math.isfinite(noise) and noise > 0:
+        n_left, n_right = _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise)
+    coef, _, powers, sides = _knot_system(sxx0, sxy0, min(n_left, sxx0.shape[0]), sxx1, sxy1,
+                                          min(n_right, sxx1.shape[0]), degree)
+    for k in range(degree + 1):
+        left_c[k] = 0.0
+        right_c[k] = 0.0
+    for q in range(coef.shape[0]):
+        k = powers[q]
         if k < 2:
-            out[:, k] = c
+            left_c[k] = coef[q]
+            right_c[k] = coef[q]
+        elif sides[q] == 0:
+            left_c[k] = coef[q]
         else:
-            out[side, k] = c
-    return (knot, n_fit, out[0]), (knot, n_fit, out[1])
+            right_c[k] = coef[q]
 
 
 def _short_piece(seg: np.ndarray, dt: float):
@@ -617,47 +621,102 @@ def _sosfiltfilt(f: "_Sos", x: np.ndarray) -> np.ndarray:
 
     Written out so that the initial conditions are computed once per filter rather
     than once per call, without scipy's argument checks (~0.6 ms a call there, of
-    which the two passes are ~0.15 ms; 63 calls per stack for the three series); the
-    passes are :func:`_sos_pass` (``tests/test_kinematics.py`` checks the result
-    against scipy's, bit for bit).
+    which the two passes are ~0.15 ms); :func:`_filtfilt` is the compiled pass
+    (``tests/test_kinematics.py`` checks the result against scipy's, bit for bit).
     """
-    n = f.edge
-    if len(x) <= n:          # too short for the padding: scipy's own checks and message
+    x = np.ascontiguousarray(x, dtype=float)
+    if len(x) <= f.edge:     # too short for the padding: scipy's own checks and message
         return signal.sosfiltfilt(f.sos, x)
-    ext = np.concatenate((2 * x[0] - x[n:0:-1], x, 2 * x[-1] - x[-2:-(n + 2):-1]))
+    out = np.empty(len(x))
+    _filtfilt(f.sos, f.zi, f.edge, x, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _filtfilt(sos, zi, edge, x, out):  # pragma: no cover - compiled
+    """:func:`_sosfiltfilt` of ``x`` (longer than ``edge``) into ``out``: the odd
+    extension by ``edge`` samples, :func:`_sos_pass` forward and backward, each from
+    the steady state ``zi`` scaled by its first sample; numpy's operations in order."""
+    n = edge
+    m = x.shape[0]
+    ext = np.empty(m + 2 * n)
+    x0 = 2 * x[0]
+    x1 = 2 * x[m - 1]
+    for k in range(n):
+        ext[k] = x0 - x[n - k]
+        ext[n + m + k] = x1 - x[m - 2 - k]
+    for k in range(m):
+        ext[n + k] = x[k]
     y = np.empty_like(ext)
-    _sos_pass(f.sos, ext, f.zi * ext[0], y)
-    back = np.ascontiguousarray(y[::-1])
-    _sos_pass(f.sos, back, f.zi * back[0], y)
-    return y[::-1][n:-n]
+    _sos_pass(sos, ext, zi * ext[0], y)
+    back = y[::-1].copy()
+    _sos_pass(sos, back, zi * back[0], y)
+    for k in range(m):
+        out[k] = y[m + n - 1 - k]
 
 
-def _smooth_piece(y: np.ndarray, a: int, b: int, dt: float, sos, n_pad: int, head, tail):
-    """Filter and differentiate ``y[a:b]`` extended by the polynomials ``head``/``tail``."""
-    poly = np.polynomial.polynomial
+@njit(cache=True, nogil=True)
+def _polyval(x, c):  # pragma: no cover - compiled
+    """``numpy.polynomial.polynomial.polyval(x, c)`` for a number, the same operations
+    (Horner's scheme from ``c[-1] + x * 0``)."""
+    v = c[c.shape[0] - 1] + x * 0.0
+    for i in range(2, c.shape[0] + 1):
+        v = c[c.shape[0] - i] + v * x
+    return v
+
+
+@njit(cache=True, nogil=True)
+def _polyval_der(x, c):  # pragma: no cover - compiled
+    """``polyval(x, polyder(c))`` (numpy.polynomial.polynomial), the same operations."""
+    n = c.shape[0]
+    if n <= 1:
+        return _polyval(x, c[:1] * 0.0)
+    der = np.empty(n - 1)
+    for j in range(n - 1, 0, -1):
+        der[j - 1] = j * (c[j] * 1.0)
+    return _polyval(x, der)
+
+
+@njit(cache=True, nogil=True)
+def _smooth_piece(y, a, b, dt, sos, zi, edge, n_pad, head_at, head_c, tail_at, tail_c, ys, d1,
+                  d2):  # pragma: no cover - compiled
+    """Filter and differentiate ``y[a:b]`` extended by the polynomials ``head``/``tail``
+    into ``ys``, ``d1``, ``d2`` (their ``[a:b]``).
+
+    ``head_at`` = (origin, scale) and ``head_c`` its coefficients: the extension is
+    ``polyval((i - origin) / scale, head_c)`` at sample ``i`` (likewise the tail).
+    The filter starts from the steady state of a constant input: a series that
+    starts or ends on a slope makes it ring (amplitude ~ slope / (2 pi f_c)), and
+    the padding damps that less than its second derivative needs (0.5 % of the
+    deceleration at the ends when v / |a| = 10 s). So the deviation from the cubic
+    with the padded series' value and slope at both ends is filtered, and the
+    cubic, which the filter passes unchanged (degree < 2N), is added back.
+    Compiled, with numpy's operations in numpy's order.
+    """
     n = b - a
-    i_head = np.arange(a - n_pad, a, dtype=float)
-    i_tail = np.arange(b, b + n_pad, dtype=float)
-    padded = np.concatenate([poly.polyval((i_head - head[0]) / head[1], head[2]), y[a:b],
-                             poly.polyval((i_tail - tail[0]) / tail[1], tail[2])])
-    # The filter starts from the steady state of a constant input: a series that
-    # starts or ends on a slope makes it ring (amplitude ~ slope / (2 pi f_c)), and
-    # the padding damps that less than its second derivative needs (0.5 % of the
-    # deceleration at the ends when v / |a| = 10 s). So the deviation from the cubic
-    # with the padded series' value and slope at both ends is filtered, and the
-    # cubic, which the filter passes unchanged (degree < 2N), is added back.
-    s0 = poly.polyval((i_head[0] - head[0]) / head[1], poly.polyder(head[2])) / head[1]
-    s1 = poly.polyval((i_tail[-1] - tail[0]) / tail[1], poly.polyder(tail[2])) / tail[1]
-    span = len(padded) - 1.0
-    trend = np.empty(len(padded))
-    _cubic_trend(padded[0], padded[-1], span * s0, span * s1, trend)
-    smooth = _sosfiltfilt(sos, padded - trend) + trend
-    d1 = np.empty(len(smooth))
-    d2 = np.empty(len(smooth))
-    _gradient(smooth, dt, d1)
-    _gradient(d1, dt, d2)
-    sl = slice(n_pad, n_pad + n)
-    return smooth[sl], d1[sl], d2[sl]
+    m = n + 2 * n_pad
+    padded = np.empty(m)
+    for k in range(n_pad):
+        padded[k] = _polyval((float(a - n_pad + k) - head_at[0]) / head_at[1], head_c)
+        padded[n_pad + n + k] = _polyval((float(b + k) - tail_at[0]) / tail_at[1], tail_c)
+    for k in range(n):
+        padded[n_pad + k] = y[a + k]
+    s0 = _polyval_der((float(a - n_pad) - head_at[0]) / head_at[1], head_c) / head_at[1]
+    s1 = _polyval_der((float(b + n_pad - 1) - tail_at[0]) / tail_at[1], tail_c) / tail_at[1]
+    span = m - 1.0
+    trend = np.empty(m)
+    _cubic_trend(padded[0], padded[m - 1], span * s0, span * s1, trend)
+    smooth = np.empty(m)
+    _filtfilt(sos, zi, edge, padded - trend, smooth)
+    smooth += trend
+    g1 = np.empty(m)
+    g2 = np.empty(m)
+    _gradient(smooth, dt, g1)
+    _gradient(g1, dt, g2)
+    for k in range(n):
+        ys[a + k] = smooth[n_pad + k]
+        d1[a + k] = g1[n_pad + k]
+        d2[a + k] = g2[n_pad + k]
 
 
 @njit(cache=True, nogil=True)
@@ -687,31 +746,70 @@ def _gradient(f, dt, out):  # pragma: no cover - compiled
 
 
 def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
-    """Filter every piece; returns the smoothed series, derivatives and the end window."""
-    sos = _filter(order, cutoff_hz, fps)
+    """Filter every piece; returns the smoothed series, derivatives and the end window.
+
+    The end fits (least squares, numpy's) and the pieces too short to filter are
+    done here; the knots and the filtering of every piece in one compiled call
+    (:func:`_apply_pieces`), which releases the GIL: the derivatives run on a thread
+    beside the force and cluster workers, and as ~60 numpy calls a filter pass they
+    held it for ~1 ms a pass, 28 passes a trajectory.
+    """
+    f = _filter(order, cutoff_hz, fps)
     period = fps / cutoff_hz
     n_fit = _end_samples(fps, cutoff_hz)
     n_knot = max(MIN_END_SAMPLES, int(round(KNOT_WINDOW_PERIODS * period)))
     n_pad = max(n_fit, int(math.ceil(PAD_PERIODS * period)))
     n = len(y)
     ys, d1, d2 = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
-    long = [b - a >= MIN_END_SAMPLES for a, b, _ in runs]
-    heads = [None] * len(runs)
-    tails = [None] * len(runs)
-    for j in range(len(runs) - 1):
-        (a0, b0, knot), (a1, b1) = runs[j], runs[j + 1][:2]
-        if b0 == a1 and long[j] and long[j + 1]:   # a break, not a gap: C1 knot
-            tails[j], heads[j + 1] = _knot_fit(y, (a0, b0), (a1, b1), runs[j + 1][2], n_knot,
-                                               KNOT_POLY_DEGREE, noise)
-    for j, run in enumerate(runs):
-        a, b = run[:2]
+    m = len(runs)
+    long = np.array([b - a >= MIN_END_SAMPLES for a, b, _ in runs], bool)
+    # a C1 knot between two long pieces that meet at a break (not a gap)
+    knot_after = np.array([j < m - 1 and runs[j][1] == runs[j + 1][0] and long[j]
+                           and long[j + 1] for j in range(m)], bool)
+    ends = np.zeros((m, 2, 2))
+    coef = np.zeros((m, 2, KNOT_POLY_DEGREE + 1))
+    n_coef = np.full((m, 2), KNOT_POLY_DEGREE + 1, np.int64)
+    for j, (a, b, _) in enumerate(runs):
         if not long[j]:
             ys[a:b], d1[a:b], d2[a:b] = _short_piece(y[a:b], dt)
             continue
-        head = heads[j] or _end_fit(y, a, b, n_fit, True)
-        tail = tails[j] or _end_fit(y, a, b, n_fit, False)
-        ys[a:b], d1[a:b], d2[a:b] = _smooth_piece(y, a, b, dt, sos, n_pad, head, tail)
+        for side, joined in ((0, j > 0 and knot_after[j - 1]), (1, knot_after[j])):
+            if not joined:
+                origin, scale, c = _end_fit(y, a, b, n_fit, side == 0)
+                ends[j, side] = origin, scale
+                coef[j, side, :len(c)] = c
+                n_coef[j, side] = len(c)
+    ns = np.array([max(MIN_END_SAMPLES, int(round(fr * n_knot))) for fr in KNOT_WINDOW_FRACTIONS],
+                  np.int64)
+    bounds = np.array([[a, b] for a, b, _ in runs], np.int64).reshape(m, 2)
+    knots = np.array([k for _, _, k in runs], float)
+    _apply_pieces(np.ascontiguousarray(y, dtype=float), float(dt), f.sos, f.zi, int(f.edge),
+                  int(n_knot), int(n_pad), bounds, knots, long, knot_after, ns, KNOT_POLY_DEGREE,
+                  float(noise), ends, coef, n_coef, ys, d1, d2)
     return ys, d1, d2, n_fit
+
+
+@njit(cache=True, nogil=True)
+def _apply_pieces(y, dt, sos, zi, edge, n_knot, n_pad, bounds, knots, long, knot_after, ns,
+                  degree, noise, ends, coef, n_coef, ys, d1, d2):  # pragma: no cover - compiled
+    """The knots (:func:`_knot_fit`) and the filtering (:func:`_smooth_piece`) of
+    :func:`_apply`'s long pieces. ``ends[j, 0 | 1]`` = (origin, scale) and ``coef[j, 0 | 1,
+    :n_coef]`` are piece ``j``'s head and tail extensions: the end fits given, the
+    knots' written here."""
+    m = bounds.shape[0]
+    for j in range(m - 1):
+        if knot_after[j]:
+            _knot_fit(y, bounds[j, 0], bounds[j, 1], bounds[j + 1, 0], bounds[j + 1, 1],
+                      knots[j + 1], n_knot, ns, degree, noise, coef[j, 1], coef[j + 1, 0])
+            for side, jj in ((1, j), (0, j + 1)):
+                ends[jj, side, 0] = knots[j + 1]
+                ends[jj, side, 1] = n_knot
+                n_coef[jj, side] = degree + 1
+    for j in range(m):
+        if long[j]:
+            _smooth_piece(y, bounds[j, 0], bounds[j, 1], dt, sos, zi, edge, n_pad, ends[j, 0],
+                          coef[j, 0, :n_coef[j, 0]], ends[j, 1], coef[j, 1, :n_coef[j, 1]], ys,
+                          d1, d2)
 
 
 def band_noise(y, smooth, fps, cutoff_hz, runs, noise_white) -> float:

@@ -1150,8 +1150,13 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
         return res
 
     if workers > 1 and len(ranges) > 1 and settings.backend == "fork":
-        # load the compiled pass here, once, rather than in every worker
-        meas.chunk(stack[first:first + 1], np.full((1, 3), np.nan))
+        # load the compiled pass here, once, rather than in every worker: on a measured
+        # frame, so that the regions' placement and scan conversion load too (on a
+        # frame without a pose each worker loaded four kernels, ~60 ms a run)
+        measured = np.flatnonzero(np.isfinite(pose).all(axis=1))
+        k0 = int(measured[0]) if len(measured) else first
+        meas.rows_needed(pose[k0:k0 + 1], stack.shape)
+        meas.chunk(stack[k0:k0 + 1], pose[k0:k0 + 1])
     with _Bar(max(0, last - first), "forces", settings.progress) as bar:
         results = map_local(piece, ranges, workers=workers, backend=settings.backend,
                             progress=bar)
