@@ -18,7 +18,11 @@ end, so it neither rings nor forces the acceleration to zero there (as odd,
 point-reflective padding does). Filtering a polynomial of degree < 2N (N the
 Butterworth order) leaves it unchanged, so the extension itself is not distorted.
 The filter runs on the deviation from a cubic trend with the padded series' value
-and slope at both ends, so that it does not start up on a slope.
+and slope at both ends, so that it does not start up on a slope. Where two pieces
+meet at a break, both are extended by one joint fit that shares the value and the
+slope there (a C1 knot, :func:`_knot_fit`); when the acceleration before the first
+break is known (``first_break_accel``: free fall before an impact), that side takes it
+instead of a cubic of its own.
 
 Default cutoff
 --------------
@@ -343,7 +347,7 @@ def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
 
 
 @njit(cache=True, nogil=True)
-def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree):  # pragma: no cover
+def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree, q2_left):  # pragma: no cover
     """Power sums of the samples on both sides of a break, nearest the break first.
 
     The C1-knot model's normal equations for any window (the ``n`` samples nearest
@@ -354,7 +358,8 @@ def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree):  # pragma: no 
     degree 3 the normal equations lose nothing: condition ~1e5).
 
     The left side is ``y[l0:l1]`` read from ``l1 - 1`` down, the right ``y[r0:r1]``
-    from ``r0`` up, each at most ``n_max`` samples; ``x = (i - knot) / scale``.
+    from ``r0`` up, each at most ``n_max`` samples; ``x = (i - knot) / scale``. A finite
+    ``q2_left`` is a known ``x^2`` term of the left side, taken off its samples first.
     Returns ``sxx0, sxy0, sxx1, sxy1``: row ``q`` holds the sums over the ``q + 1``
     samples nearest the break of ``x^0 .. x^(2 degree)`` and of ``x^0 .. x^degree``
     times ``y``. Compiled, with numpy's operations in numpy's order (``np.vander``'s
@@ -375,6 +380,8 @@ def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree):  # pragma: no 
             i = l1 - 1 - q if side == 0 else r0 + q
             x = (float(i) - knot) / scale
             yi = y[i]
+            if side == 0 and math.isfinite(q2_left):
+                yi = yi - q2_left * x * x
             p = 1.0
             for k in range(n_pow):
                 if k == 1:
@@ -389,16 +396,17 @@ def _knot_moments(y, l0, l1, r0, r1, knot, n_max, scale, degree):  # pragma: no 
 
 
 @njit(cache=True, nogil=True)
-def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
+def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree, deg_left):
     """Normal equations of the C1-knot model over the ``m0`` / ``m1`` samples nearest the
     break (running sums of :func:`_knot_moments`), solved.
 
-    Columns: ``x^0`` and ``x^1`` on both sides, then ``x^k`` (k >= 2) left, then right.
+    Columns: ``x^0`` and ``x^1`` on both sides, then ``x^k`` (2 <= k <= ``deg_left``) left,
+    then (2 <= k <= ``degree``) right.
     Compiled: as numpy calls on 6 x 6 arrays the eleven solves of a knot cost ~0.6 ms.
 
     Returns
     -------
-    coef : ndarray, cov11 : float (the slope's entry of the inverse),
+    coef : ndarray, cov : ndarray (the inverse of the normal matrix),
     powers, sides : ndarray of int (side -1: both)
     """
     nb_max = 2 + 2 * max(degree - 1, 0)
@@ -406,7 +414,7 @@ def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
     sd = np.empty(nb_max, np.int64)
     pw[0], sd[0], pw[1], sd[1] = 0, -1, 1, -1
     nb = 2
-    for k in range(2, min(degree, m0 - 1) + 1):
+    for k in range(2, min(deg_left, m0 - 1) + 1):
         pw[nb], sd[nb] = k, 0
         nb += 1
     for k in range(2, min(degree, m1 - 1) + 1):
@@ -429,11 +437,12 @@ def _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree):
                     mat[a, b] += sxx[m - 1, pw[a] + pw[b]]
     cov = np.linalg.inv(mat)
     coef = cov @ vec
-    return coef, cov[1, 1], pw[:nb].copy(), sd[:nb].copy()
+    return coef, cov, pw[:nb].copy(), sd[:nb].copy()
 
 
 @njit(cache=True, nogil=True)
-def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: no cover
+def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, deg_left, n_fit, noise,
+                  right_curvature):  # pragma: no cover
     """The windows ``(n_left, n_right)`` that :func:`_knot_fit`'s Lepski search picks.
 
     The right side first (the left at its longest), then the left: for each window
@@ -441,7 +450,9 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: 
     slope at the knot and its standard error from :func:`_knot_system` (the running
     sums of :func:`_knot_moments`), then Lepski's rule: the longest window whose
     slope agrees with every shorter one's within ``KNOT_AGREEMENT_SIGMAS`` of the
-    shorter one's standard error (the shortest if none does). Compiled: as Python
+    shorter one's standard error (the shortest if none does). With ``right_curvature``
+    the right side's windows are compared by the right side's ``x^2`` coefficient
+    instead of the slope (the acceleration just after the knot). Compiled: as Python
     around the compiled solves, ten solves cost ~0.25 ms a knot (42 knots a
     trajectory), mostly call overhead; the same arithmetic, so the same windows.
     """
@@ -457,12 +468,17 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: 
             nl, nr = (n_left, ns[q]) if side == 0 else (ns[q], n_right)
             m0 = min(nl, sxx0.shape[0])
             m1 = min(nr, sxx1.shape[0])
-            n_cols = 2 + max(0, min(degree, m0 - 1) - 1) + max(0, min(degree, m1 - 1) - 1)
+            n_cols = 2 + max(0, min(deg_left, m0 - 1) - 1) + max(0, min(degree, m1 - 1) - 1)
             if m0 + m1 <= n_cols:
                 continue
-            coef, cov11, _, _ = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree)
-            se = noise * math.sqrt(max(cov11, 0.0))
-            slopes[m] = coef[1] / n_fit
+            coef, cov, pw, sd = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree, deg_left)
+            c = 1
+            if right_curvature and side == 0:
+                for q2 in range(pw.shape[0]):
+                    if pw[q2] == 2 and sd[q2] == 1:
+                        c = q2
+            se = noise * math.sqrt(max(cov[c, c], 0.0))
+            slopes[m] = coef[c] / n_fit
             ses[m] = se / n_fit
             wins[m] = ns[q]
             m += 1
@@ -485,7 +501,8 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise):  # pragma: 
 
 
 @njit(cache=True, nogil=True)
-def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, left_c, right_c):  # pragma: no cover
+def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, q2_left, left_c,
+              right_c):  # pragma: no cover
     """Joint fit across a break where only the second derivative may jump (C1 knot).
 
     Model, with ``x = (i - knot) / n_fit``: ``c0 + c1 x + sum_k cL_k x^k`` left of the
@@ -503,6 +520,13 @@ def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, left_c, right_c
     (the drag transient of a flat nose relaxes within ~2 ms of impact), while the
     other side (free fall, rest) keeps its long window.
 
+    A finite ``q2_left`` is the left side's ``x^2`` coefficient, known (free fall
+    before an impact): the left side is then ``c0 + c1 x + q2_left x^2``, with only the
+    shared value and slope fitted, and the right side's window is chosen by the
+    agreement of its acceleration at the knot instead of the slope (the slope is held
+    by the free fall's long window; the deceleration at the entry is what a short
+    window must not lose, and what a long one bends).
+
     The left piece is ``y[l0:l1]``, the right ``y[r0:r1]``. Writes the coefficients
     of the extensions, in ``x``, of the left piece beyond its end into ``left_c`` and
     of the right piece before its start into ``right_c`` (``degree + 1`` each).
@@ -510,13 +534,17 @@ def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, left_c, right_c
     n_max = ns[0]
     for q in range(ns.shape[0]):
         n_max = max(n_max, ns[q])
-    sxx0, sxy0, sxx1, sxy1 = _knot_moments(y, l0, l1, r0, r1, knot, n_max, n_fit, degree)
+    known = math.isfinite(q2_left)
+    deg_left = 1 if known else degree
+    sxx0, sxy0, sxx1, sxy1 = _knot_moments(y, l0, l1, r0, r1, knot, n_max, n_fit, degree,
+                                           q2_left)
     n_left = ns[0]
     n_right = ns[0]
     if math.isfinite(noise) and noise > 0:
-        n_left, n_right = _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, n_fit, noise)
+        n_left, n_right = _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, deg_left, n_fit,
+                                        noise, known)
     coef, _, powers, sides = _knot_system(sxx0, sxy0, min(n_left, sxx0.shape[0]), sxx1, sxy1,
-                                          min(n_right, sxx1.shape[0]), degree)
+                                          min(n_right, sxx1.shape[0]), degree, deg_left)
     for k in range(degree + 1):
         left_c[k] = 0.0
         right_c[k] = 0.0
@@ -529,6 +557,8 @@ def _knot_fit(y, l0, l1, r0, r1, knot, n_fit, ns, degree, noise, left_c, right_c
             left_c[k] = coef[q]
         else:
             right_c[k] = coef[q]
+    if known:
+        left_c[2] = q2_left
 
 
 def _short_piece(seg: np.ndarray, dt: float):
@@ -745,8 +775,11 @@ def _gradient(f, dt, out):  # pragma: no cover - compiled
     out[n - 1] = (f[n - 1] - f[n - 2]) / dt
 
 
-def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
+def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan"), before=None):
     """Filter every piece; returns the smoothed series, derivatives and the end window.
+
+    ``before``: ``(break, accel)``, the known second derivative of the piece that ends
+    at that break (:func:`differentiate`'s ``first_break_accel``), or None.
 
     The end fits (least squares, numpy's) and the pieces too short to filter are
     done here; the knots and the filtering of every piece in one compiled call
@@ -781,26 +814,34 @@ def _apply(y, dt, fps, cutoff_hz, runs, order, noise=float("nan")):
                 n_coef[j, side] = len(c)
     ns = np.array([max(MIN_END_SAMPLES, int(round(fr * n_knot))) for fr in KNOT_WINDOW_FRACTIONS],
                   np.int64)
+    # the known x^2 term of a knot's left side, x = (i - knot) / n_knot
+    q2 = np.full(m, np.nan)
+    if before is not None:
+        for j in range(m - 1):
+            if knot_after[j] and runs[j + 1][2] == before[0]:
+                q2[j] = 0.5 * before[1] * (n_knot * dt) ** 2
     bounds = np.array([[a, b] for a, b, _ in runs], np.int64).reshape(m, 2)
     knots = np.array([k for _, _, k in runs], float)
     _apply_pieces(np.ascontiguousarray(y, dtype=float), float(dt), f.sos, f.zi, int(f.edge),
-                  int(n_knot), int(n_pad), bounds, knots, long, knot_after, ns, KNOT_POLY_DEGREE,
-                  float(noise), ends, coef, n_coef, ys, d1, d2)
+                  int(n_knot), int(n_pad), bounds, knots, long, knot_after, q2, ns,
+                  KNOT_POLY_DEGREE, float(noise), ends, coef, n_coef, ys, d1, d2)
     return ys, d1, d2, n_fit
 
 
 @njit(cache=True, nogil=True)
-def _apply_pieces(y, dt, sos, zi, edge, n_knot, n_pad, bounds, knots, long, knot_after, ns,
+def _apply_pieces(y, dt, sos, zi, edge, n_knot, n_pad, bounds, knots, long, knot_after, q2, ns,
                   degree, noise, ends, coef, n_coef, ys, d1, d2):  # pragma: no cover - compiled
     """The knots (:func:`_knot_fit`) and the filtering (:func:`_smooth_piece`) of
     :func:`_apply`'s long pieces. ``ends[j, 0 | 1]`` = (origin, scale) and ``coef[j, 0 | 1,
     :n_coef]`` are piece ``j``'s head and tail extensions: the end fits given, the
-    knots' written here."""
+    knots' written here (``q2[j]``: the known ``x^2`` term of the left side of the knot
+    after piece ``j``, NaN where none)."""
     m = bounds.shape[0]
     for j in range(m - 1):
         if knot_after[j]:
             _knot_fit(y, bounds[j, 0], bounds[j, 1], bounds[j + 1, 0], bounds[j + 1, 1],
-                      knots[j + 1], n_knot, ns, degree, noise, coef[j, 1], coef[j + 1, 0])
+                      knots[j + 1], n_knot, ns, degree, noise, q2[j], coef[j, 1],
+                      coef[j + 1, 0])
             for side, jj in ((1, j), (0, j + 1)):
                 ends[jj, side, 0] = knots[j + 1]
                 ends[jj, side, 1] = n_knot
@@ -991,7 +1032,8 @@ def _bank_cutoff(base_hz: float, k: int, fps: float) -> float:
     return max(base_hz * 2.0 ** (-k / LOCAL_STEPS_PER_OCTAVE), MIN_CUTOFF_FRACTION * fps)
 
 
-def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out, bank=None):
+def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out, bank=None,
+                 before=None):
     """Filter with per-sample cutoffs: the outputs of a bank of fixed cutoffs,
     :data:`LOCAL_STEPS_PER_OCTAVE` to the octave down from ``base_hz`` (whose
     output ``base_out`` is given), interpolated sample by sample in the octave of
@@ -1008,7 +1050,7 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out, ban
             members.append(bank[-j])
             continue
         members.append(_apply(y, dt, fps, _bank_cutoff(base_hz, -j, fps), runs, order,
-                              noise)[:3])
+                              noise, before)[:3])
     members.append(base_out)
     j0 = np.clip(np.floor(q).astype(int) - lowest, 0, len(members) - 1)
     j1 = np.minimum(j0 + 1, len(members) - 1)
@@ -1021,7 +1063,8 @@ def _apply_local(y, dt, fps, cutoffs, base_hz, runs, order, noise, base_out, ban
     return tuple(out)
 
 
-def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoffs):
+def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoffs,
+                 before=None):
     """The local cutoffs ``cutoffs`` lowered where :func:`ici_steps` allows (not within a
     base period of a break, where the knot's impact speed keeps the base), smoothed in
     octaves like :func:`local_cutoffs`; also returns the bank it filtered, for
@@ -1032,7 +1075,7 @@ def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoff
     if k_max < 1 or not (np.isfinite(noise) and noise > 0):
         return cutoffs, None
     bank = {k: _apply(y, dt, fps, _bank_cutoff(base_hz, k, fps), runs, order,
-                      knot_noise)[:3] for k in range(1, k_max + 1)}
+                      knot_noise, before)[:3] for k in range(1, k_max + 1)}
     sig = [derivative_noise(noise, base_hz if k == 0 else _bank_cutoff(base_hz, k, fps), fps,
                             2, order) for k in range(k_max + 1)]
     steps = ici_steps([d2] + [bank[k][2] for k in range(1, k_max + 1)], sig,
@@ -1046,7 +1089,7 @@ def _ici_cutoffs(y, dt, fps, base_hz, runs, order, knot_noise, noise, d2, cutoff
 def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
                   accel_noise_fraction=DEFAULT_ACCEL_NOISE_FRACTION,
                   order=BUTTER_ORDER, local_cutoff=False, return_info=False,
-                  outlier_bound=None):
+                  outlier_bound=None, first_break_accel=None):
     """Smoothed series and its first two time derivatives, zero-phase low-passed.
 
     Parameters
@@ -1099,6 +1142,14 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         so that a short glitch of the measurement (a pose misread for ten frames) is
         neither differentiated nor lets the knots at the breaks lean on it. The
         outputs are those of the last pass; ``y`` itself is not changed.
+    first_break_accel : float, optional
+        The second derivative of ``y`` before the first of ``breaks``, when it is
+        known (units of y per s^2): free fall before an impact, ``g`` for the depth
+        (downwards positive) and 0 for x and the tilt. The knot at that break then
+        takes it for its left side instead of fitting a cubic there, and chooses its
+        right side's window by the acceleration just after the break (see
+        :func:`_knot_fit`; on ten paper-scale flat-nose impacts the deceleration over
+        the first 5 mm was 5-30 m/s^2 RMS off without it, 1-6 with it).
 
     Returns
     -------
@@ -1117,7 +1168,8 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     if outlier_bound is not None:
         return _differentiate_robust(t_s, y, fps, cutoff_hz, outlier_bound, return_info,
                                      breaks=breaks, accel_noise_fraction=accel_noise_fraction,
-                                     order=order, local_cutoff=local_cutoff)
+                                     order=order, local_cutoff=local_cutoff,
+                                     first_break_accel=first_break_accel)
     t_in = np.asarray(t_s)
     eps_t = np.finfo(t_in.dtype).eps if np.issubdtype(t_in.dtype, np.floating) else 0.0
     y = np.asarray(y, dtype=float)
@@ -1145,6 +1197,11 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
         if dev.max() > 1e-3 * dt + 4 * max(eps_t, np.finfo(float).eps) * np.abs(t[k]).max():
             raise ValueError("t_s is not uniformly spaced at 1/fps")
     runs = _runs(np.isfinite(y), breaks)
+    before = None
+    if first_break_accel is not None and breaks is not None:
+        first = [float(b) for b in np.atleast_1d(np.asarray(breaks, float)) if np.isfinite(b)]
+        if first and np.isfinite(first_break_accel):
+            before = (min(first), float(first_break_accel))
     if runs:
         # precision: filter deviations from an offset, not large absolute values
         offset = float(np.median(y[np.isfinite(y)]))
@@ -1173,7 +1230,7 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
             # (its noise is 4^2.5 = 32x weaker than at fc, so the scale is the motion's
             # and does not grow with the noise a higher cutoff lets in)
             smooth, _, a2, _ = _apply(y, dt, fps, BAND_SMOOTH_FRACTION * fc, runs, order,
-                                      noise)
+                                      noise, before)
             interior = _interior(n, runs, fps, fc)
             vals = np.abs(a2[interior & np.isfinite(a2)])
             scale = float(vals.max()) if len(vals) else float("nan")
@@ -1209,18 +1266,18 @@ def differentiate(t_s, y, fps=None, cutoff_hz=None, *, breaks=None,
     # already bent (f(z) bins within 10 % of the truth there: 120 with it, 124 with the
     # white estimate, at the fixed cutoff)
     knot_noise = noise_white if auto else info["noise"]
-    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, knot_noise)
+    ys, d1, d2, n_fit = _apply(y, dt, fps, cutoff_hz, runs, order, knot_noise, before)
     bank = None
     if auto and local_cutoff:
         cutoffs = local_cutoffs(d2, fps, cutoff_hz, runs)
         if LOCAL_ICI_SIGMAS > 0:
             cutoffs, bank = _ici_cutoffs(y, dt, fps, cutoff_hz, runs, order, knot_noise,
-                                         noise, d2, cutoffs)
+                                         noise, d2, cutoffs, before)
     if cutoffs is not None:
         if np.any(cutoffs[np.isfinite(cutoffs)] <= 0):
             raise ValueError("per-sample cutoff_hz must be > 0")
         ys, d1, d2 = _apply_local(y, dt, fps, cutoffs, cutoff_hz, runs, order, knot_noise,
-                                  (ys, d1, d2), bank)
+                                  (ys, d1, d2), bank, before)
         info["local_cutoff_hz"] = np.where(np.isfinite(cutoffs), cutoffs, cutoff_hz)
     else:
         info["local_cutoff_hz"] = np.full(n, cutoff_hz)

@@ -627,12 +627,16 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         # run.json's cutoff_hz (the cutoff at the peak) describes every derivative column
         bound_m = m_per_px * np.maximum(DEPTH_OUTLIER_PX,
                                         DEPTH_OUTLIER_SIGMAS * np.nan_to_num(track.sigma_r_px))
+        # before the impact the intruder falls freely: its acceleration there is known
+        # (g down, none across, no torque), and the knot at the impact takes it
         _, vz, az, info = differentiate(t_s, z_m, fps, settings.cutoff_hz, breaks=breaks,
                                         local_cutoff=True, return_info=True,
-                                        outlier_bound=bound_m)
-        _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks)
+                                        outlier_bound=bound_m,
+                                        first_break_accel=bed.gravity_m_s2)
+        _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks,
+                                 first_break_accel=0.0)
         _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["local_cutoff_hz"],
-                                    breaks=breaks)
+                                    breaks=breaks, first_break_accel=0.0)
         z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None
                   and np.isfinite(stop_frame) else float("nan"))
         cols = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,

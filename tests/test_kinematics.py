@@ -109,6 +109,34 @@ def test_breaks_beat_plain_filtering_at_the_impact(impact):
     assert err_knot < 0.5 * err_plain
 
 
+def test_known_free_fall_sharpens_the_entry_deceleration():
+    """A flat nose's entry: the deceleration jumps to ~36 m/s^2 at impact and relaxes
+    within a few mm, after only 100 frames (2.5 ms) of free fall, with the tracker's
+    0.01 px of noise. Told that the acceleration before the impact is g, the knot fits
+    only the shared value and slope on that side and picks the entry's window by the
+    deceleration: over the first 2 ms the error falls from 3.8 to 2.4 m/s^2 RMS (mean
+    of 8 noise draws); the impact speed stays within 0.25 %."""
+    v0 = 3.0
+    imp = exact_impact(v0, lambda z: 0.45 * (1.0 + 1.5 * np.exp(-np.asarray(z) / 0.003)),
+                       150.0, fps=FPS, n_pre=100, n_post=400, impact_offset=IMPACT_OFFSET)
+    t = imp["t"]
+    entry = (t > 0) & (t < 0.002)
+    k0 = int(math.floor(imp["i_imp"]))
+    frac = imp["i_imp"] - k0
+    err = {None: [], G: []}
+    for seed in range(8):
+        z = imp["z"] + np.random.default_rng(seed).normal(0.0, 0.01 * M_PER_PX, len(t))
+        for known in err:
+            _, vz, az = differentiate(t, z, FPS, breaks=imp["breaks"], local_cutoff=True,
+                                      first_break_accel=known)
+            err[known].append(np.sqrt(np.mean((az[entry] - imp["a"][entry]) ** 2)))
+            if known is not None:
+                v_imp = (1 - frac) * vz[k0] + frac * vz[k0 + 1]
+                assert abs(v_imp / v0 - 1.0) < 0.0025
+    assert np.mean(err[G]) < 3.0                        # of ~36 m/s^2 there
+    assert np.mean(err[G]) < 0.7 * np.mean(err[None])
+
+
 def test_a_glitch_after_the_impact_is_left_out(impact):
     """A depth misread by up to 0.75 px for ten frames, 10-19 frames after the impact
     (a flat bottom 1.5-3 px into the bed on the paper's camera, where all its probes
