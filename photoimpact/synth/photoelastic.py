@@ -226,6 +226,18 @@ def _sinc(x):
 
 
 @njit(cache=True)
+def _disk_box(cu, cr, rad, row0, col0, h, w):
+    """Rows ``[i0, i1)`` and columns ``[j0, j1)`` of an ``h x w`` window (top-left pixel
+    ``(row0, col0)`` of the frame) that a disk of radius ``rad`` at ``(cu, cr)`` can cover,
+    :func:`disk_coverage`'s half-pixel rim included."""
+    i0 = max(int(math.floor(cr - rad - 0.5)) - row0, 0)
+    i1 = min(int(math.ceil(cr + rad + 0.5)) - row0 + 1, h)
+    j0 = max(int(math.floor(cu - rad - 0.5)) - col0, 0)
+    j1 = min(int(math.ceil(cu + rad + 0.5)) - col0 + 1, w)
+    return i0, i1, j0, j1
+
+
+@njit(cache=True)
 def disk_coverage(du, dr, radius):
     """Fraction of the pixel at offset (du, dr) from a disk's centre covered by the disk.
 
@@ -298,10 +310,7 @@ def _add_sorted_loads(img, row0, col0, centers, radii, grain, lf, lc, ls, coef, 
         cu = centers[g, 0]
         cr = centers[g, 1]
         rad = radii[g]
-        i0 = max(int(math.floor(cr - rad - 0.5)) - row0, 0)
-        i1 = min(int(math.ceil(cr + rad + 0.5)) - row0 + 1, h)
-        j0 = max(int(math.floor(cu - rad - 0.5)) - col0, 0)
-        j1 = min(int(math.ceil(cu + rad + 0.5)) - col0 + 1, w)
+        i0, i1, j0, j1 = _disk_box(cu, cr, rad, row0, col0, h, w)
         for i in range(i0, i1):
             r = float(i + row0)
             for j in range(j0, j1):
@@ -560,10 +569,7 @@ def draw_disks(img, row0, col0, centers, radii, levels):
         cu = centers[g, 0]
         cr = centers[g, 1]
         rad = radii[g]
-        i0 = max(int(math.floor(cr - rad - 0.5)) - row0, 0)
-        i1 = min(int(math.ceil(cr + rad + 0.5)) - row0 + 1, h)
-        j0 = max(int(math.floor(cu - rad - 0.5)) - col0, 0)
-        j1 = min(int(math.ceil(cu + rad + 0.5)) - col0 + 1, w)
+        i0, i1, j0, j1 = _disk_box(cu, cr, rad, row0, col0, h, w)
         for i in range(i0, i1):
             for j in range(j0, j1):
                 c = disk_coverage(j + col0 - cu, i + row0 - cr, rad)
