@@ -472,11 +472,11 @@ def _knot_windows(sxx0, sxy0, sxx1, sxy1, ns, degree, deg_left, n_fit, noise,
             if m0 + m1 <= n_cols:
                 continue
             coef, cov, pw, sd = _knot_system(sxx0, sxy0, m0, sxx1, sxy1, m1, degree, deg_left)
-            c = 1
+            c = 1                          # the slope's column, or the right x^2's
             if right_curvature and side == 0:
-                for q2 in range(pw.shape[0]):
-                    if pw[q2] == 2 and sd[q2] == 1:
-                        c = q2
+                for col in range(pw.shape[0]):
+                    if pw[col] == 2 and sd[col] == 1:
+                        c = col
             se = noise * math.sqrt(max(cov[c, c], 0.0))
             slopes[m] = coef[c] / n_fit
             ses[m] = se / n_fit
