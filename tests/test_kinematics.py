@@ -137,6 +137,26 @@ def test_known_free_fall_sharpens_the_entry_deceleration():
     assert np.mean(err[G]) < 0.7 * np.mean(err[None])
 
 
+def test_known_free_fall_needs_a_knot_at_the_first_break(impact):
+    """The known acceleration goes to the knot at the first break only: a series that
+    starts after the impact (its first break before sample 0), or one with a gap just
+    before the impact (no knot there), comes out exactly as without it."""
+    rng = np.random.default_rng(5)
+    t, i_imp, i_stop = impact["t"], impact["i_imp"], impact["i_stop"]
+    z = impact["z"] + rng.normal(0.0, 0.02 * M_PER_PX, len(t))
+    k0 = int(math.ceil(i_imp))
+    late = z[k0 + 40:]
+    shifted = [i_imp - (k0 + 40), i_stop - (k0 + 40)]
+    gap = z.copy()
+    gap[k0 - 5:k0] = np.nan
+    for series, t_s, breaks in ((late, t[k0 + 40:], shifted), (gap, t, impact["breaks"])):
+        plain = differentiate(t_s, series, FPS, breaks=breaks, local_cutoff=True)
+        known = differentiate(t_s, series, FPS, breaks=breaks, local_cutoff=True,
+                              first_break_accel=G)
+        for a, b in zip(plain, known):
+            assert np.array_equal(a, b, equal_nan=True)
+
+
 def test_a_glitch_after_the_impact_is_left_out(impact):
     """A depth misread by up to 0.75 px for ten frames, 10-19 frames after the impact
     (a flat bottom 1.5-3 px into the bed on the paper's camera, where all its probes
