@@ -646,27 +646,16 @@ def _sos_pass(sos, x, zi, out):  # pragma: no cover - compiled
         out[n] = xc
 
 
-def _sosfiltfilt(f: "_Sos", x: np.ndarray) -> np.ndarray:
-    """``scipy.signal.sosfiltfilt(f.sos, x)`` (default odd padding), the same operations.
-
-    Written out so that the initial conditions are computed once per filter rather
-    than once per call, without scipy's argument checks (~0.6 ms a call there, of
-    which the two passes are ~0.15 ms); :func:`_filtfilt` is the compiled pass
-    (``tests/test_kinematics.py`` checks the result against scipy's, bit for bit).
-    """
-    x = np.ascontiguousarray(x, dtype=float)
-    if len(x) <= f.edge:     # too short for the padding: scipy's own checks and message
-        return signal.sosfiltfilt(f.sos, x)
-    out = np.empty(len(x))
-    _filtfilt(f.sos, f.zi, f.edge, x, out)
-    return out
-
-
 @njit(cache=True, nogil=True)
 def _filtfilt(sos, zi, edge, x, out):  # pragma: no cover - compiled
-    """:func:`_sosfiltfilt` of ``x`` (longer than ``edge``) into ``out``: the odd
-    extension by ``edge`` samples, :func:`_sos_pass` forward and backward, each from
-    the steady state ``zi`` scaled by its first sample; numpy's operations in order."""
+    """``scipy.signal.sosfiltfilt(sos, x)`` (its default odd padding) into ``out``, the
+    same operations: the odd extension by ``edge`` samples, :func:`_sos_pass` forward
+    and backward, each from the steady state ``zi`` scaled by its first sample. Written
+    out so that the initial conditions are computed once per filter rather than once per
+    call, without scipy's argument checks (~0.6 ms a call there, of which the two passes
+    are ~0.15 ms), and without the GIL; ``x`` must be longer than ``edge`` (the pieces'
+    padding sees to it). ``tests/test_kinematics.py`` checks it against scipy, bit for
+    bit."""
     n = edge
     m = x.shape[0]
     ext = np.empty(m + 2 * n)

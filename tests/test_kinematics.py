@@ -337,7 +337,9 @@ def test_filter_passes_are_scipys_bit_for_bit(cutoff_hz):
     y = np.cumsum(np.random.default_rng(7).normal(size=1500)) * 1e-4
     f = kin._filter(kin.BUTTER_ORDER, cutoff_hz, fps)
     assert np.array_equal(f.sos, butter(kin.BUTTER_ORDER, cutoff_hz, fs=fps, output="sos"))
-    assert np.array_equal(kin._sosfiltfilt(f, y), sosfiltfilt(f.sos, y))
+    out = np.empty(len(y))
+    kin._filtfilt(f.sos, f.zi, f.edge, y, out)
+    assert np.array_equal(out, sosfiltfilt(f.sos, y))
 
 
 def test_compiled_trend_and_gradient_are_numpys_bit_for_bit():
