@@ -1011,11 +1011,10 @@ class _RegionMeasure:
         ref = pose[ok[len(ok) // 2]]
         lo, hi, reach = math.inf, -math.inf, 0.0
         # as measured: the force band keeps to the bed, the cluster zones do not
-        for tpl, names, halo, top in ((self.tpl_force, self.force_names, 1, self.surface_row),
-                                      (self.tpl_zone, ["edge", "cluster"], 0, None)):
-            if (tpl is self.tpl_force and not self.forces) or \
-                    (tpl is self.tpl_zone and not self.clusters):
-                continue
+        placed = ([(self.tpl_force, self.force_names, 1, self.surface_row)] if self.forces
+                  else []) + ([(self.tpl_zone, ["edge", "cluster"], 0, None)] if self.clusters
+                              else [])
+        for tpl, names, halo, top in placed:
             regs = tpl.place(*ref, shape, names, surface_row=top)
             rows, cols = union_window(regs, shape, halo=halo)
             if rows.stop <= rows.start:
