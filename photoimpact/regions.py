@@ -88,7 +88,7 @@ TIP_RADIUS_GRAINS = 1.0
 #: grain-sized patch along it spans one grain.
 TIP_ARC_RADIUS_FRACTION = 0.75
 #: Half-length of the tip's window along the nose band, in grain diameters: the patches
-#: (one per loaded grain, see :mod:`photoimpact.stages.g2`) whose centre lies within it
+#: (one per loaded grain, see :mod:`photoimpact.stages.g2`) whose peak lies within it
 #: of the apex are the tip's; the window is one grain long, the grain pressing on the
 #: tip. (A tip disk one grain in radius, measured apart from the side bands, took 10-24 %
 #: of each side's chains near a blunt tip and split the tip's own chains between three

@@ -257,7 +257,7 @@ def _lowpassed_slope(fps, measured, true, fast):
 def test_fz_from_g2_matches_the_truth(synth_stack):
     """Low-passed F_z for v > 2.5 m/s (the paper's photoelastic drag): slope 1 +- 8 %.
 
-    Measured on this stack: 0.98 with the curve per patch, 0.56 with a single
+    Measured on this stack: 1.05 with the curve per patch, 0.71 with a single
     newton_per_g2 (benchmarks/bench_g2.py measures it on 584 x 256, 40 kHz stacks).
     """
     scene, truth, ff = _measure(synth_stack, "curve")
@@ -285,8 +285,9 @@ def test_each_section_follows_its_truth(synth_stack):
     """Low-passed section forces against v^2 for v > 2.5 m/s: measured/true slopes.
 
     The regions are placed from the true pose (a test of the force stage). Measured on
-    this stack (s = 1.5, 4 m/s, 0.5 mm/px): left 0.98, right 0.95, tip 1.00, F_z 0.98;
-    correlations 0.998, 0.986, 0.947, 0.939 (with the patches below the dead zone
+    this stack (s = 1.5, 4 m/s, 0.5 mm/px): left 1.02, right 1.00, tip 1.09, F_z 1.05;
+    correlations 0.998, 0.986, 0.962, 0.957 (the same whether a patch is placed at its
+    peak or at its G^2-weighted centre; earlier, with the patches below the dead zone
     dropped instead of read on the secant: 0.95, 0.92, 0.99, 0.96). With the former tip
     disk measured apart from the side bands the tip's and F_z's correlations were 0.907
     and 0.903 (the disk took side chains near the tip, the bands the tip's).
@@ -346,6 +347,40 @@ def test_nose_band_splits_chains_without_counting_them_twice(paper_triangle):
     for k in together:
         # within 1 %: the patch boundaries between neighbouring grains move a little
         assert together[k] == pytest.approx(alone[k][k], rel=0.01)
+
+
+def test_a_merged_patch_goes_where_its_loaded_grain_is(paper_triangle):
+    """A loaded side grain 0.6 grain from a blunt apex (s = 0.5) and a weaker tip grain
+    merge into one patch (closer than the peaks' separation). Its G^2-weighted centre
+    lies inside the half-grain tip window, its peak (the loaded grain) outside: the
+    patch is the side's. (With the centre the tip took its side chains' patches next to
+    the apex: the paper-scale s = 0.5 tip read +19.9 % of its truth.)
+    """
+    geom = paper_triangle(0.5)
+    shape = (300, 256)
+    u, r, th = 127.3, 120.4, 0.0
+    d_px = GRAIN_M / M_PER_PX
+    regs = regions_for_frame(geom, u, r, th, M_PER_PX, GRAIN_M, shape)
+    tip = geom.tip_point(th, (u * M_PER_PX, r * M_PER_PX)) / M_PER_PX
+    s = 0.5
+    side_dir = np.array([1.0, -s]) / math.hypot(1.0, s)
+    out_right = np.array([s, 1.0]) / math.hypot(1.0, s)
+    rr, cc = np.mgrid[0:shape[0], 0:shape[1]]
+
+    def blob(c, amp):
+        return amp * np.exp(-0.5 * ((cc - c[0]) ** 2 + (rr - c[1]) ** 2) / (0.22 * d_px) ** 2)
+
+    side = blob(tip + 0.6 * d_px * side_dir + 0.5 * d_px * out_right, 1.0)
+    weak_tip = blob(tip + np.array([0.0, 0.5 * d_px + 2.0]), 0.6)
+    photo = Photoelastic(newton_per_g2=0.02, curve_g2=(0.05, 0.4, 2.3, 12.0, 50.0),
+                         curve_force_N=(0.3, 0.48, 0.75, 1.2, 1.9), g2_range=(0.05, 50.0),
+                         patch_px=d_px)
+    res = region_forces((side + weak_tip).astype(np.float32), regs, photo)
+    alone = region_forces(side.astype(np.float32), regs, photo)["right"].force_N
+    # measured: right 1.014 N (the side grain alone 0.935), tip 0.028 N (the weak tip
+    # grain's tail beyond the merged patch); by the centre the tip took 1.042 N
+    assert res["right"].force_N > alone and res["tip"].force_N < 0.05 * res["right"].force_N
+    assert res["left"].force_N < 1e-6
 
 
 def test_region_forces_of_an_unloaded_frame_are_zero(synth_stack):

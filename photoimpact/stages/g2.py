@@ -36,8 +36,12 @@ Without a curve the linear ``newton_per_g2`` is used on the region's sum.
 
 The sections are measured on *one* band along the whole nose (region ``nose``,
 one grain wide) and split patch by patch (:func:`_nose_force`): a patch whose
-centre lies within half a grain of the apex is the tip's, the others belong to
-the half of the nose they lie on. Bands and a tip disk measured apart shared the
+grain lies within half a grain of the apex is the tip's, the others belong to
+the half of the nose they lie on. A patch lies where its peak is (the maximum of
+the smoothed profile, the loaded grain), not at its G^2-weighted centre: a peak's
+patch is two grains long and takes its weaker neighbours' G^2, which pull the
+centre towards them (the paper-scale s = 0.5 tip read +19.9 % with the centre, its
+side chains' patches next to the apex counted as the tip's; +7.4 % with the peak). Bands and a tip disk measured apart shared the
 chains near the tip: the disk (one grain in radius) took 10-24 % of each side's
 chains at a blunt tip, the bands took 10-25 % of the tip's, and a grain cut by a
 region boundary was read twice through the concave inverse curve, each piece on
@@ -607,21 +611,42 @@ def _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_
 
 
 @njit(cache=True, nogil=True)
+def _smoothed_peak(sig, lo, hi, half):
+    """Arc coordinate (bin centre) of the maximum over ``[lo, hi)`` of ``sig`` smoothed by
+    a running mean ``2 half + 1`` bins wide (:func:`_segment`'s; the first of equal
+    maxima)."""
+    n = sig.shape[0]
+    best = -np.inf
+    at = 0.5 * (lo + hi)
+    for b in range(lo, hi):
+        a, e = max(0, b - half), min(n, b + half + 1)
+        s = 0.0
+        for q in range(a, e):
+            s += sig[q]
+        s /= e - a
+        if s > best:
+            best = s
+            at = b + 0.5
+    return at
+
+
+@njit(cache=True, nogil=True)
 def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
                   top_slope, linear, g2_high, normals, nose, apex_arc, left_first, tip_half,
-                  out):
+                  smooth_half, out):
     """Convert the patches ``[bounds[q], bounds[q+1])`` of a profile into forces, compiled.
 
     The per-patch loop of :func:`_region_force` (``nose`` False: every patch is the
     region's, row 0 of ``out``; its upward component is taken with the normal at the
     patch's middle bin, or the force itself when ``normals`` has no rows) and of
     :func:`_nose_force` (``nose`` True: each patch goes to the tip, row 2, when its
-    G^2-weighted centre lies within ``tip_half`` of ``apex_arc``, else to the half of
-    the nose it lies on, rows 0 and 1; the normal is taken at that centre, the tip's
-    force as vertical). A patch within ``|dead_zone|`` noise standard deviations of
-    zero gives no force when ``dead_zone`` > 0, and the secant's when it is < 0 (the
-    line from zero to the curve at the dead zone's edge; :data:`DEFAULT_LOW_END`;
-    :func:`_dead_zone_code` makes the code). Writes ``out[q]``: force, upward
+    peak (:func:`_smoothed_peak` with ``smooth_half``) lies within ``tip_half`` of
+    ``apex_arc``, else to the half of the nose it lies on, rows 0 and 1; the normal
+    is taken at that peak, the tip's force as vertical). A patch within
+    ``|dead_zone|`` noise standard deviations of zero gives no force when
+    ``dead_zone`` > 0, and the secant's when it is < 0 (the line from zero to the
+    curve at the dead zone's edge; :data:`DEFAULT_LOW_END`; :func:`_dead_zone_code`
+    makes the code). Writes ``out[q]``: force, upward
     component, raw G^2 of the patches, number of patches, out-of-range flag, largest
     patch G^2 (-inf without a patch).
     """
@@ -639,25 +664,23 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
         g = 0.0
         v2 = 0.0
         raw = 0.0
-        wsum = 0.0
-        xsum = 0.0
         for b in range(lo, hi):
             g += sig[b]
             v2 += flo2[b]
             raw += prof[b]
-            if sig[b] > 0:
-                wsum += sig[b]
-                xsum += sig[b] * (b + 0.5)
         sec = 0
         if nose:
-            centre = xsum / wsum if wsum > 0 else 0.5 * (lo + hi)
-            if tip_half > 0 and abs(centre - apex_arc) < tip_half:
+            # the patch lies where its grain is: the peak of the profile smoothed as
+            # _segment smooths it (a peak's patch is two patch lengths long, and its
+            # G^2-weighted centre leans towards whatever neighbour it holds)
+            at = _smoothed_peak(sig, lo, hi, smooth_half)
+            if tip_half > 0 and abs(at - apex_arc) < tip_half:
                 sec = 2
-            elif (centre < apex_arc) == (left_first > 0):
+            elif (at < apex_arc) == (left_first > 0):
                 sec = 0
             else:
                 sec = 1
-            c = int(centre)
+            c = int(at)
         else:
             c = (lo + hi) // 2
         out[sec, 2] += raw
@@ -700,7 +723,7 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
                        peak_len, peak_sigmas, np.zeros(0), bounds)
     res = np.empty((1, 6))
     _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
-                  top_slope, linear, g2_high, normals, False, 0.0, 0.0, 0.0, res)
+                  top_slope, linear, g2_high, normals, False, 0.0, 0.0, 0.0, 0, res)
     for q in range(6):
         out[q] = res[0, q]
     out[2] = total
@@ -715,10 +738,11 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
     The band's G^2 profile along the whole nose is cut into patches as in
     :func:`_region_force` (``method`` 2: one patch per section, the bins before the
     tip window, in it and after it) and converted by :func:`_patch_forces`: each patch
-    goes to the tip when its centre (G^2-weighted arc coordinate) lies within
-    ``tip_half`` of ``apex_arc``, else to the half of the nose it lies on. Writes
-    ``out[q]`` for q = left, right, tip: force, its upward component (the inward
-    normal's at the patch centre; the tip's force is taken as vertical), raw G^2 of
+    goes to the tip when its peak (:func:`_smoothed_peak`, the profile smoothed as
+    :func:`_segment` smooths it) lies within ``tip_half`` of ``apex_arc``, else to
+    the half of the nose it lies on. Writes ``out[q]`` for q = left, right, tip:
+    force, its upward component (the inward normal's at the patch's peak; the tip's
+    force is taken as vertical), raw G^2 of
     its patches, number of patches, out-of-range flag, largest patch G^2 (NaN for a
     section without a patch).
     """
@@ -738,7 +762,7 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
                        peak_len, peak_sigmas, cuts, bounds)
     _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
                   top_slope, linear, g2_high, normals, True, apex_arc, left_first, tip_half,
-                  out)
+                  max(int(smooth_len // 2), 0), out)
     for q in range(3):
         if out[q, 3] == 0:
             out[q, 5] = np.nan
