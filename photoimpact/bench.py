@@ -133,6 +133,7 @@ SWEEP = (
     ("default", {}),
     ("1 core", {"workers": 1}),
     ("fork processes", {"backend": "fork"}),
+    ("kept processes", {"backend": "pool"}),
     ("probes 60", {"n_probes": 60}),
     ("probes 240", {"n_probes": 240}),
     ("pose 2 fine steps", {"pose": {"fine_iterations": 2}}),
@@ -446,16 +447,21 @@ def _child(job: dict) -> dict:
 
 
 def _cpu_s() -> float:
-    """CPU seconds of this process (all its threads) and of its reaped children."""
+    """CPU seconds of this process (all its threads), of its reaped children and of the
+    ``pool`` backend's live workers."""
+    from .parallel import pool_usage
     a = resource.getrusage(resource.RUSAGE_SELF)
     b = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime + pool_usage()[0]
 
 
 def _peak_rss_mb() -> tuple[float, float]:
+    """Peak RSS [MB] of this process, and of its workers: the largest reaped child's
+    (the ``fork`` backend's), or the ``pool`` backend's live workers' summed."""
+    from .parallel import pool_usage
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-    return own, kids
+    return own, max(kids, pool_usage()[1])
 
 
 def probe_spacing_px(scene, n_probes: int) -> float:

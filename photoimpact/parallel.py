@@ -19,19 +19,24 @@ them takes turns) or in processes started by ``fork`` (they share the parent's
 memory at the moment of the call -- the open memory-mapped stack, the
 background, the pose track -- copy-on-write, so nothing large is pickled, and
 each runs its own interpreter; starting them and copying the pages the
-interpreter touches costs ~0.05 s per process). ``photoimpact bench`` measures
-both.
+interpreter touches costs ~0.05 s per process), or in processes forked once and
+kept for the next calls (``pool``: each piece's function is pickled to a file once
+a call and loaded once a worker; the workers keep their heaps, so the frame buffers
+are not faulted in again each pass). ``photoimpact bench`` measures all three.
 """
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures as cf
 import contextlib
 import ctypes
 import itertools
 import multiprocessing as mp
 import os
+import pickle
 import sys
+import tempfile
 import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -181,8 +186,9 @@ def report_failures(results: Sequence[JobResult], what: str = "job") -> int:
 
 # --------------------------------------------------------------------------- one job, many cores
 
-#: How :func:`map_local` runs the pieces: threads or ``fork``-started processes.
-LOCAL_BACKENDS = ("thread", "fork")
+#: How :func:`map_local` runs the pieces: threads, ``fork``-started processes made for
+#: each call, or a pool of forked processes kept from call to call (``pool``).
+LOCAL_BACKENDS = ("thread", "fork", "pool")
 #: Seconds between two looks at the workers' progress counter.
 PROGRESS_POLL_S = 0.1
 
@@ -206,6 +212,111 @@ def _forked_call(token: int, item):
     return fn(item, tick)
 
 
+class _PersistentPool:
+    """Worker processes forked once and kept for the next calls of :func:`map_local`.
+
+    Forked the first time a call asks for them (the parent's modules, compiled
+    kernels and their caches are inherited), they keep their own heaps from piece to
+    piece and run to run: the buffers they read frames into are faulted in once, not
+    once per pass as with processes forked for each call. A call with another number
+    of workers replaces them; they are stopped at exit.
+    """
+
+    def __init__(self):
+        self.pool = None
+        self.workers = 0
+        self.pid = None
+
+    def get(self, workers: int) -> cf.ProcessPoolExecutor:
+        if self.pool is not None and (self.workers != workers or self.pid != os.getpid()):
+            self.close()
+        if self.pool is None:
+            # a fork context starts all its workers at the first submission: here, now,
+            # not later beside threads the caller may have started since
+            self.pool = cf.ProcessPoolExecutor(max_workers=workers,
+                                               mp_context=mp.get_context("fork"))
+            self.pool.submit(int).result()
+            self.workers, self.pid = workers, os.getpid()
+        return self.pool
+
+    def close(self) -> None:
+        if self.pool is not None and self.pid == os.getpid():
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool, self.workers, self.pid = None, 0, None
+
+
+_POOL = _PersistentPool()
+
+
+def close_pool() -> None:
+    """Stop the worker processes of the ``pool`` backend (also done at exit)."""
+    _POOL.close()
+
+
+atexit.register(close_pool)
+
+
+def start_pool(workers: int) -> None:
+    """Start the ``pool`` backend's ``workers`` processes now, if they do not run yet.
+
+    They are forked from this process: call it while no other thread of it runs
+    (a fork beside a running thread may copy a lock that thread holds). Does nothing
+    where fork is not available.
+    """
+    if workers > 1 and can_fork():
+        _POOL.get(workers)
+
+
+#: The ``pool`` workers' last function, by token: a call's function (often holding the
+#: run's background and maps, a few MB) is written once to a file and loaded once a
+#: worker, not pickled into each of its many items.
+_POOL_FN: dict = {}
+
+
+def _blob_dir() -> str | None:
+    """Where the ``pool`` backend writes a call's function: memory-backed when it can."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+def pool_usage() -> tuple[float, float]:
+    """CPU seconds and summed peak RSS [MB] of the ``pool`` backend's live workers.
+
+    Read from ``/proc`` (Linux); zeros where it is not there. A live process is no
+    reaped child, so ``getrusage(RUSAGE_CHILDREN)`` does not count them.
+    """
+    pool = _POOL.pool
+    procs = getattr(pool, "_processes", None) or {}
+    cpu = rss = 0.0
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    for pid in list(procs):
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            cpu += (int(fields[11]) + int(fields[12])) / tick     # utime, stime
+            with open(f"/proc/{pid}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmHWM:"):
+                        rss += int(line.split()[1]) / 1024.0
+        except (OSError, IndexError, ValueError):
+            continue
+    return cpu, rss
+
+
+def _pool_call(payload):
+    path, token, item = payload
+    fn = _POOL_FN.get(token)
+    if fn is None:
+        with open(path, "rb") as fh:
+            fn = pickle.load(fh)
+        _POOL_FN.clear()
+        _POOL_FN[token] = fn
+    done = [0]
+
+    def tick(n: int) -> None:
+        done[0] += int(n)
+    return fn(item, tick), done[0]
+
+
 def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str = "thread",
               progress: Callable[[int], None] | None = None) -> list:
     """``[fn(item, tick) for item in items]`` on ``workers`` cores of this machine.
@@ -215,15 +326,19 @@ def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str =
     fn : callable
         ``fn(item, tick)``; ``tick(n)`` reports ``n`` units of work done (frames).
         With the ``fork`` backend ``fn`` may be any callable (a closure): the
-        children inherit it; its arguments and results are pickled.
+        children inherit it; its arguments and results are pickled. With ``pool``
+        ``fn`` itself is pickled for each item (a module-level function, or a
+        ``functools.partial`` of one), and its progress is reported when its item
+        is done.
     items : sequence
         One entry per piece of work (small, picklable).
     workers : int
         Cores to use; 1 (or a single item) runs everything in this process.
-    backend : {"thread", "fork"}
-        Threads or processes started by ``fork`` (see the module docstring). Where
-        fork is not available (not POSIX, or this process is a daemon such as a
-        pool worker) the pieces run in this process.
+    backend : {"thread", "fork", "pool"}
+        Threads, processes started by ``fork`` for this call, or the processes
+        forked once and kept (:class:`_PersistentPool`; see the module docstring).
+        Where fork is not available (not POSIX, or this process is a daemon such as
+        a pool worker) the pieces run in this process.
     progress : callable, optional
         Called in this process with the number of units done so far.
 
@@ -251,11 +366,28 @@ def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str =
             if progress:
                 progress(done[0])
 
-    if workers == 1 or (backend == "fork" and not can_fork()):
+    if workers == 1 or (backend != "thread" and not can_fork()):
         return [fn(item, tick_here) for item in items]
     if backend == "thread":
         with cf.ThreadPoolExecutor(max_workers=workers) as pool:
             return list(pool.map(lambda it: fn(it, tick_here), items))
+    if backend == "pool":
+        pool = _POOL.get(workers)
+        token = f"{os.getpid()}-{next(_FORK_TOKENS)}"
+        fd, path = tempfile.mkstemp(prefix="photoimpact-", suffix=".pkl", dir=_blob_dir())
+        out = []
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                pickle.dump(fn, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            for value, n in pool.map(_pool_call, [(path, token, it) for it in items]):
+                out.append(value)
+                tick_here(n)
+        except cf.process.BrokenProcessPool:
+            _POOL.close()            # a worker died: the next call starts new ones
+            raise
+        finally:
+            os.unlink(path)
+        return out
     ctx = mp.get_context("fork")
     counter = ctx.Value("q", 0)
     token = next(_FORK_TOKENS)

@@ -94,7 +94,7 @@ from .errors import InputError
 from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
-from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local
+from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local, start_pool
 from .plan import KINEMATICS_COLUMNS, POSE_COLUMNS, Plan, make_plan
 # the force sections, in the order of the G2 kernel's out-of-range bits (1 << j)
 from .regions import FORCE_REGIONS
@@ -224,11 +224,14 @@ class ProcessSettings:
     workers : int or None
         Cores for one stack; None for all usable cores (at most ``segments`` for
         the pose pass). Results do not depend on it.
-    backend : {"thread", "fork"}
+    backend : {"thread", "fork", "pool"}
         How the workers run (:func:`photoimpact.parallel.map_local`): threads (the
         default: the compiled kernels release the GIL, and a thread costs nothing to
-        start) or fork-started processes (the same speed on the benchmark's stacks,
-        ~0.1 s more per stack to start and copy-on-write the interpreter).
+        start), processes forked for each pass (slower: their buffers are faulted in
+        again each time), or processes forked once and kept from pass to pass and
+        run to run (``pool``: no GIL to share, ~10 % faster than threads on two cores
+        in interleaved runs, at the price of each worker's own resident memory, ~260 MB
+        each; ``photoimpact bench`` measures all three).
     progress : bool or None
         Progress bar; None shows it only on a terminal.
     """
@@ -568,8 +571,10 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     # only the frames) and its floor map during the pose pass, the kinematics and the
     # text of their trajectory.csv columns during the force and cluster pass.
     regions = plan.runs("forces") or plan.runs("clusters")
+    if workers > 1 and settings.backend == "pool":
+        start_pool(workers)        # forked now, before the side thread starts
     side = ThreadPoolExecutor(max_workers=1) if (workers > 1 and
-                                                 settings.backend == "thread") else None
+                                                 settings.backend != "fork") else None
     try:
         return _passes(stack, scene, geom, plan, settings, timer, side, regions, warn)
     finally:
@@ -736,6 +741,122 @@ def _background(stack: FrameStack, scene: Scene, frames_idx: np.ndarray, warn: l
     return bg
 
 
+#: Stacks the ``pool`` backend's worker processes keep open, by file identity (a
+#: TIFF's series is parsed once a process, not once a piece: ~9 ms a stack).
+_WORKER_STACKS: dict = {}
+_WORKER_STACKS_KEPT = 2
+
+
+def _worker_stack(path: str) -> FrameStack:
+    """The stack at ``path``, opened once in this process (``pool`` workers)."""
+    st = os.stat(path)
+    key = (path, st.st_ino, st.st_size, st.st_mtime_ns)
+    stack = _WORKER_STACKS.get(key)
+    if stack is None:
+        stack = open_frames(path)
+        _WORKER_STACKS[key] = stack
+        for old in list(_WORKER_STACKS)[:-_WORKER_STACKS_KEPT]:
+            _WORKER_STACKS.pop(old).close()
+    return stack
+
+
+class _Piece:
+    """A pass's work on one piece of the stack, callable as ``piece(item, tick)``.
+
+    Picklable for the ``pool`` backend's processes: the open stack is left behind
+    and reopened there by its path (:func:`_worker_stack`), everything else goes as
+    it is.
+    """
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["stack"] = None
+        return state
+
+    @contextlib.contextmanager
+    def _frames(self):
+        if self.stack is None:
+            yield _worker_stack(self.path)
+        else:
+            with _Reader(self.stack, self.parallel) as st:
+                yield st
+
+
+class _PosePiece(_Piece):
+    """The pose of one segment ``(a, b)`` (:func:`_pose_pass`), tracked from its span."""
+
+    def __init__(self, stack, path, n, geom, m_per_px, appearance, background, params,
+                 chunk_frames, parallel):
+        self.stack, self.path, self.n = stack, path, n
+        self.geom, self.m_per_px, self.appearance = geom, m_per_px, appearance
+        self.background, self.params = background, params
+        self.chunk_frames, self.parallel = chunk_frames, parallel
+
+    def span(self, seg) -> tuple[int, int]:
+        a, b = seg
+        return max(0, a - POSE_WARMUP_FRAMES), min(self.n, b + POSE_OVERLAP_FRAMES)
+
+    def __call__(self, seg, tick) -> "pose_stage.PoseTrack":
+        a, b = seg
+        w, e = self.span(seg)
+        chunk = self.chunk_frames
+        tracker = pose_stage.PoseTracker(self.geom, self.m_per_px, self.appearance,
+                                         self.background, **self.params)
+        parts = []
+        with self._frames() as st:
+            for s in range(w, e, chunk):
+                k = min(chunk, e - s)
+                rows = tracker.rows_needed(s, s + k, st.shape)
+                part = None
+                if rows is not None:
+                    # only the rows around the predicted outline (FrameStack.read_rows);
+                    # a chunk that strays from them is tracked again from whole frames
+                    before = tracker.state()
+                    with ROW_BUFFERS.get(st, chunk) as buf:
+                        part = tracker.update(st.read_rows(s, s + k, rows, buf), s)
+                    if not tracker.within_rows(part, rows, st.shape):
+                        tracker.restore(before)
+                        part = None
+                if part is None:
+                    for _, arr in st.chunks(k, start=s, stop=s + k):
+                        part = tracker.update(arr, s)
+                parts.append(part)
+                tick(max(0, min(b, s + k) - max(a, s)))
+        return pose_stage.PoseTrack.concatenate(parts)
+
+
+class _RegionPiece(_Piece):
+    """Forces and cluster sizes of the frames ``[a, b)`` (:func:`_region_pass`)."""
+
+    def __init__(self, stack, path, meas, pose, text_idx, parallel):
+        self.stack, self.path, self.meas, self.pose = stack, path, meas, pose
+        self.text_idx, self.parallel = text_idx, parallel
+
+    def __call__(self, rng, tick):
+        a, b = rng
+        meas, pose = self.meas, self.pose
+        with self._frames() as st:
+            rows = meas.rows_needed(pose[a:b], st.shape)
+            if rows is not None:
+                # the rows of the chunk's regions alone (FrameStack.read_rows), a few
+                # frames at a time so that they are still in the cache when measured
+                parts = []
+                with ROW_BUFFERS.get(st, REGION_READ_FRAMES) as buf:
+                    for j in range(a, b, REGION_READ_FRAMES):
+                        k = min(j + REGION_READ_FRAMES, b)
+                        parts.append(meas.chunk(st.read_rows(j, k, rows, buf), pose[j:k]))
+                res = (np.concatenate([p[0] for p in parts], axis=1),
+                       np.concatenate([p[1] for p in parts]),
+                       {key: sum(p[2][key] for p in parts) for key in parts[0][2]})
+            else:
+                for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, released
+                    res = meas.chunk(frames, pose[a:b])
+        if self.text_idx is not None:  # its text too, beside the other worker's pass
+            res = res + (join_columns({j: res[0][j] for j in self.text_idx}),)
+        tick(b - a)
+        return res
+
+
 def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, background,
                settings: ProcessSettings, workers: int) -> "pose_stage.PoseTrack":
     """Pose of every frame, the stack cut into :func:`pose_segments` run on the cores.
@@ -752,36 +873,10 @@ def _pose_pass(stack: FrameStack, scene: Scene, geom: IntruderGeometry, backgrou
     n = len(stack)
     params = {"fps": scene.camera.fps, "surface_row": scene.bed.surface_row, **settings.pose}
 
-    def span(seg):
-        a, b = seg
-        return max(0, a - POSE_WARMUP_FRAMES), min(n, b + POSE_OVERLAP_FRAMES)
-
-    def piece(seg, tick):
-        a, b = seg
-        w, e = span(seg)
-        tracker = pose_stage.PoseTracker(geom, scene.camera.m_per_px,
-                                         scene.intruder.appearance, background, **params)
-        parts = []
-        with _Reader(stack, workers > 1) as st:
-            for s in range(w, e, settings.chunk_frames):
-                k = min(settings.chunk_frames, e - s)
-                rows = tracker.rows_needed(s, s + k, st.shape)
-                part = None
-                if rows is not None:
-                    # only the rows around the predicted outline (FrameStack.read_rows);
-                    # a chunk that strays from them is tracked again from whole frames
-                    before = tracker.state()
-                    with ROW_BUFFERS.get(st, settings.chunk_frames) as buf:
-                        part = tracker.update(st.read_rows(s, s + k, rows, buf), s)
-                    if not tracker.within_rows(part, rows, st.shape):
-                        tracker.restore(before)
-                        part = None
-                if part is None:
-                    for _, arr in st.chunks(k, start=s, stop=s + k):
-                        part = tracker.update(arr, s)
-                parts.append(part)
-                tick(max(0, min(b, s + k) - max(a, s)))
-        return pose_stage.PoseTrack.concatenate(parts)
+    piece = _PosePiece(stack, str(stack.path), n, geom, scene.camera.m_per_px,
+                       scene.intruder.appearance, background, params, settings.chunk_frames,
+                       workers > 1)
+    span = piece.span
 
     costs = None
     if settings.segments > 1 and n >= 2 * MIN_SEGMENT_FRAMES:
@@ -929,6 +1024,17 @@ class _RegionMeasure:
                        if self.clusters and self.fused and np.dtype(dtype).kind in "iu"
                        and np.dtype(dtype).itemsize <= cluster_stage.LEVEL_MAX_ITEMSIZE
                        else None)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        del state["g2"], state["cl"]         # modules: imported again where unpickled
+        return state
+
+    def __setstate__(self, state):
+        from .stages import clusters as cluster_stage
+        from .stages import g2 as g2_stage
+        self.__dict__.update(state)
+        self.g2, self.cl = g2_stage, cluster_stage
 
     def chunk(self, frames: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, int, dict]:
         """Measure a chunk; pose (n, 3) NaN where a frame is not measured.
@@ -1129,28 +1235,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     text_idx = ([keys.index(c) for c in text_columns]
                 if text_columns is not None and settings.region_stride == 1 else None)
 
-    def piece(rng, tick):
-        a, b = rng
-        with _Reader(stack, workers > 1) as st:
-            rows = meas.rows_needed(pose[a:b], st.shape)
-            if rows is not None:
-                # the rows of the chunk's regions alone (FrameStack.read_rows), a few
-                # frames at a time so that they are still in the cache when measured
-                parts = []
-                with ROW_BUFFERS.get(st, REGION_READ_FRAMES) as buf:
-                    for j in range(a, b, REGION_READ_FRAMES):
-                        k = min(j + REGION_READ_FRAMES, b)
-                        parts.append(meas.chunk(st.read_rows(j, k, rows, buf), pose[j:k]))
-                res = (np.concatenate([p[0] for p in parts], axis=1),
-                       np.concatenate([p[1] for p in parts]),
-                       {key: sum(p[2][key] for p in parts) for key in parts[0][2]})
-            else:
-                for _, frames in st.chunks(b - a, start=a, stop=b):   # one chunk, released
-                    res = meas.chunk(frames, pose[a:b])
-        if text_idx is not None:    # its text too, beside the other worker's compiled pass
-            res = res + (join_columns({j: res[0][j] for j in text_idx}),)
-        tick(b - a)
-        return res
+    piece = _RegionPiece(stack, str(stack.path), meas, pose, text_idx, workers > 1)
 
     if workers > 1 and len(ranges) > 1 and settings.backend == "fork":
         # load the compiled pass here, once, rather than in every worker: on a measured

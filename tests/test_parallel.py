@@ -75,6 +75,37 @@ def test_map_local_keeps_the_order_reports_progress_and_raises():
             map_local(bad, range(6), workers=2, backend=backend)
 
 
+def _square(i, tick):
+    tick(10)
+    return i * i, os.getpid()
+
+
+def _fails_at_3(i, tick):
+    if i == 3:
+        raise ValueError("piece 3")
+    return i
+
+
+def test_kept_processes_keep_the_order_report_progress_raise_and_stay():
+    """The ``pool`` backend: picklable pieces in processes forked once and kept."""
+    from photoimpact.parallel import close_pool, pool_usage
+    seen = []
+    out = map_local(_square, range(7), workers=2, backend="pool", progress=seen.append)
+    assert [v for v, _ in out] == [i * i for i in range(7)] and max(seen) == 70
+    from photoimpact import parallel
+    kept = set(parallel._POOL.pool._processes)
+    assert len(kept) == 2 and {p for _, p in out} <= kept and os.getpid() not in kept
+    again = map_local(_square, range(7), workers=2, backend="pool")
+    assert {p for _, p in again} <= kept == set(parallel._POOL.pool._processes)
+    cpu_s, rss_mb = pool_usage()
+    assert cpu_s >= 0.0 and rss_mb > 0.0
+    with pytest.raises(ValueError, match="piece 3"):
+        map_local(_fails_at_3, range(6), workers=2, backend="pool")
+    assert [v for v, _ in map_local(_square, range(3), workers=2, backend="pool")] == [0, 1, 4]
+    close_pool()
+    assert pool_usage() == (0.0, 0.0)
+
+
 def test_pose_segments_depend_on_the_length_only():
     assert proc.pose_segments(5000, 2) == [(0, 2500), (2500, 5000)]
     assert proc.pose_segments(1500, 2) == [(0, 1500)]          # pieces >= MIN_SEGMENT_FRAMES
@@ -89,11 +120,12 @@ def test_pose_segments_depend_on_the_length_only():
 
 def test_one_stack_on_two_workers_writes_what_one_core_writes(stacks, tmp_path,
                                                               short_segments):
-    """Threads and forked processes, byte for byte; the cut pose stays on the truth."""
+    """Threads, forked processes and kept ones, byte for byte; the cut pose stays on the
+    truth."""
     stack = stacks[0]
     serial, run1 = _run(stack, tmp_path / "serial", workers=1)
     assert proc.pose_segments(run1["frames"], 2) != [(0, run1["frames"])]   # really cut
-    for backend in ("thread", "fork"):
+    for backend in ("thread", "fork", "pool", "pool"):
         par, run2 = _run(stack, tmp_path / backend, workers=2, backend=backend)
         assert par == serial, backend
         assert run2["workers"] == 2
