@@ -138,6 +138,18 @@ def test_one_stack_on_two_workers_writes_what_one_core_writes(stacks, tmp_path,
     assert z_rms_px < 0.1 and th_rms_deg < 0.05       # issue 4 targets, across the seam
 
 
+def test_process_command_runs_one_stack_on_kept_processes(stacks, tmp_path, short_segments):
+    """``process --backend pool --workers 2`` writes what one core writes."""
+    common = [str(stacks[0] / "frames.tif"), "--scene", str(stacks[0] / "scene.toml"),
+              "--calibration", str(stacks[0] / "calibration.toml"), "--quiet"]
+    assert main(["process", *common, "--out", str(tmp_path / "one"), "--workers", "1"]) == 0
+    assert main(["process", *common, "--out", str(tmp_path / "kept"), "--workers", "2",
+                 "--backend", "pool"]) == 0
+    assert ((tmp_path / "kept" / "trajectory.csv").read_bytes()
+            == (tmp_path / "one" / "trajectory.csv").read_bytes())
+    assert json.loads((tmp_path / "kept" / "run.json").read_text())["workers"] == 2
+
+
 def test_pieces_that_disagree_at_the_seam_are_tracked_as_one(stacks, tmp_path, monkeypatch,
                                                              short_segments):
     """A seam check that always fails leaves exactly the one-piece tracking."""

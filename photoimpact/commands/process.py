@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from ..parallel import LOCAL_BACKENDS
 from ..plan import REQUESTABLE, parse_only
 from ..scene import Scene, load_calibration, load_scene
 
@@ -50,8 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "memory; other sizes move the pose by a few thousandths of a "
                              "pixel")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="cores: for one stack, processes sharing its frames; for several, "
+                        help="cores: for one stack, workers sharing its frames; for several, "
                              "stacks processed at once (default: all cores)")
+    parser.add_argument("--backend", choices=LOCAL_BACKENDS, default=None,
+                        help="how one stack's workers run: thread (default), fork (processes "
+                             "forked for each pass) or pool (processes kept from pass to pass: "
+                             "~10 %% faster on two cores, ~110 MB more memory a worker); the "
+                             "results are the same")
     parser.add_argument("--segments", type=int, default=None, metavar="N",
                         help="pieces the pose pass cuts a stack into (results depend on it, "
                              "not on --workers; default 2)")
@@ -78,6 +84,8 @@ class StackJob:
     segments : int or None
     stack_workers : int or None
         Cores for this one stack (None: all; 1 when stacks run side by side).
+    backend : str or None
+        How this stack's workers run (``ProcessSettings.backend``; None: its default).
     """
 
     frames: str
@@ -89,6 +97,7 @@ class StackJob:
     chunk_frames: int | None = None
     segments: int | None = None
     stack_workers: int | None = 1
+    backend: str | None = None
 
     def __str__(self) -> str:
         return self.frames
@@ -107,7 +116,7 @@ def run_stack_job(job: StackJob, progress: bool | None = False, log=None) -> dic
     from ..process import ProcessSettings, process_stack
     scene = load_scene_with_calibration(job.scene_path, job.calibration)
     kwargs = {"progress": progress, "workers": job.stack_workers}
-    for name in ("cutoff_hz", "chunk_frames", "segments"):
+    for name in ("cutoff_hz", "chunk_frames", "segments", "backend"):
         if getattr(job, name) is not None:
             kwargs[name] = getattr(job, name)
     return process_stack(job.frames, scene, job.out_dir,
@@ -173,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
                   chunk_frames=args.chunk_frames, segments=args.segments)
     if len(args.frames) == 1 and not args.scheduler:
         job = StackJob(frames=args.frames[0], out_dir=args.out, stack_workers=args.workers,
-                       **common)
+                       backend=args.backend, **common)
         run_info = run_stack_job(job, progress=None if not args.quiet else False)
         if not args.quiet:
             print(_summary(run_info, args.out))
