@@ -742,9 +742,10 @@ def _background(stack: FrameStack, scene: Scene, frames_idx: np.ndarray, warn: l
 
 
 #: Stacks the ``pool`` backend's worker processes keep open, by file identity (a
-#: TIFF's series is parsed once a process, not once a piece: ~9 ms a stack).
+#: TIFF's series is parsed once a run, not once a piece: ~9 ms a stack); only the
+#: last, so that a worker holds no stack a caller has since deleted for long.
 _WORKER_STACKS: dict = {}
-_WORKER_STACKS_KEPT = 2
+_WORKER_STACKS_KEPT = 1
 
 
 def _worker_stack(path: str) -> FrameStack:
