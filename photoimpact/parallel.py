@@ -282,7 +282,8 @@ def pool_usage() -> tuple[float, float]:
     """CPU seconds and summed peak RSS [MB] of the ``pool`` backend's live workers.
 
     Read from ``/proc`` (Linux); zeros where it is not there. A live process is no
-    reaped child, so ``getrusage(RUSAGE_CHILDREN)`` does not count them.
+    reaped child, so ``getrusage(RUSAGE_CHILDREN)`` does not count them. (psutil
+    reads the same files; two numbers for the bench do not make it a dependency.)
     """
     pool = _POOL.pool
     procs = getattr(pool, "_processes", None) or {}
