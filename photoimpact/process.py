@@ -230,8 +230,9 @@ class ProcessSettings:
         start), processes forked for each pass (slower: their buffers are faulted in
         again each time), or processes forked once and kept from pass to pass and
         run to run (``pool``: no GIL to share, ~10 % faster than threads on two cores
-        in interleaved runs, at the price of each worker's own memory, ~240 MB resident
-        and ~110 MB of it private; ``photoimpact bench`` measures all three).
+        from a process's second run on, at the price of each worker's own memory,
+        ~240 MB resident and ~110 MB of it private; a process's first run pays their
+        start and their kernels' loading; ``photoimpact bench`` measures all three).
     progress : bool or None
         Progress bar; None shows it only on a terminal.
     """
