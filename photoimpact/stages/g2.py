@@ -41,7 +41,8 @@ the half of the nose they lie on. A patch lies where its peak is (the maximum of
 the smoothed profile, the loaded grain), not at its G^2-weighted centre: a peak's
 patch is two grains long and takes its weaker neighbours' G^2, which pull the
 centre towards them (the paper-scale s = 0.5 tip read +19.9 % with the centre, its
-side chains' patches next to the apex counted as the tip's; +7.4 % with the peak). Bands and a tip disk measured apart shared the
+side chains' patches next to the apex counted as the tip's; +8.1 % with the peak).
+Bands and a tip disk measured apart shared the
 chains near the tip: the disk (one grain in radius) took 10-24 % of each side's
 chains at a blunt tip, the bands took 10-25 % of the tip's, and a grain cut by a
 region boundary was read twice through the concave inverse curve, each piece on
@@ -271,9 +272,25 @@ def _profile(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r, fo_
 
 
 @njit(cache=True, nogil=True)
-def _segment(prof, var, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, bounds):
+def _smooth(prof, smooth_len, out):
+    """The profile's running mean over ``smooth_len`` bins (``2 (smooth_len // 2) + 1``,
+    shorter at the ends) into ``out``: the smoothed profile the patches' peaks are found
+    on and placed at."""
+    n = prof.shape[0]
+    half = max(int(smooth_len // 2), 0)
+    for k in range(n):
+        lo, hi = max(0, k - half), min(n, k + half + 1)
+        s = 0.0
+        for q in range(lo, hi):
+            s += prof[q]
+        out[k] = s / (hi - lo)
+
+
+@njit(cache=True, nogil=True)
+def _segment(prof, ps, var, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, bounds):
     """Cut a profile into patches; writes bin boundaries into ``bounds``, returns their count.
 
+    ``ps`` is the profile smoothed over ``smooth_len`` bins (:func:`_smooth`).
     Patches are [bounds[k], bounds[k+1]). Each peak of the smoothed profile that
     stands ``peak_sigmas`` noise standard deviations above zero (``var``: the noise
     variance of each bin; peaks closer than ``min_sep`` bins keep the higher) gets a
@@ -284,16 +301,12 @@ def _segment(prof, var, patch_len, smooth_len, min_sep, peak_len, peak_sigmas, b
     """
     n = prof.shape[0]
     half = max(int(smooth_len // 2), 0)
-    ps = np.empty(n)
     sd = np.empty(n)
     for k in range(n):
         lo, hi = max(0, k - half), min(n, k + half + 1)
-        s = 0.0
         v = 0.0
         for q in range(lo, hi):
-            s += prof[q]
             v += var[q]
-        ps[k] = s / (hi - lo)
         sd[k] = math.sqrt(v) / (hi - lo)
     # local maxima (plateaus count once, at their first bin), significant
     cand = np.empty(n, np.int64)
@@ -546,7 +559,10 @@ def patch_bounds(profile: np.ndarray, patch_px: float, method: str = "peaks",
         raise ValueError(f"method must be one of {PATCH_METHODS}, got {method!r}")
     bounds = np.empty(n + 2, np.int64)
     var = np.zeros(n) if noise_var is None else np.ascontiguousarray(noise_var, float)
-    m = _segment(np.ascontiguousarray(profile, float), var, float(patch_px),
+    profile = np.ascontiguousarray(profile, float)
+    smoothed = np.empty(n)
+    _smooth(profile, float(PATCH_SMOOTH_FRACTION * patch_px), smoothed)
+    m = _segment(profile, smoothed, var, float(patch_px),
                  float(PATCH_SMOOTH_FRACTION * patch_px),
                  float(PATCH_MIN_PEAK_SEPARATION * patch_px),
                  float(PATCH_PEAK_LENGTH * patch_px), float(PATCH_PEAK_SIGMAS), bounds)
@@ -580,14 +596,15 @@ def _curve_force(g, knots, coeffs, top_slope, linear):
 
 
 @njit(cache=True, nogil=True)
-def _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep, peak_len,
-                  peak_sigmas, cuts, bounds):
+def _patch_bounds(sig, ps, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+                  peak_len, peak_sigmas, cuts, bounds):
     """Patch boundaries of a profile (``method`` 0 peaks, 1 tiles, 2 one patch between
-    the ``cuts``); writes into ``bounds``, returns their count."""
+    the ``cuts``; ``ps``: the profile smoothed by :func:`_smooth`); writes into
+    ``bounds``, returns their count."""
     n_bins = sig.shape[0]
     if method == 0:
-        return _segment(sig, var_per_floor2 * flo2, patch_len, smooth_len, min_sep, peak_len,
-                        peak_sigmas, bounds)
+        return _segment(sig, ps, var_per_floor2 * flo2, patch_len, smooth_len, min_sep,
+                        peak_len, peak_sigmas, bounds)
     nb = 0
     if method == 1:
         k = max(1, int(round(n_bins / patch_len)))
@@ -611,21 +628,14 @@ def _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_
 
 
 @njit(cache=True, nogil=True)
-def _smoothed_peak(sig, lo, hi, half):
-    """Arc coordinate (bin centre) of the maximum over ``[lo, hi)`` of ``sig`` smoothed by
-    a running mean ``2 half + 1`` bins wide (:func:`_segment`'s; the first of equal
-    maxima)."""
-    n = sig.shape[0]
+def _peak_at(ps, lo, hi):
+    """Arc coordinate (bin centre) of the maximum of the smoothed profile ``ps`` over
+    ``[lo, hi)`` (the first of equal maxima)."""
     best = -np.inf
     at = 0.5 * (lo + hi)
     for b in range(lo, hi):
-        a, e = max(0, b - half), min(n, b + half + 1)
-        s = 0.0
-        for q in range(a, e):
-            s += sig[q]
-        s /= e - a
-        if s > best:
-            best = s
+        if ps[b] > best:
+            best = ps[b]
             at = b + 0.5
     return at
 
@@ -633,14 +643,14 @@ def _smoothed_peak(sig, lo, hi, half):
 @njit(cache=True, nogil=True)
 def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
                   top_slope, linear, g2_high, normals, nose, apex_arc, left_first, tip_half,
-                  smooth_half, out):
+                  ps, out):
     """Convert the patches ``[bounds[q], bounds[q+1])`` of a profile into forces, compiled.
 
     The per-patch loop of :func:`_region_force` (``nose`` False: every patch is the
     region's, row 0 of ``out``; its upward component is taken with the normal at the
     patch's middle bin, or the force itself when ``normals`` has no rows) and of
     :func:`_nose_force` (``nose`` True: each patch goes to the tip, row 2, when its
-    peak (:func:`_smoothed_peak` with ``smooth_half``) lies within ``tip_half`` of
+    peak (:func:`_peak_at` on the smoothed profile ``ps``) lies within ``tip_half`` of
     ``apex_arc``, else to the half of the nose it lies on, rows 0 and 1; the normal
     is taken at that peak, the tip's force as vertical). A patch within
     ``|dead_zone|`` noise standard deviations of zero gives no force when
@@ -673,7 +683,7 @@ def _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots,
             # the patch lies where its grain is: the peak of the profile smoothed as
             # _segment smooths it (a peak's patch is two patch lengths long, and its
             # G^2-weighted centre leans towards whatever neighbour it holds)
-            at = _smoothed_peak(sig, lo, hi, smooth_half)
+            at = _peak_at(ps, lo, hi)
             if tip_half > 0 and abs(at - apex_arc) < tip_half:
                 sec = 2
             elif (at < apex_arc) == (left_first > 0):
@@ -719,11 +729,14 @@ def _region_force(a, r0, c0, spans, tip_u, tip_r, tip_scale, n_bins, floor, fo_r
                      floor_scalar, prof, flo, flo2)
     sig = prof - flo
     bounds = np.empty(n_bins + 2, np.int64)
-    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+    ps = np.empty(n_bins)
+    if method == 0:
+        _smooth(sig, smooth_len, ps)
+    nb = _patch_bounds(sig, ps, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
                        peak_len, peak_sigmas, np.zeros(0), bounds)
     res = np.empty((1, 6))
     _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
-                  top_slope, linear, g2_high, normals, False, 0.0, 0.0, 0.0, 0, res)
+                  top_slope, linear, g2_high, normals, False, 0.0, 0.0, 0.0, ps, res)
     for q in range(6):
         out[q] = res[0, q]
     out[2] = total
@@ -738,8 +751,8 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
     The band's G^2 profile along the whole nose is cut into patches as in
     :func:`_region_force` (``method`` 2: one patch per section, the bins before the
     tip window, in it and after it) and converted by :func:`_patch_forces`: each patch
-    goes to the tip when its peak (:func:`_smoothed_peak`, the profile smoothed as
-    :func:`_segment` smooths it) lies within ``tip_half`` of ``apex_arc``, else to
+    goes to the tip when its peak (:func:`_peak_at`, on the profile smoothed once for
+    the patching and the peaks) lies within ``tip_half`` of ``apex_arc``, else to
     the half of the nose it lies on. Writes ``out[q]`` for q = left, right, tip:
     force, its upward component (the inward normal's at the patch's peak; the tip's
     force is taken as vertical), raw G^2 of
@@ -758,11 +771,13 @@ def _nose_force(a, r0, c0, spans, n_bins, floor, fo_r, fo_c, floor_scalar, var_p
     cuts = np.empty(2)
     cuts[0] = apex_arc - tip_half
     cuts[1] = apex_arc + tip_half
-    nb = _patch_bounds(sig, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
+    ps = np.empty(n_bins)
+    _smooth(sig, smooth_len, ps)
+    nb = _patch_bounds(sig, ps, flo2, var_per_floor2, method, patch_len, smooth_len, min_sep,
                        peak_len, peak_sigmas, cuts, bounds)
     _patch_forces(prof, sig, flo2, bounds, nb, var_per_floor2, dead_zone, knots, coeffs,
                   top_slope, linear, g2_high, normals, True, apex_arc, left_first, tip_half,
-                  max(int(smooth_len // 2), 0), out)
+                  ps, out)
     for q in range(3):
         if out[q, 3] == 0:
             out[q, 5] = np.nan
