@@ -12,6 +12,7 @@ import json
 import math
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,13 @@ def _square(i, tick):
     return i * i, os.getpid()
 
 
+def _busy(i, tick):
+    t0 = time.process_time()
+    while time.process_time() - t0 < 0.05:      # CPU time the workers must report
+        pass
+    return i
+
+
 def _fails_at_3(i, tick):
     if i == 3:
         raise ValueError("piece 3")
@@ -97,8 +105,10 @@ def test_kept_processes_keep_the_order_report_progress_raise_and_stay():
     assert len(kept) == 2 and {p for _, p in out} <= kept and os.getpid() not in kept
     again = map_local(_square, range(7), workers=2, backend="pool")
     assert {p for _, p in again} <= kept == set(parallel._POOL.pool._processes)
+    cpu0, _ = pool_usage()
+    assert map_local(_busy, range(4), workers=2, backend="pool") == [0, 1, 2, 3]
     cpu_s, rss_mb = pool_usage()
-    assert cpu_s >= 0.0 and rss_mb > 0.0
+    assert cpu_s - cpu0 >= 0.15 and rss_mb > 0.0      # 4 x 0.05 s, tick-rounded
     with pytest.raises(ValueError, match="piece 3"):
         map_local(_fails_at_3, range(6), workers=2, backend="pool")
     assert [v for v, _ in map_local(_square, range(3), workers=2, backend="pool")] == [0, 1, 4]
