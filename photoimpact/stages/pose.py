@@ -213,6 +213,16 @@ LINE_MODEL_MIN_NZ = 0.5
 #: The two levels on either side of the line are read this far from it [rows]: beyond
 #: the optics' blur (~0.7 px).
 LINE_LEVEL_OFFSET_PX = 2.0
+#: Where the line lies on the hidden side of a profile's edge (a bottom just below it,
+#: the intruder covering it), the static model's slope term, from the samples beyond
+#: the edge, is faded in from this distance between the line and the nearest of them to
+#: this one [rows]: only the line's optical blur (~0.7 px) reaches them, and below it
+#: the bed's top layer (grain tops over dark gaps) is texture like the bed's further
+#: down. Faded in over the profile's whole reach instead (as for a line beyond the
+#: edge), a flat bottom 2-4 px below the line read 0.013 px too deep, the mean of the
+#: paper-scale study's ten flat-nose impacts (0.004 and 0.001 px with it), in frames
+#: where the bottom alone measures the depth.
+HIDDEN_LINE_FADE_PX = (1.0, 2.0)
 #: Model error of the line model, as a fraction of the step across the line (per
 #: sample, r.m.s., falling off as a Gaussian of ``LINE_MODEL_ERROR_WIDTH_PX`` from the
 #: line): its blur is a Gaussian template, not the camera's own spread, and a 2 %
@@ -1023,15 +1033,27 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                     # scene varying within the blur beyond the edge adds
                     # sigma^2 B'_j o'_j, and the levels inside extrapolate B from the
                     # first sample beyond; not near the bed surface line, a ~1500-count
-                    # step that is no slope, and faded in over LINE_LEVEL_OFFSET_PX
-                    # beyond the profile's reach of it, so that a probe moving away
-                    # from the line changes smoothly)
+                    # step that is no slope, and faded in with the rows between the
+                    # line and the samples beyond the edge (offsets 1 to K, which give
+                    # the slopes), so that a probe moving away from the line changes
+                    # smoothly: over LINE_LEVEL_OFFSET_PX past the profile's reach of a
+                    # line beyond the edge, and over HIDDEN_LINE_FADE_PX for a line on
+                    # the hidden side, which the intruder covers (a bottom just below
+                    # it: the bed's top layer beyond is texture like any other)
                     s2 = EDGE_TEMPLATE_SIGMA_PX * EDGE_TEMPLATE_SIGMA_PX
                     fade = 1.0
                     if has_surface:
-                        reach = half_width * abs(nz[i]) + LINE_LEVEL_OFFSET_PX
-                        fade = min(max((abs(pz - surface_row) - reach)
-                                       / LINE_LEVEL_OFFSET_PX, 0.0), 1.0)
+                        ra = pz + nz[i]
+                        rb = pz + half_width * nz[i]
+                        gap = max(min(ra, rb) - surface_row, surface_row - max(ra, rb), 0.0)
+                        if (surface_row - pz) * nz[i] < 0.0:
+                            # the line hidden: only its blur reaches the samples
+                            fade = min(max((gap - HIDDEN_LINE_FADE_PX[0])
+                                           / (HIDDEN_LINE_FADE_PX[1] - HIDDEN_LINE_FADE_PX[0]),
+                                           0.0), 1.0)
+                        else:
+                            fade = min(max((gap - LINE_LEVEL_OFFSET_PX)
+                                           / LINE_LEVEL_OFFSET_PX, 0.0), 1.0)
                     j1 = half_width + 1
                     sl1 = fade * (stat[j1 + 1] - stat[j1]) if j1 + 1 < n_s else 0.0
                     if not np.isfinite(sl1):
