@@ -1066,7 +1066,8 @@ class _RegionMeasure:
             if self.clusters:
                 n_cluster, n_edge = self.cl.count_zones(
                     frames, u, r, th, grain_diameter_m=self.grain_m, bright_threshold=self.thr,
-                    min_edge_px=self.min_edge, levels=self.levels, margin_px=self.margin, **kw)
+                    min_edge_px=self.min_edge, levels=self.levels, margin_px=self.margin,
+                    surface_row=self.surface_row, **kw)
                 out[4] = self.cl.sizes_from_counts(n_cluster, n_edge, self.min_edge)
                 busy["clusters"] += time.perf_counter() - t0
             return out, oor, busy
@@ -1118,10 +1119,10 @@ class _RegionMeasure:
             return None
         ref = pose[ok[len(ok) // 2]]
         lo, hi, reach = math.inf, -math.inf, 0.0
-        # as measured: the force band keeps to the bed, the cluster zones do not
+        # as measured: the force band and the cluster zones keep to the bed
         placed = ([(self.tpl_force, self.force_names, 1, self.surface_row)] if self.forces
-                  else []) + ([(self.tpl_zone, ["edge", "cluster"], 0, None)] if self.clusters
-                              else [])
+                  else []) + ([(self.tpl_zone, ["edge", "cluster"], 0, self.surface_row)]
+                              if self.clusters else [])
         for tpl, names, halo, top in placed:
             regs = tpl.place(*ref, shape, names, surface_row=top)
             rows, cols = union_window(regs, shape, halo=halo)
@@ -1158,7 +1159,8 @@ class _RegionMeasure:
 
     def _cluster_of(self, frame: np.ndarray, pose) -> float:
         from .regions import union_window
-        zones = self.tpl_zone.place(*pose, frame.shape, ["edge", "cluster"])
+        zones = self.tpl_zone.place(*pose, frame.shape, ["edge", "cluster"],
+                                    surface_row=self.surface_row)
         rows, cols = union_window(zones, frame.shape, halo=0)
         if rows.stop <= rows.start or cols.stop <= cols.start:
             return float("nan")

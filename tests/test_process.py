@@ -155,6 +155,61 @@ def test_cluster_size_near_the_truth(triangle_run):
     assert 1 / 1.6 < ratio < 1.6
 
 
+def test_force_band_and_cluster_zones_keep_to_the_bed(stacks, tmp_path, monkeypatch):
+    """Light above the bed surface, where there are no grains, changes neither the
+    forces nor the cluster size: every chunk of the force and cluster pass is measured
+    again with +1,000 counts on its rows above the surface (up to 2 rows above it), at
+    the same poses, and must give the same columns. While ``process`` did not clip the
+    cluster zones to the bed (the stage's own tests clipped them) such light counted: on
+    the bench stacks the lit background beside the nose put the mean cluster size 6.7
+    and 15.1 % off the truth, against 4.7 and 2.4 % without it."""
+    from photoimpact import process as process_mod
+
+    top = int(SURFACE_ROW) - 1
+    measure = process_mod._RegionMeasure.chunk
+    checked = []
+
+    def twice(self, frames, pose):
+        got = measure(self, frames, pose)
+        lit = np.array(frames, copy=True)
+        lit[:, :top] = np.minimum(lit[:, :top].astype(np.int32) + 1000, 4095)
+        again = measure(self, lit, pose)
+        checked.append((int(np.isfinite(got[0][4]).sum()),
+                        bool(np.array_equal(got[0], again[0], equal_nan=True)),
+                        bool(np.array_equal(got[1], again[1]))))
+        return got
+
+    monkeypatch.setattr(process_mod._RegionMeasure, "chunk", twice)
+    assert _process(stacks["triangle"], tmp_path / "run") == 0
+    assert sum(n for n, _, _ in checked) > 10          # cluster sizes were measured
+    assert all(same and oor for _, same, oor in checked)
+
+
+@pytest.mark.parametrize("clip", ["backlight", "intruder"])
+def test_clipped_levels_are_tracked(stacks, tmp_path, clip):
+    """Levels that read one count throughout (a saturated backlight above the bed, or an
+    intruder at the camera's black clip) leave a profile's measured noise at 0: its
+    weights are floored at the quantisation's 1/sqrt(12) count
+    (``pose.QUANTIZATION_NOISE_DN``) instead of stopping the run with a division by
+    zero, and the depth stays as accurate."""
+    src = stacks["triangle"]
+    out = tmp_path / "clipped"
+    shutil.copytree(src, out)
+    frames = tifffile.imread(src / "frames.tif")
+    truth = pd.read_csv(src / "truth.csv")
+    above = frames[0][:int(SURFACE_ROW) - 5]
+    if clip == "backlight":   # the lit background saturates
+        frames = np.minimum(frames, np.uint16(np.percentile(above, 80)))
+    else:                     # the dark intruder at the black clip
+        frames = np.maximum(frames, np.uint16(np.percentile(frames[0], 3)))
+    tifffile.imwrite(out / "frames.tif", frames)
+    assert _process(out, tmp_path / "run", "--only", "pose,kinematics") == 0
+    traj = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    z_true = truth.z_m.to_numpy() - np.interp(0.0, truth.t_s, truth.z_m)
+    assert np.isfinite(traj.z_m).mean() > 0.95
+    assert np.nanmax(np.abs(traj.z_m.to_numpy() - z_true)) < 0.5 * M_PER_PX
+
+
 def test_round_nose_has_no_tip_region(stacks, tmp_path):
     out = tmp_path / "circle"
     assert _process(stacks["circle"], out) == 0

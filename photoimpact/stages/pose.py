@@ -168,6 +168,11 @@ EDGE_TEMPLATE_SIGMA_PX = 0.7
 #: sum_j o'_j^2 of that template on whole-pixel offsets (the information per unit
 #: contrast^2), so that contrast thresholds mean the same for both estimates.
 EDGE_TEMPLATE_INFO = 0.41
+#: Least image noise a profile is weighed with [counts]: the r.m.s. error of rounding to
+#: integer counts, 1/sqrt(12). Where the intruder's samples are all equal (a low-noise or
+#: saturated frame) the measured noise is 0, and the weights divided by it would not be
+#: finite.
+QUANTIZATION_NOISE_DN = 1.0 / math.sqrt(12.0)
 #: The static scene is trusted outside a probe's edge when it matches the frame there
 #: within this fraction of the edge contrast plus ``STATIC_MATCH_SIGMAS`` noise.
 STATIC_MATCH_FRACTION = 0.15
@@ -857,6 +862,8 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         noise = 1.4826 / math.sqrt(2.0) * _median_of(scratch, m)
         if not np.isfinite(noise):
             noise = np.inf
+        # (at least the quantisation's: identical integer samples are no noiseless image)
+        noise = max(noise, QUANTIZATION_NOISE_DN)
         # --- edge offsets
         m = 0
         for i in range(n):
