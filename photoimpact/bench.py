@@ -22,10 +22,16 @@ What one run does
    frames and frames/s of each stage (``run.json`` ``timings_s``) and of the whole,
    and the peak resident memory (the process's own and its workers' largest).
    The sweep is passed ``rounds`` times, every other pass backwards (a machine
-   whose speed drifts through the sweep then favours neither end of it), and the
-   read-only floor is timed just before every setting (its yardstick: the setting's
-   *floor time* is the median over the passes of its time over that floor) and just
-   after the default too; each setting and the floor keep their fastest. The ratio to the floor is printed twice:
+   whose speed drifts through the sweep then favours neither end of it), and just
+   before every setting the default is timed too, in a fresh process of its own (its
+   yardstick: the setting's *default time* is the median over the passes of its time
+   over that default's), and the read-only floor (the setting's *floor time*, the
+   same over the floor), also just after the default; each setting and the floor keep
+   their fastest. The floor is a poor yardstick of the machine's drift: it copies
+   memory, and on this machine the copy's speed held (31-33 us a frame) while the
+   pipeline's halved and came back within minutes (104 against 177-242 us a frame on
+   two threads), other tenants taking compute and memory bandwidth by turns (a 64 MB
+   copy ran at 7.4 and at 23.9 GB/s minutes apart). The ratio to the floor is printed twice:
    the fastest default over the fastest floor, and paired, each pass's default over
    the mean of the two floor passes around it (the median over the passes): this
    machine's speed drifts by tens of per cent within minutes, and a pair is timed at
@@ -54,8 +60,8 @@ What one run does
    so interpolating even lowers the per-frame error), while in a real bed "the force
    is spatio-temporally highly fluctuating due to intermittent emission of acoustic
    energy" along the chains (Clark, Petersen & Behringer, Sec. I). A setting beats
-   another only by more than the run's resolution: floor times (the drift moves the
-   floor with the setting) within the *timing resolution* (:func:`timing_resolution`:
+   another only by more than the run's resolution: default times (the drift moves the
+   default with the setting) within the *timing resolution* (:func:`timing_resolution`:
    the median spread of each setting's passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
    targets count as equal (h0 and lambda+ within the fit's own standard error, when
    larger: :func:`error_resolution`). A machine whose speed drifts by tens of per cent through a sweep
@@ -352,9 +358,11 @@ def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndar
 def timing_resolution(rows) -> float:
     """Relative resolution of the table's times: the median over the settings timed in
     more than one pass of the spread of their passes, ``(slowest - fastest) /
-    fastest`` (0 when no setting was timed twice: the plain front), of their times over
-    the read-only floor timed just before each (:meth:`Row.floor_time`) when every row
-    has them, else of their wall times.
+    fastest`` (0 when no setting was timed twice: the plain front), of the times the
+    front compares (:func:`front_times`): over the default timed just before each
+    (:meth:`Row.default_time`; the default itself, 1 by definition, left out), else over
+    the read-only floor timed just before each (:meth:`Row.floor_time`), else the wall
+    times.
 
     The same setting timed in two passes of a sweep differs by the machine's drift
     and the other load on it; a setting that is faster than another by less than
@@ -363,16 +371,33 @@ def timing_resolution(rows) -> float:
     apart) but 3.09-3.23 floors (4.5 %), and `probes 240` 0.181-0.242 s but
     3.32-3.68 floors, 9 % above the default's.
     """
-    times = [r.floor_ratios if _by_floor(rows) else r.walls for r in rows if not r.error]
+    how = _time_basis(rows)
+    times = [r.default_ratios if how == "default" else r.floor_ratios if how == "floor"
+             else r.walls for r in rows if not r.error
+             and not (how == "default" and r.name == "default")]
     spreads = [(max(w) - min(w)) / min(w) for w in times if len(w) > 1 and min(w) > 0]
     return float(np.median(spreads)) if spreads else 0.0
 
 
-def _by_floor(rows) -> bool:
-    """Whether the front compares the rows' floor-relative times (:meth:`Row.floor_time`):
-    when every row that ran was timed against the floor."""
+def _time_basis(rows) -> str:
+    """What the front's times are (:func:`front_times`): ``"default"`` when every row
+    that ran was timed against the default just before it (:meth:`Row.default_time`),
+    else ``"floor"`` when every one was against the read-only floor
+    (:meth:`Row.floor_time`), else ``"wall"``."""
     ok = [r for r in rows if not r.error]
-    return bool(ok) and all(np.isfinite(r.floor_time()) for r in ok)
+    if ok and all(np.isfinite(r.default_time()) for r in ok) \
+            and any(r.name != "default" for r in ok):
+        return "default"
+    if ok and all(np.isfinite(r.floor_time()) for r in ok):
+        return "floor"
+    return "wall"
+
+
+def front_times(rows) -> list[float]:
+    """The times the front compares (:func:`_time_basis`)."""
+    how = _time_basis(rows)
+    return [r.default_time() if how == "default" else r.floor_time() if how == "floor"
+            else r.s_per_kframe() for r in rows]
 
 
 def _front_keys(rows) -> list[str]:
@@ -416,8 +441,7 @@ def mark_front(rows, time_tol: float = 0.0) -> None:
     as equal; subsampled rows are never on it. ``beaten_by`` lists, for each row, the
     names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
-    by_floor = _by_floor(every)
-    times = [r.floor_time() if by_floor else r.s_per_kframe() for r in every]
+    times = front_times(every)
     beats = dominators(times, front_errors(every), time_tol, error_resolution(every))
     for r in rows:
         r.pareto = False
@@ -618,6 +642,8 @@ class Row:
     walls: list = field(default_factory=list)       # wall s of each timing pass
     #: each pass's s per 1,000 frames over the read-only floor timed just before it
     floor_ratios: list = field(default_factory=list)
+    #: each pass's s per 1,000 frames over the default's, timed just before it
+    default_ratios: list = field(default_factory=list)
     beaten_by: list = field(default_factory=list)   # names of the rows that beat it
 
     @property
@@ -631,6 +657,14 @@ class Row:
         r = [x for x in self.floor_ratios if np.isfinite(x)]
         return float(np.median(r)) if r else float("nan")
 
+    def default_time(self) -> float:
+        """Median over the passes of the time over the default's timed just before it (1
+        for the default itself; NaN when not timed so)."""
+        if self.name == "default" and not self.error:
+            return 1.0
+        r = [x for x in self.default_ratios if np.isfinite(x)]
+        return float(np.median(r)) if r else float("nan")
+
     def s_per_kframe(self, stage: str | None = None) -> float:
         s = self.wall_s if stage is None else self.seconds.get(stage, float("nan"))
         return 1000.0 * s / self.frames if self.frames else float("nan")
@@ -642,8 +676,10 @@ def _mean_errors(per_stack: list[dict]) -> dict:
 
 
 def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
-                fit_stacks: list[Stack] | None = None, repeats: int = 3) -> Row:
-    """Measure one setting in a fresh process (module docstring, steps 3-4)."""
+                fit_stacks: list[Stack] | None = None, repeats: int = 3,
+                timing_only: bool = False) -> Row:
+    """Measure one setting in a fresh process (module docstring, steps 3-4); with
+    ``timing_only`` its times alone (no errors)."""
     row = Row(name, overrides)
     row.load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     slug = "".join(c if c.isalnum() else "_" for c in name)
@@ -661,6 +697,8 @@ def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
             row.seconds[k] = row.seconds.get(k, 0.0) + v
     row.import_s = res["import_s"]
     row.rss_mb, row.workers_rss_mb = res["rss_mb"], res["workers_rss_mb"]
+    if timing_only:
+        return row
     row.errors = _mean_errors([errors_against_truth(Path(it["out"]), s)
                                for it, s in zip(items, stacks)])
     if fit_stacks:
@@ -698,6 +736,16 @@ class Floor:
         return 1000.0 * self.pepe_s / self.pepe_frames if self.pepe_frames else float("nan")
 
 
+def default_yardstick(stacks: list[Stack], work: Path, repeats: int) -> float:
+    """The default's seconds per 1,000 frames, timed now in a fresh process: the
+    yardstick of the setting timed next (:meth:`Row.default_time`; NaN if it fails)."""
+    try:
+        return run_setting("default", {}, stacks, work / "_yardstick", repeats=repeats,
+                           timing_only=True).s_per_kframe()
+    except (RuntimeError, OSError, ValueError):
+        return float("nan")
+
+
 def _faster_floor(a: Floor, b: Floor) -> Floor:
     """The floor with each of its two timings the faster of ``a``'s and ``b``'s."""
     read = b if b.read_s_per_kframe < a.read_s_per_kframe else a
@@ -724,7 +772,8 @@ COLUMNS = ("setting", "frames", "whole_s_per_kframe", "whole_fps", *(
     f"{s}_s_per_kframe" for s in STAGES), *(f"{s}_fps" for s in STAGES), "cpu_s_per_kframe",
     "cold_s_per_kframe", "load_average", "import_s", "rss_mb", "workers_rss_mb", "x_rms_px", "z_rms_px", "theta_rms_deg",
     "v0_err_pct", "vz_rms_pct", "az_rms_pct", "fz_slope", "cluster_err_pct", "h0_err_pct",
-    "h0_sigma_pct", "lambda_err_pct", "lambda_sigma_pct", "floor_time", "combined_error",
+    "h0_sigma_pct", "lambda_err_pct", "lambda_sigma_pct", "floor_time", "default_time",
+    "combined_error",
     "pareto",
     "overrides", "error")
 
@@ -747,6 +796,7 @@ def row_record(row: Row) -> dict:
               "lambda_err_pct", "lambda_sigma_pct"):
         rec[k] = row.errors.get(k, float("nan"))
     rec["floor_time"] = row.floor_time()
+    rec["default_time"] = row.default_time()
     rec["combined_error"] = row.combined
     rec["pareto"] = bool(row.pareto)
     rec["overrides"] = json.dumps(row.settings, sort_keys=True)
@@ -831,7 +881,7 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
 
 def format_table(rows: list[Row], floor: Floor | None) -> str:
     """The table printed on the terminal."""
-    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'x fl':>5} {'cpu':>5} {'bg':>5} {'pose':>5} {'kin':>5} "
+    head = (f"{'setting':<18} {'s/kfr':>6} {'fr/s':>6} {'x fl':>5} {'x def':>5} {'cpu':>5} {'bg':>5} {'pose':>5} {'kin':>5} "
             f"{'force':>5} {'clust':>5} {'RSS':>5} {'x px':>6} {'z px':>6} {'th deg':>6} "
             f"{'v0 %':>5} {'vz %':>5} {'az %':>5} {'Fz sl':>6} {'cl %':>5}")
     extra = any("h0_err_pct" in r.errors for r in rows)
@@ -849,6 +899,7 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
         e = r.errors
         line = (f"{r.name:<18} {f(r.s_per_kframe(), '6.3f')} "
                 f"{f(r.frames / r.wall_s, '6.0f')} {f(r.floor_time(), '5.2f')} "
+                f"{f(r.default_time(), '5.2f')} "
                 f"{f(1000.0 * r.cpu_s / r.frames, '5.3f')} "
                 + " ".join(f(r.s_per_kframe(s), "5.3f") for s in
                            ("background", "pose", "kinematics", "forces", "clusters"))
@@ -863,8 +914,9 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
         lines.append(line)
     lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
                  "from run.json, overlapping ones each counted); x fl: the time over the "
-                 "read-only floor timed just before it (median of the passes; the front "
-                 "compares these); cpu: CPU seconds per 1,000 "
+                 "read-only floor timed just before it (median of the passes); x def: the "
+                 "time over the default timed just before it (median of the passes; the "
+                 "front compares these); cpu: CPU seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front (*) of the settings that "
                  "measure every frame; s: forces on every n-th frame only, off the front")
@@ -993,10 +1045,13 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         say(f"  {name} ...")
         # (the first setting's yardstick is the floor just timed above)
         yardstick = floor if not rows else measure_floor(stacks[0], read_only=True)
+        ref = default_yardstick(stacks, work, repeats) if name != "default" else None
         try:
             rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
                                     repeats=repeats))
             rows[-1].floor_ratios = [rows[-1].s_per_kframe() / yardstick.read_s_per_kframe]
+            if ref is not None:
+                rows[-1].default_ratios = [rows[-1].s_per_kframe() / ref]
         except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
             say(f"    failed: {exc}")
             rows.append(Row(name, settings[name], error=str(exc)))
@@ -1017,6 +1072,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             if rows[i].error:
                 continue
             before = measure_floor(stacks[0], read_only=name != "default")
+            ref = default_yardstick(stacks, work, repeats) if name != "default" else None
             try:
                 again = run_setting(name, settings[name], stacks, work, repeats=repeats)
             except (RuntimeError, OSError, ValueError) as exc:
@@ -1024,6 +1080,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                 continue
             rows[i].walls.append(again.wall_s)
             rows[i].floor_ratios.append(again.s_per_kframe() / before.read_s_per_kframe)
+            if ref is not None:
+                rows[i].default_ratios.append(again.s_per_kframe() / ref)
             if again.wall_s < rows[i].wall_s:
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
@@ -1047,8 +1105,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                zip(_front_keys(every), error_resolution(every))
                if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
-        f"{max(1, int(rounds))} passes, each timed against the read-only floor just before "
-        "it); the front counts times within it, and errors within "
+        f"{max(1, int(rounds))} passes, each timed against the default just before it, in "
+        "a fresh process of its own); the front counts times within it, and errors within "
         f"{COMBINED_ERROR_RESOLUTION:g} of their targets"
         + (f" ({', '.join(fit_res)} for the fit's columns: its median standard error)"
            if fit_res else "")

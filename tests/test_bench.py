@@ -136,6 +136,41 @@ def test_front_times_are_taken_against_the_floor_timed_before_each_setting():
     assert [r.pareto for r in by_floor] == [True, True]
 
 
+def test_front_times_are_taken_against_the_default_timed_before_each_setting():
+    """The floor copies memory and can hold its speed while the pipeline's drifts: a
+    setting doing the default's work (a fixed cutoff, its kinematics are 3 % of the
+    time) timed 2.77 and 2.90 floors against the default's 3.58 and 3.62 in the same
+    sweep would beat it by floor time; timed against the default just before it (0.99
+    and 1.03 of its time) it does not, and `probes 240`, 1.08-1.10 of the default's
+    time (more pose work, better x), is on the front beside it."""
+    from photoimpact.bench import (TARGETS, Row, combined_error, front_times, mark_front,
+                                   timing_resolution)
+
+    base = {k: 0.5 * v for k, v in TARGETS.items()}
+
+    def row(name, floor, default, errors):
+        r = Row(name, {}, frames=1000, wall_s=0.15)
+        r.walls, r.floor_ratios, r.default_ratios = [0.15, 0.16], list(floor), list(default)
+        r.errors = dict(errors)
+        r.combined = combined_error(r.errors)
+        return r
+
+    rows = [row("default", [3.58, 3.62], [], base),
+            row("cutoff 100 Hz", [2.77, 2.90], [0.99, 1.03], base),
+            row("probes 240", [3.70, 3.95], [1.08, 1.10], dict(base, x_rms_px=0.03))]
+    assert front_times(rows) == pytest.approx([1.0, 1.01, 1.09])
+    tol = timing_resolution(rows)             # the default's own ratio, 1, is left out
+    assert tol == pytest.approx(0.5 * (0.04 / 0.99 + 0.02 / 1.08))
+    mark_front(rows, tol)
+    assert [r.pareto for r in rows] == [True, True, True]
+    assert rows[0].beaten_by == []
+    # by the floor alone (no default timed beside them) the cutoff would beat the default
+    for r in rows:
+        r.default_ratios = []
+    mark_front(rows, timing_resolution(rows))
+    assert rows[0].beaten_by == ["cutoff 100 Hz"]
+
+
 def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
     spread by 15 %: neither beats the other; one faster beyond the spread does."""
