@@ -22,10 +22,12 @@ What one run does
    frames and frames/s of each stage (``run.json`` ``timings_s``) and of the whole,
    and the peak resident memory (the process's own and its workers' largest).
    The sweep is passed ``rounds`` times, every other pass backwards (a machine
-   whose speed drifts through the sweep then favours neither end of it), and just
-   before every setting the default is timed too, in a fresh process of its own (its
-   yardstick: the setting's *default time* is the median over the passes of its time
-   over that default's), and the read-only floor (the setting's *floor time*, the
+   whose speed drifts through the sweep then favours neither end of it), and beside
+   every setting the default is timed too, in a fresh process of its own, just before
+   it in the first pass and every other one and just after it in the others (a process
+   timed right after another ran 5-8 % faster than it here, whatever the two did; the
+   setting's *default time* is the median over the passes of its time over that
+   default's), and the read-only floor (the setting's *floor time*, the
    same over the floor), also just after the default; each setting and the floor keep
    their fastest. The floor is a poor yardstick of the machine's drift: it copies
    memory, and on this machine the copy's speed held (31-33 us a frame) while the
@@ -45,8 +47,10 @@ What one run does
    over its target (:data:`TARGETS`, the process and fit issues): 1 means "on
    target on average".
 5. **Pareto front**, marked ``*``, among the settings that measure every frame: a
-   setting is on it when no other is as fast and at least as accurate in *every*
-   error column (each error over its target). The combined error, which the plot
+   setting is on it when no other is as fast, holds as little memory (peak RSS of
+   its processes, the kept workers' included) and is at least as accurate in *every*
+   error column (each error over its target): processes kept beside the main one
+   are faster than its threads and hold more memory, a trade, not a win. The combined error, which the plot
    shows against the time, averages the columns: a setting can match another's
    while it is twice as far off in v0 and 40 % in z (fewer pose probes: their
    errors are far below their targets, the cluster size and F_z slope near
@@ -116,6 +120,9 @@ TARGETS = {"x_rms_px": 0.1, "z_rms_px": 0.1, "theta_rms_deg": 0.05, "v0_err_pct"
 #: Errors closer than this, in units of their targets, count as equal on the Pareto
 #: front: the table's precision, 1 % of each target (1 = on target).
 COMBINED_ERROR_RESOLUTION = 0.01
+#: Peak memories closer than this (relative) count as equal on the Pareto front: the
+#: same setting's peak RSS moves by a few per cent from run to run.
+MEMORY_RESOLUTION = 0.05
 #: Error columns measured by a fit on a small ensemble, and the key of their standard error
 #: (the fit's own, in the same unit): two settings whose h0 differ by less than the fit
 #: can resolve are not told apart by it. On the bench's five-stack ensemble h0's
@@ -311,7 +318,8 @@ def combined_error(errors: dict) -> float:
     return float(np.sqrt(np.mean(np.square(terms)))) if terms else float("nan")
 
 
-def dominators(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarray:
+def dominators(times, errors, time_tol: float = 0.0, error_tol=0.0, memory=None,
+               memory_tol: float = 0.0) -> np.ndarray:
     """``out[j, i]`` True when point ``j`` beats point ``i`` (:func:`pareto_front`)."""
     t = np.asarray(times, float)
     e = np.asarray(errors, float)
@@ -320,22 +328,29 @@ def dominators(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarra
     valid = np.isfinite(t) & np.isfinite(e).any(axis=1)
     e = np.where(np.isfinite(e), e, np.inf)
     tol = np.broadcast_to(np.asarray(error_tol, float), e.shape[1:])
+    m = np.zeros(len(t)) if memory is None else np.asarray(memory, float)
+    if not np.isfinite(m).all():
+        m = np.zeros(len(t))          # memory not measured for every point: not compared
     out = np.zeros((len(t), len(t)), bool)
     for i in np.flatnonzero(valid):
-        no_worse = valid & (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + tol).all(axis=1)
-        better = (t < t[i] * (1.0 - time_tol)) | (e < e[i] - tol).any(axis=1)
+        no_worse = (valid & (t <= t[i] * (1.0 + time_tol)) & (e <= e[i] + tol).all(axis=1)
+                    & (m <= m[i] * (1.0 + memory_tol)))
+        better = ((t < t[i] * (1.0 - time_tol)) | (e < e[i] - tol).any(axis=1)
+                  | (m < m[i] * (1.0 - memory_tol)))
         out[:, i] = no_worse & better
     return out
 
 
-def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndarray:
-    """True for the points no other point beats in time and error.
+def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0, memory=None,
+                 memory_tol: float = 0.0) -> np.ndarray:
+    """True for the points no other point beats in time, memory and error.
 
-    Point ``j`` beats point ``i`` when it is no worse in time or in any error, each
-    within its resolution (``t_j <= t_i (1 + time_tol)``, ``e_j <= e_i + error_tol``
-    in every error column), and better in one beyond it (``t_j < t_i (1 -
-    time_tol)`` or ``e_j < e_i - error_tol`` in some column). With both tolerances
-    0 and one error column this is the plain front.
+    Point ``j`` beats point ``i`` when it is no worse in time, memory or any error,
+    each within its resolution (``t_j <= t_i (1 + time_tol)``, ``m_j <= m_i (1 +
+    memory_tol)``, ``e_j <= e_i + error_tol`` in every error column), and better in
+    one beyond it (``t_j < t_i (1 - time_tol)``, ``m_j < m_i (1 - memory_tol)`` or
+    ``e_j < e_i - error_tol`` in some column). With the tolerances 0, no memory and
+    one error column this is the plain front.
 
     Parameters
     ----------
@@ -348,11 +363,16 @@ def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0) -> np.ndar
         Relative resolution of the times (:func:`timing_resolution`).
     error_tol : float or array_like (m,)
         Absolute resolution of the errors (of each column).
+    memory : array_like (n,), optional
+        Each point's peak memory (compared only when every point has one).
+    memory_tol : float
+        Relative resolution of the memory.
     """
     t = np.asarray(times, float)
     e = np.asarray(errors, float)
     valid = np.isfinite(t) & np.isfinite(e.reshape(len(t), -1)).any(axis=1)
-    return valid & ~dominators(times, errors, time_tol, error_tol).any(axis=0)
+    return valid & ~dominators(times, errors, time_tol, error_tol, memory,
+                               memory_tol).any(axis=0)
 
 
 def timing_resolution(rows) -> float:
@@ -435,14 +455,16 @@ def front_errors(rows) -> np.ndarray:
 
 def mark_front(rows, time_tol: float = 0.0) -> None:
     """Set ``pareto`` on the rows of the front among those that measure every frame
-    (module docstring, step 5): a row beats another when it is no slower and no
-    worse in *every* error column (:func:`front_errors`), times within ``time_tol``
-    (relative) and errors within their resolution (:func:`error_resolution`) counting
-    as equal; subsampled rows are never on it. ``beaten_by`` lists, for each row, the
+    (module docstring, step 5): a row beats another when it is no slower, holds no
+    more memory (:meth:`Row.memory_mb`) and is no worse in *every* error column
+    (:func:`front_errors`), times within ``time_tol`` (relative), memories within
+    :data:`MEMORY_RESOLUTION` and errors within their resolution
+    (:func:`error_resolution`) counting as equal; subsampled rows are never on it. ``beaten_by`` lists, for each row, the
     names of the rows that beat it."""
     every = [r for r in rows if not r.subsampled]
     times = front_times(every)
-    beats = dominators(times, front_errors(every), time_tol, error_resolution(every))
+    beats = dominators(times, front_errors(every), time_tol, error_resolution(every),
+                       [r.memory_mb() for r in every], MEMORY_RESOLUTION)
     for r in rows:
         r.pareto = False
         r.beaten_by = []
@@ -642,7 +664,7 @@ class Row:
     walls: list = field(default_factory=list)       # wall s of each timing pass
     #: each pass's s per 1,000 frames over the read-only floor timed just before it
     floor_ratios: list = field(default_factory=list)
-    #: each pass's s per 1,000 frames over the default's, timed just before it
+    #: each pass's s per 1,000 frames over the default's, timed just before or after it
     default_ratios: list = field(default_factory=list)
     beaten_by: list = field(default_factory=list)   # names of the rows that beat it
 
@@ -657,9 +679,16 @@ class Row:
         r = [x for x in self.floor_ratios if np.isfinite(x)]
         return float(np.median(r)) if r else float("nan")
 
+    def memory_mb(self) -> float:
+        """Peak memory of the setting's processes [MB]: its own peak RSS plus its
+        workers' (the kept processes' summed; shared pages counted in each, so an
+        upper bound)."""
+        extra = self.workers_rss_mb if np.isfinite(self.workers_rss_mb) else 0.0
+        return self.rss_mb + extra
+
     def default_time(self) -> float:
-        """Median over the passes of the time over the default's timed just before it (1
-        for the default itself; NaN when not timed so)."""
+        """Median over the passes of the time over the default's timed beside it (1 for
+        the default itself; NaN when not timed so)."""
         if self.name == "default" and not self.error:
             return 1.0
         r = [x for x in self.default_ratios if np.isfinite(x)]
@@ -916,7 +945,7 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
                  "from run.json, overlapping ones each counted); x fl: the time over the "
                  "read-only floor timed just before it (median of the passes); x def: the "
                  "time over the default timed just before it (median of the passes; the "
-                 "front compares these); cpu: CPU seconds per 1,000 "
+                 "front compares these, and the memory); cpu: CPU seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front (*) of the settings that "
                  "measure every frame; s: forces on every n-th frame only, off the front")
@@ -1072,12 +1101,19 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             if rows[i].error:
                 continue
             before = measure_floor(stacks[0], read_only=name != "default")
-            ref = default_yardstick(stacks, work, repeats) if name != "default" else None
+            # the default yardstick just before the setting in the first pass and every
+            # other one, just after it in the others: a process timed right after
+            # another ran 5-8 % faster than it here, whatever the two did
+            ref = None
+            if name != "default" and not k % 2:
+                ref = default_yardstick(stacks, work, repeats)
             try:
                 again = run_setting(name, settings[name], stacks, work, repeats=repeats)
             except (RuntimeError, OSError, ValueError) as exc:
                 say(f"    {name} failed: {exc}")
                 continue
+            if name != "default" and k % 2:
+                ref = default_yardstick(stacks, work, repeats)
             rows[i].walls.append(again.wall_s)
             rows[i].floor_ratios.append(again.s_per_kframe() / before.read_s_per_kframe)
             if ref is not None:
@@ -1105,8 +1141,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
                zip(_front_keys(every), error_resolution(every))
                if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
     say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
-        f"{max(1, int(rounds))} passes, each timed against the default just before it, in "
-        "a fresh process of its own); the front counts times within it, and errors within "
+        f"{max(1, int(rounds))} passes, each timed against the default beside it, in "
+        "a fresh process of its own); the front counts times within it, memories within "
+        f"{100 * MEMORY_RESOLUTION:.0f} %, and errors within "
         f"{COMBINED_ERROR_RESOLUTION:g} of their targets"
         + (f" ({', '.join(fit_res)} for the fit's columns: its median standard error)"
            if fit_res else "")

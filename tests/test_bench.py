@@ -171,6 +171,29 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
     assert rows[0].beaten_by == ["cutoff 100 Hz"]
 
 
+def test_more_memory_is_a_trade_not_a_win():
+    """Kept worker processes ran the default's work in 0.84 of its time and with its
+    errors, holding 308 MB beside their workers' 513 (the threads: 410 MB): they do not
+    beat the default, and a setting as fast and as accurate with less memory does."""
+    from photoimpact.bench import TARGETS, Row, combined_error, mark_front
+
+    base = {k: 0.5 * v for k, v in TARGETS.items()}
+
+    def row(name, ratios, rss, workers=0.0):
+        r = Row(name, {}, frames=1000, wall_s=0.1, rss_mb=rss, workers_rss_mb=workers)
+        r.default_ratios = list(ratios)
+        r.errors = dict(base)
+        r.combined = combined_error(r.errors)
+        return r
+
+    rows = [row("default", [], 410.0), row("kept processes", [0.83, 0.85], 308.0, 513.0)]
+    mark_front(rows, 0.05)
+    assert [r.pareto for r in rows] == [True, True]
+    rows.append(row("lean", [1.0, 1.01], 300.0))
+    mark_front(rows, 0.05)
+    assert rows[0].beaten_by == ["lean"] and rows[1].pareto
+
+
 def test_pareto_front_counts_differences_within_the_resolution_as_equal():
     """Two settings doing the same work time 0.130 and 0.143 s on a machine whose passes
     spread by 15 %: neither beats the other; one faster beyond the spread does."""
