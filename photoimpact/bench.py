@@ -154,7 +154,7 @@ SWEEP = (
     ("margin 2.5 px", {"region_margin_px": 2.5}),
     ("bands 0.75 d", {"region_scale": 0.75}),
     ("bands 1.5 d", {"region_scale": 1.5}),
-    ("chunk 64", {"chunk_frames": 64}),
+    ("chunk 128", {"chunk_frames": 128}),
     ("chunk 1024", {"chunk_frames": 1024}),
     ("cutoff 100 Hz", {"cutoff_hz": 100.0}),
     ("cutoff 400 Hz", {"cutoff_hz": 400.0}),

@@ -102,10 +102,13 @@ from .scene import Scene
 from .stages import flatten as flatten_stage
 from .stages import pose as pose_stage
 
-#: Frames read at a time, per worker: 128 frames of 256 x 584 uint16 are 38 MB, flat in
-#: stack length (a 20,000-frame stack on two workers: peak RSS 443 MB, 500-509 MB with
-#: 256 frames, 411 MB with 64; the time the same within the machine's noise).
-DEFAULT_CHUNK_FRAMES = 128
+#: Frames read at a time, per worker: 64 frames of 256 x 584 uint16 are 19 MB, flat in
+#: stack length. On the bench (three passes, each timed beside the default) 128 frames
+#: took 1.07 of 64's time, within the run's 14 % resolution, with the same errors to the
+#: printed digit but for x, z and v0's last, and 420 MB of peak RSS against 360: the
+#: memory-aware front put 64 on it and 128 off (a 20,000-frame stack on two workers: 443
+#: MB with 128, 500-509 MB with 256, 411 MB with 64, in an earlier run).
+DEFAULT_CHUNK_FRAMES = 64
 #: A tracked depth farther than this from its low-passed series is a misread, not motion
 #: [px]: the low-pass of the synthetic world's true depth stays within 0.03 px of it
 #: (default and paper-scale studies, 124 impacts), while a flat bottom 1.5-3 px into the
@@ -488,7 +491,7 @@ class _RowBuffers:
 
 
 #: Row buffers of the passes, kept for as many workers as there are usable cores plus
-#: one (a chunk's buffer is ~38 MB for 128 of the paper's frames, resident as its rows
+#: one (a chunk's buffer is ~19 MB for 64 of the paper's frames, resident as its rows
 #: are touched).
 ROW_BUFFERS = _RowBuffers(keep=default_workers() + 1)
 
