@@ -944,8 +944,9 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
     lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
                  "from run.json, overlapping ones each counted); x fl: the time over the "
                  "read-only floor timed just before it (median of the passes); x def: the "
-                 "time over the default timed just before it (median of the passes; the "
-                 "front compares these, and the memory); cpu: CPU seconds per 1,000 "
+                 "time over the default timed beside it (just before or just after, by turns; "
+                 "median of the passes; the front compares these, and the memory); cpu: CPU "
+                 "seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front (*) of the settings that "
                  "measure every frame; s: forces on every n-th frame only, off the front")
