@@ -256,6 +256,13 @@ def close_pool() -> None:
 atexit.register(close_pool)
 
 
+def pool_running(workers: int) -> bool:
+    """Whether the ``pool`` backend's ``workers`` processes, forked from this process,
+    run now."""
+    return (_POOL.pool is not None and _POOL.workers == workers
+            and _POOL.pid == os.getpid())
+
+
 def start_pool(workers: int) -> None:
     """Start the ``pool`` backend's ``workers`` processes now, if they do not run yet.
 

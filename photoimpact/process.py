@@ -84,7 +84,7 @@ import threading
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -94,7 +94,8 @@ from .errors import InputError
 from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
-from .parallel import LOCAL_BACKENDS, blas_threads, default_workers, map_local, start_pool
+from .parallel import (LOCAL_BACKENDS, blas_threads, default_workers, map_local, pool_running,
+                       start_pool)
 from .plan import KINEMATICS_COLUMNS, POSE_COLUMNS, Plan, make_plan
 # the force sections, in the order of the G2 kernel's out-of-range bits (1 << j)
 from .regions import FORCE_REGIONS
@@ -232,10 +233,12 @@ class ProcessSettings:
         default: the compiled kernels release the GIL, and a thread costs nothing to
         start), processes forked for each pass (slower: their buffers are faulted in
         again each time), or processes forked once and kept from pass to pass and
-        run to run (``pool``: no GIL to share, ~10 % faster than threads on two cores
-        from a process's second run on, at the price of each worker's own memory,
-        ~240 MB resident and ~110 MB of it private; a process's first run pays their
-        start and their kernels' loading; ``photoimpact bench`` measures all three).
+        run to run (``pool``: no GIL to share, 0.84-0.89 of the threads' time on the
+        bench from a process's second run on, at the price of the workers' memory, ~520
+        MB of proportional set size for the three processes against ~375 for one; a
+        process's first run goes on threads, which load the kernels, and the workers are
+        forked at the start of its second, sharing them, so a process that runs one stack
+        forks nothing; ``photoimpact bench`` measures all three).
     progress : bool or None
         Progress bar; None shows it only on a terminal.
     """
@@ -286,6 +289,9 @@ class _Bar:
 
     def __init__(self, total: int, desc: str, enabled: bool | None):
         from tqdm import tqdm
+        # no monitor thread (tqdm starts one even for a disabled bar, and it would run
+        # beside the fork of the kept processes at the start of a process's second run)
+        tqdm.monitor_interval = 0
         if enabled is None:
             enabled = sys.stderr.isatty()
         self.bar = tqdm(total=total, desc=desc, unit="frame", disable=not enabled, leave=False)
@@ -565,6 +571,10 @@ def process_stack(frames_path: str | os.PathLike, scene: Scene, out_dir: str | o
     return run
 
 
+#: Runs this process has finished (:func:`_run`), in a list to be changed in place.
+_RUNS_DONE = [0]
+
+
 def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
          settings: ProcessSettings, timer: _Timer, say) -> tuple[dict, dict]:
     warn: list[str] = []
@@ -575,8 +585,17 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     # only the frames) and its floor map during the pose pass, the kinematics and the
     # text of their trajectory.csv columns during the force and cluster pass.
     regions = plan.runs("forces") or plan.runs("clusters")
-    if workers > 1 and settings.backend == "pool":
-        start_pool(workers)        # forked now, before the side thread starts
+    if workers > 1 and settings.backend == "pool" and not pool_running(workers):
+        # the first run of a process goes on threads, which load the compiled kernels
+        # into this process once; the workers are forked at the start of the next run,
+        # before its side thread starts (a fork beside a running thread could copy a lock
+        # it holds), with the kernels (never written to again, so shared with this
+        # process instead of loaded and held by each worker): a process that runs one
+        # stack forks nothing
+        if _RUNS_DONE[0]:
+            start_pool(workers)
+        else:
+            settings = replace(settings, backend="thread")
     side = ThreadPoolExecutor(max_workers=1) if (workers > 1 and
                                                  settings.backend != "fork") else None
     try:
@@ -584,6 +603,7 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     finally:
         if side is not None:
             side.shutdown(wait=True)
+        _RUNS_DONE[0] += 1
 
 
 def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,

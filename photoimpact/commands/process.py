@@ -55,10 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "stacks processed at once (default: all cores)")
     parser.add_argument("--backend", choices=LOCAL_BACKENDS, default=None,
                         help="how one stack's workers run: thread (default), fork (processes "
-                             "forked for each pass) or pool (processes kept from pass to pass; "
-                             "~110 MB more memory a worker, and for one stack a call slower "
-                             "than threads: the workers start and load their kernels); the "
-                             "results are the same")
+                             "forked for each pass) or pool (processes kept from run to run "
+                             "of one Python process, forked when it starts its second stack; "
+                             "a command that processes one stack runs it on threads, which "
+                             "is faster there); the results are the same")
     parser.add_argument("--segments", type=int, default=None, metavar="N",
                         help="pieces the pose pass cuts a stack into (results depend on it, "
                              "not on --workers; default 2)")
