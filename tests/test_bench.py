@@ -171,6 +171,49 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
     assert rows[0].beaten_by == ["cutoff 100 Hz"]
 
 
+def test_default_yardstick_is_timed_before_and_after_by_turns(tmp_path, monkeypatch):
+    """Each setting's default yardstick runs just before it in the first pass and just
+    after it in the second (the machine ran a process timed right after another 5-8 %
+    faster); the default itself needs none, and the front reads the ratios."""
+    from photoimpact import bench
+
+    calls = []
+    speed = {"default": 1.0, "probes 60": 0.9}
+
+    def fake_setting(name, overrides, stacks, work, *, fit_stacks=None, repeats=3,
+                     timing_only=False):
+        calls.append((name, timing_only))
+        r = bench.Row(name, overrides, frames=1000, wall_s=0.1 * speed[name],
+                      rss_mb=400.0, workers_rss_mb=0.0)
+        r.errors = {k: 0.5 * v for k, v in bench.TARGETS.items()}
+        r.combined = bench.combined_error(r.errors)
+        return r
+
+    def fake_floor(stack, pepe_frames=None, *, read_only=False):
+        calls.append(("floor", "floor"))
+        return bench.Floor(frames=1000, read_s=0.03, pepe="fake", pepe_s=0.12,
+                           pepe_frames=1000)
+
+    monkeypatch.setattr(bench, "render_stacks", lambda *a, **k: [bench.Stack(tmp_path)])
+    monkeypatch.setattr(bench, "warm_page_cache", lambda path: None)
+    monkeypatch.setattr(bench, "run_setting", fake_setting)
+    monkeypatch.setattr(bench, "measure_floor", fake_floor)
+    monkeypatch.setattr(bench, "plot", lambda *a, **k: None)
+    (tmp_path / "frames.tif").write_bytes(b"")
+    (tmp_path / "world.json").write_text('{"frame": {"n_frames": 1000}}')
+    rows = bench.run_bench(tmp_path / "out", cache=tmp_path, only=["probes 60"], rounds=2,
+                           say=lambda *a: None)
+    runs = [c for c in calls if c[1] != "floor"]
+    assert runs == [("default", False),                              # pass 1
+                    ("default", True), ("probes 60", False),         # yardstick before
+                    ("probes 60", False), ("default", True),         # pass 2: after
+                    ("default", False)]
+    probes = next(r for r in rows if r.name == "probes 60")
+    assert len(probes.default_ratios) == 2
+    assert probes.default_time() == pytest.approx(0.9)
+    assert (tmp_path / "out" / "bench.csv").is_file()
+
+
 def test_more_memory_is_a_trade_not_a_win():
     """Kept worker processes ran the default's work in 0.84 of its time and with its
     errors, holding 308 MB beside their workers' 513 (the threads: 410 MB): they do not
