@@ -1053,14 +1053,10 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                         ra = pz + nz[i]
                         rb = pz + half_width * nz[i]
                         gap = max(min(ra, rb) - surface_row, surface_row - max(ra, rb), 0.0)
-                        if (surface_row - pz) * nz[i] < 0.0:
-                            # the line hidden: only its blur reaches the samples
-                            fade = min(max((gap - HIDDEN_LINE_FADE_PX[0])
-                                           / (HIDDEN_LINE_FADE_PX[1] - HIDDEN_LINE_FADE_PX[0]),
-                                           0.0), 1.0)
-                        else:
-                            fade = min(max((gap - LINE_LEVEL_OFFSET_PX)
-                                           / LINE_LEVEL_OFFSET_PX, 0.0), 1.0)
+                        # the line hidden: only its blur reaches the samples
+                        f0, f1 = (HIDDEN_LINE_FADE_PX if (surface_row - pz) * nz[i] < 0.0
+                                  else (LINE_LEVEL_OFFSET_PX, 2.0 * LINE_LEVEL_OFFSET_PX))
+                        fade = min(max((gap - f0) / (f1 - f0), 0.0), 1.0)
                     j1 = half_width + 1
                     sl1 = fade * (stat[j1 + 1] - stat[j1]) if j1 + 1 < n_s else 0.0
                     if not np.isfinite(sl1):
