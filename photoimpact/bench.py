@@ -379,7 +379,7 @@ def timing_resolution(rows) -> float:
     """Relative resolution of the table's times: the median over the settings timed in
     more than one pass of the spread of their passes, ``(slowest - fastest) /
     fastest`` (0 when no setting was timed twice: the plain front), of the times the
-    front compares (:func:`front_times`): over the default timed just before each
+    front compares (:func:`front_times`): over the default timed beside each
     (:meth:`Row.default_time`; the default itself, 1 by definition, left out), else over
     the read-only floor timed just before each (:meth:`Row.floor_time`), else the wall
     times.
@@ -401,7 +401,7 @@ def timing_resolution(rows) -> float:
 
 def _time_basis(rows) -> str:
     """What the front's times are (:func:`front_times`): ``"default"`` when every row
-    that ran was timed against the default just before it (:meth:`Row.default_time`),
+    that ran was timed against the default beside it (:meth:`Row.default_time`),
     else ``"floor"`` when every one was against the read-only floor
     (:meth:`Row.floor_time`), else ``"wall"``."""
     ok = [r for r in rows if not r.error]

@@ -335,9 +335,10 @@ def map_local(fn: Callable, items: Sequence, *, workers: int = 1, backend: str =
         ``fn(item, tick)``; ``tick(n)`` reports ``n`` units of work done (frames).
         With the ``fork`` backend ``fn`` may be any callable (a closure): the
         children inherit it; its arguments and results are pickled. With ``pool``
-        ``fn`` itself is pickled for each item (a module-level function, or a
-        ``functools.partial`` of one), and its progress is reported when its item
-        is done.
+        ``fn`` must be picklable (a module-level function, a ``functools.partial`` of
+        one, or an instance of a module-level class): it is pickled once a call to a
+        file and loaded once a worker, and its progress is reported when its item is
+        done.
     items : sequence
         One entry per piece of work (small, picklable).
     workers : int

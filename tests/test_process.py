@@ -188,10 +188,11 @@ def test_force_band_and_cluster_zones_keep_to_the_bed(stacks, tmp_path, monkeypa
 @pytest.mark.parametrize("clip", ["backlight", "intruder"])
 def test_clipped_levels_are_tracked(stacks, tmp_path, clip):
     """Levels that read one count throughout (a saturated backlight above the bed, or an
-    intruder at the camera's black clip) leave a profile's measured noise at 0: its
-    weights are floored at the quantisation's 1/sqrt(12) count
-    (``pose.QUANTIZATION_NOISE_DN``) instead of stopping the run with a division by
-    zero, and the depth stays as accurate."""
+    intruder at the camera's black clip) are tracked as well as the unclipped frames:
+    every frame, the depth within half a pixel. (The profiles' noise floor,
+    ``pose.QUANTIZATION_NOISE_DN``, was added after saturated light painted above the
+    bed stopped a run with a division by zero in the kernel; these clips do not reach
+    that division, and pass without the floor too.)"""
     src = stacks["triangle"]
     out = tmp_path / "clipped"
     shutil.copytree(src, out)
