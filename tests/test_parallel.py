@@ -148,6 +148,20 @@ def test_one_stack_on_two_workers_writes_what_one_core_writes(stacks, tmp_path,
     assert z_rms_px < 0.1 and th_rms_deg < 0.05       # issue 4 targets, across the seam
 
 
+def test_kept_processes_are_forked_at_a_process_second_run(stacks, tmp_path, monkeypatch,
+                                                         short_segments):
+    """A process's first run with ``backend="pool"`` goes on threads and forks nothing
+    (a command that processes one stack is not slower for it); the workers are forked at
+    the start of its second run, which they then run, writing the same bytes."""
+    from photoimpact.parallel import close_pool, pool_running
+    close_pool()
+    monkeypatch.setattr(proc, "_RUNS_DONE", [0])          # as in a fresh process
+    first, _ = _run(stacks[0], tmp_path / "first", workers=2, backend="pool")
+    assert not pool_running(2)
+    second, _ = _run(stacks[0], tmp_path / "second", workers=2, backend="pool")
+    assert pool_running(2) and second == first
+
+
 def test_process_command_runs_one_stack_on_kept_processes(stacks, tmp_path, short_segments):
     """``process --backend pool --workers 2`` writes what one core writes."""
     common = [str(stacks[0] / "frames.tif"), "--scene", str(stacks[0] / "scene.toml"),
