@@ -406,3 +406,17 @@ def test_region_pieces_cover_the_range_and_shrink_at_the_end(first, last, worker
     assert sizes == sorted(sizes, reverse=True)
     if workers > 1 and last - first > 1000:
         assert sizes[-2] < sizes[0] / 2
+
+
+def test_help_states_the_default_chunk():
+    """The CLI keeps numpy and the kernels out of ``--help``, so its help text states the
+    default chunk as a literal: it must be the driver's."""
+    import argparse
+
+    from photoimpact.commands.process import add_arguments
+    from photoimpact.process import DEFAULT_CHUNK_FRAMES
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    text = next(a.help for a in parser._actions if "--chunk-frames" in a.option_strings)
+    assert f"(default {DEFAULT_CHUNK_FRAMES})" in text

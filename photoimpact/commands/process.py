@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="low-pass cutoff of the derivatives (default: from the frame rate "
                              "and the measured pose noise)")
     parser.add_argument("--chunk-frames", type=int, default=None, metavar="N",
-                        help="frames read at a time per worker (default 128): sets the "
+                        help="frames read at a time per worker (default 64): sets the "
                              "memory; other sizes move the pose by a few thousandths of a "
                              "pixel")
     parser.add_argument("--workers", type=int, metavar="N",
