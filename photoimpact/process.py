@@ -479,6 +479,11 @@ class _RowBuffers:
         self.free: list[np.ndarray] = []
         self.lock = threading.Lock()
 
+    def clear(self) -> None:
+        """Let the kept buffers go (before forking workers that read for this process)."""
+        with self.lock:
+            self.free.clear()
+
     @contextlib.contextmanager
     def get(self, stack: FrameStack, n: int):
         """A buffer of at least ``n`` of the stack's frames, for the ``with`` block."""
@@ -593,6 +598,10 @@ def _run(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         # process instead of loaded and held by each worker): a process that runs one
         # stack forks nothing
         if _RUNS_DONE[0]:
+            # the workers read the frames from now on: the first run's buffers, kept
+            # here, would only be copied into them (after four runs, 515-524 MB of
+            # proportional set size in all with them, 479-483 MB without)
+            ROW_BUFFERS.clear()
             start_pool(workers)
         else:
             settings = replace(settings, backend="thread")

@@ -158,8 +158,11 @@ def test_kept_processes_are_forked_at_a_process_second_run(stacks, tmp_path, mon
     monkeypatch.setattr(proc, "_RUNS_DONE", [0])          # as in a fresh process
     first, _ = _run(stacks[0], tmp_path / "first", workers=2, backend="pool")
     assert not pool_running(2)
+    assert proc.ROW_BUFFERS.free                         # the threads' buffers, kept
     second, _ = _run(stacks[0], tmp_path / "second", workers=2, backend="pool")
     assert pool_running(2) and second == first
+    # the workers read for the parent from then on: it keeps no buffer of its own
+    assert not proc.ROW_BUFFERS.free
 
 
 def test_process_command_runs_one_stack_on_kept_processes(stacks, tmp_path, short_segments):
