@@ -1053,6 +1053,7 @@ class _RegionMeasure:
         self.min_edge = cluster_stage.min_edge_px(self.grain_m, self.m_per_px)
         self.thr = scene.photoelastic.bright_threshold
         self.fused = settings.g2_precision == "float32"
+        self._passes: dict = {}             # (shape, dtype) -> the compiled passes, prepared
         # the zones' integer bright levels, once for the run (integer frames only)
         self.levels = (cluster_stage.bright_levels(background, self.thr)
                        if self.clusters and self.fused and np.dtype(dtype).kind in "iu"
@@ -1062,6 +1063,7 @@ class _RegionMeasure:
     def __getstate__(self):
         state = dict(self.__dict__)
         del state["g2"], state["cl"]         # modules: imported again where unpickled
+        state["_passes"] = {}                # made again where used (read-only inputs)
         return state
 
     def __setstate__(self, state):
@@ -1083,23 +1085,17 @@ class _RegionMeasure:
         t0 = time.perf_counter()
         if self.fused:
             u, r, th = pose.T
-            kw = dict(geom=self.geom, m_per_px=self.m_per_px, background=self.background)
-            if self.forces:
-                m = self.g2.measure_chunk(frames, u, r, th, grain_diameter_m=self.grain_m
-                                          * self.scale, calibration=self.conv,
-                                          g2_floor=self.floor, surface_row=self.surface_row,
-                                          margin_px=self.force_margin, **kw)
-                for j, k in enumerate(("F_left_N", "F_right_N", "F_tip_N", "F_z_N")):
-                    out[j] = m[k]
-                oor = np.asarray(m["out_of_range_sections"], np.int64)
+            forces, zones = self._compiled(frames.shape[1:], frames.dtype)
+            if forces is not None:
+                m = forces(frames, u, r, th)
+                out[:4] = m[:, :4].T              # F_left, F_right, F_tip, F_z
+                oor = np.nan_to_num(m[:, self.g2.CHUNK_KEYS.index("out_of_range")]
+                                    ).astype(np.int64)
                 t1 = time.perf_counter()
                 busy["forces"] += t1 - t0
                 t0 = t1
-            if self.clusters:
-                n_cluster, n_edge = self.cl.count_zones(
-                    frames, u, r, th, grain_diameter_m=self.grain_m, bright_threshold=self.thr,
-                    min_edge_px=self.min_edge, levels=self.levels, margin_px=self.margin,
-                    surface_row=self.surface_row, **kw)
+            if zones is not None:
+                n_cluster, n_edge = zones(frames, u, r, th)
                 out[4] = self.cl.sizes_from_counts(n_cluster, n_edge, self.min_edge)
                 busy["clusters"] += time.perf_counter() - t0
             return out, oor, busy
@@ -1121,6 +1117,26 @@ class _RegionMeasure:
             busy["forces"] += tb - ta
             busy["clusters"] += time.perf_counter() - tb
         return out, oor, busy
+
+    def _compiled(self, shape, dtype):
+        """The run's compiled force and zone passes for frames of ``shape`` and ``dtype``
+        (:class:`~photoimpact.stages.g2.ChunkForces`, :class:`~photoimpact.stages.clusters.ZoneCounts`;
+        None for a stage not run), prepared once a process."""
+        key = (tuple(shape), np.dtype(dtype).str)
+        got = self._passes.get(key)
+        if got is None:
+            kw = dict(geom=self.geom, m_per_px=self.m_per_px, background=self.background,
+                      surface_row=self.surface_row)
+            forces = (self.g2.ChunkForces(shape, grain_diameter_m=self.grain_m * self.scale,
+                                          calibration=self.conv, g2_floor=self.floor,
+                                          margin_px=self.force_margin, **kw)
+                      if self.forces and self.conv is not None else None)
+            zones = (self.cl.ZoneCounts(shape, dtype, grain_diameter_m=self.grain_m,
+                                        bright_threshold=self.thr, min_edge_px=self.min_edge,
+                                        levels=self.levels, margin_px=self.margin, **kw)
+                     if self.clusters else None)
+            got = self._passes[key] = (forces, zones)
+        return got
 
     def rows_needed(self, pose: np.ndarray, shape: tuple[int, int]) -> slice | None:
         """Rows that the regions of a chunk's frames (poses (n, 3), NaN: not measured)

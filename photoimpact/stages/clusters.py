@@ -361,22 +361,63 @@ def count_zones(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
     frames = _read_only(frames)          # one compiled signature per frame dtype
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
-    n, h, w = frames.shape
-    if margin_px is None:
-        margin_px = default_margin_px(geom.intruder.appearance)
-    tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
-    use_level = frames.dtype.kind in "iu" and frames.dtype.itemsize <= LEVEL_MAX_ITEMSIZE
-    if use_level and levels is None:
-        levels = bright_levels(background, bright_threshold)
-    top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
-    clip = np.array([top, h - 2, 1, w - 2], np.int64)
-    nose = tpl.nose
-    out = np.empty((n, 2))
-    _zones_kernel(frames, np.ascontiguousarray(u_px, float), np.ascontiguousarray(r_px, float),
-                  np.ascontiguousarray(theta_rad, float), nose.pts, nose.normals, nose.arc,
-                  bool(nose.convex and tpl.margin_px >= 0), float(tpl.margin_px),
-                  float(tpl.edge_px), float(tpl.cluster_px), clip,
-                  levels if use_level else np.zeros((1, 1), np.int32), use_level,
-                  background.static, background.illumination, np.float32(bright_threshold),
-                  -1.0 if min_edge_px is None else float(min_edge_px), out)
-    return out[:, 0].copy(), out[:, 1].copy()
+    counts = ZoneCounts(frames.shape[1:], frames.dtype, geom=geom, m_per_px=m_per_px,
+                        grain_diameter_m=grain_diameter_m, background=background,
+                        bright_threshold=bright_threshold, surface_row=surface_row,
+                        margin_px=margin_px, min_edge_px=min_edge_px, levels=levels)
+    return counts(frames, u_px, r_px, theta_rad)
+
+
+class ZoneCounts:
+    """:func:`count_zones`' compiled pass, its inputs fixed for a run prepared once.
+
+    The zones' template, the integer bright levels and the clip box are made ready at
+    construction (with :class:`photoimpact.stages.g2.ChunkForces`, preparing them for each
+    16-frame chunk of a run took ~110 us of Python a chunk).
+
+    Parameters
+    ----------
+    shape : tuple (H, W)
+        Frame shape [px].
+    dtype : numpy.dtype
+        The frames' dtype (integer frames of at most :data:`LEVEL_MAX_ITEMSIZE` bytes
+        are tested against integer levels).
+    geom, m_per_px, grain_diameter_m, background, bright_threshold, surface_row, margin_px,
+    min_edge_px, levels
+        As in :func:`count_zones`.
+
+    Calling it with ``(frames (n, H, W), u_px, r_px, theta_rad)`` returns
+    ``(n_cluster, n_edge)``, as :func:`count_zones` does.
+    """
+
+    def __init__(self, shape, dtype, *, geom, m_per_px: float, grain_diameter_m: float,
+                 background, bright_threshold: float, surface_row: float | None = None,
+                 margin_px: float | None = None, min_edge_px: float | None = None,
+                 levels: np.ndarray | None = None):
+        h, w = (int(v) for v in shape)
+        dtype = np.dtype(dtype)
+        if margin_px is None:
+            margin_px = default_margin_px(geom.intruder.appearance)
+        tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
+        use_level = dtype.kind in "iu" and dtype.itemsize <= LEVEL_MAX_ITEMSIZE
+        if use_level and levels is None:
+            levels = bright_levels(background, bright_threshold)
+        top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
+        clip = np.array([top, h - 2, 1, w - 2], np.int64)
+        nose = tpl.nose
+        self._tail = (nose.pts, nose.normals, nose.arc,
+                      bool(nose.convex and tpl.margin_px >= 0), float(tpl.margin_px),
+                      float(tpl.edge_px), float(tpl.cluster_px), clip,
+                      levels if use_level else np.zeros((1, 1), np.int32), use_level,
+                      background.static, background.illumination, np.float32(bright_threshold),
+                      -1.0 if min_edge_px is None else float(min_edge_px))
+
+    def __call__(self, frames, u_px, r_px, theta_rad) -> tuple[np.ndarray, np.ndarray]:
+        frames = _read_only(frames)
+        if frames.ndim != 3:
+            raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
+        out = np.empty((frames.shape[0], 2))
+        _zones_kernel(frames, np.ascontiguousarray(u_px, float),
+                      np.ascontiguousarray(r_px, float),
+                      np.ascontiguousarray(theta_rad, float), *self._tail, out)
+        return out[:, 0].copy(), out[:, 1].copy()

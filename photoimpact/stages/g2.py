@@ -1500,20 +1500,74 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         (int: bit 1 left, 2 right, 4 tip), ``coverage``, ``n_bright_cluster``,
         ``n_bright_edge`` (NaN where not measured).
     """
-    from ..regions import default_force_margin_px, region_template
-
     # one array type whether the chunk is a read-only memory map or a writable array
     frames = _read_only(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
-    n, h, w = frames.shape
+    n = frames.shape[0]
     zone_margin_px = margin_px           # None: the zones' own default
-    if margin_px is None:
-        margin_px = default_force_margin_px(geom.intruder.appearance)
-    keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
-            "out_of_range", "coverage")
-    res = {key: np.full(n, np.nan) for key in keys}
+    res = {key: np.full(n, np.nan) for key in CHUNK_KEYS}
     if calibration is not None:
+        forces = ChunkForces(frames.shape[1:], geom=geom, m_per_px=m_per_px,
+                             grain_diameter_m=grain_diameter_m, background=background,
+                             calibration=calibration, g2_floor=g2_floor,
+                             surface_row=surface_row, margin_px=margin_px, method=method,
+                             dead_zone_sigmas=dead_zone_sigmas, low_end=low_end,
+                             clip_negative=clip_negative)
+        out = forces(frames, u_px, r_px, theta_rad)
+        res = {key: out[:, j].copy() for j, key in enumerate(CHUNK_KEYS)}
+    res["out_of_range_sections"] = np.nan_to_num(res["out_of_range"]).astype(np.int64)
+    res["out_of_range"] = res["out_of_range_sections"] > 0
+    res["n_bright_cluster"] = np.full(n, np.nan)
+    res["n_bright_edge"] = np.full(n, np.nan)
+    if bright_threshold is not None:
+        from .clusters import count_zones      # clusters imports this module
+        res["n_bright_cluster"], res["n_bright_edge"] = count_zones(
+            frames, u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
+            grain_diameter_m=grain_diameter_m, background=background,
+            bright_threshold=bright_threshold, surface_row=surface_row,
+            margin_px=zone_margin_px, min_edge_px=min_edge_px)
+    return res
+
+
+#: The columns of :class:`ChunkForces`' output, in order (``out_of_range``: the sections
+#: with a patch above the calibrated range, bits 1 left, 2 right, 4 tip; NaN where not
+#: measured).
+CHUNK_KEYS = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "g2_left", "g2_right", "g2_tip",
+              "out_of_range", "coverage")
+
+
+class ChunkForces:
+    """:func:`measure_chunk`'s compiled force pass, its inputs fixed for a run prepared once.
+
+    Everything but the frames and their poses (the force band's template, the curve's
+    knots, the floor and dark maps, the clip box) is made ready at construction, so
+    that a chunk costs the compiled pass and a few argument conversions: the driver
+    measures a run in chunks of 16 frames, and preparing the same inputs for each took
+    ~110 us of Python a chunk (with :func:`photoimpact.stages.clusters.ZoneCounts`).
+
+    Parameters
+    ----------
+    shape : tuple (H, W)
+        Frame shape [px].
+    geom, m_per_px, grain_diameter_m, background, calibration, g2_floor, surface_row,
+    margin_px, method, dead_zone_sigmas, low_end, clip_negative
+        As in :func:`measure_chunk` (``calibration`` required).
+
+    Calling it with ``(frames (n, H, W), u_px, r_px, theta_rad)`` returns an ``(n, 9)``
+    array, the columns :data:`CHUNK_KEYS`.
+    """
+
+    def __init__(self, shape, *, geom, m_per_px: float, grain_diameter_m: float, background,
+                 calibration, g2_floor=None, surface_row: float | None = None,
+                 margin_px: float | None = None, method: str = "peaks",
+                 dead_zone_sigmas: float = DEFAULT_DEAD_ZONE_SIGMAS,
+                 low_end: str = DEFAULT_LOW_END, clip_negative: bool = CLIP_NEGATIVE):
+        from ..regions import default_force_margin_px, region_template
+
+        h, w = (int(v) for v in shape)
+        if margin_px is None:
+            margin_px = default_force_margin_px(geom.intruder.appearance)
         tpl = region_template(geom, m_per_px, grain_diameter_m, margin_px)
         conv = calibration if isinstance(calibration, G2ToForce) else G2ToForce(calibration)
         if method not in PATCH_METHODS:
@@ -1533,13 +1587,14 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
         top = 1 if surface_row is None else max(1, int(math.ceil(float(surface_row) + 0.5)))
         clip = np.array([top, h - 2, 1, w - 2], np.int64)
         nose = tpl.band                  # the force band's strip (its own joins)
-        out = np.empty((n, len(keys)))
-        _chunk_kernel(
-            frames, np.ascontiguousarray(background.static, np.float32),
-            np.ascontiguousarray(background.inv_illumination, np.float32), fl_arr, 0, 0,
-            float(fl_scalar), _f64(u_px), _f64(r_px), _f64(theta_rad), _f64(nose.bin_normals),
+        self.has_tip = bool(tpl.has_tip)
+        self._head = (np.ascontiguousarray(background.static, np.float32),
+                      np.ascontiguousarray(background.inv_illumination, np.float32), fl_arr,
+                      0, 0, float(fl_scalar))
+        self._tail = (
+            _f64(nose.bin_normals),
             float(tpl.nose_split[0]), float(tpl.nose_split[1]), float(tpl.nose_split[2]),
-            _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), bool(tpl.has_tip),
+            _f64(nose.pts), _f64(nose.normals), _f64(nose.arc), self.has_tip,
             float(tpl.margin_px), float(tpl.band_px), clip, bool(clip_negative),
             dk_arr, float(dk_scalar),
             float(G2_SUM_VAR_PER_FLOOR2_CLIPPED if clip_negative else G2_SUM_VAR_PER_FLOOR2),
@@ -1548,20 +1603,13 @@ def measure_chunk(frames, u_px, r_px, theta_rad, *, geom, m_per_px: float,
             float(PATCH_PEAK_SIGMAS), _dead_zone_code(dead_zone_sigmas, low_end),
             _f64(conv.knots),
             _f64(conv.coeffs), float(conv._top_slope), float(conv.newton_per_g2 or 0.0),
-            float(conv.g2_high), out)
-        res = {key: out[:, j].copy() for j, key in enumerate(keys)}
-        if not tpl.has_tip:
-            res["F_tip_N"][:] = np.nan
-            res["g2_tip"][:] = np.nan
-    res["out_of_range_sections"] = np.nan_to_num(res["out_of_range"]).astype(np.int64)
-    res["out_of_range"] = res["out_of_range_sections"] > 0
-    res["n_bright_cluster"] = np.full(n, np.nan)
-    res["n_bright_edge"] = np.full(n, np.nan)
-    if bright_threshold is not None:
-        from .clusters import count_zones      # clusters imports this module
-        res["n_bright_cluster"], res["n_bright_edge"] = count_zones(
-            frames, u_px, r_px, theta_rad, geom=geom, m_per_px=m_per_px,
-            grain_diameter_m=grain_diameter_m, background=background,
-            bright_threshold=bright_threshold, surface_row=surface_row,
-            margin_px=zone_margin_px, min_edge_px=min_edge_px)
-    return res
+            float(conv.g2_high))
+
+    def __call__(self, frames, u_px, r_px, theta_rad) -> np.ndarray:
+        frames = _read_only(frames)
+        if frames.ndim != 3:
+            raise ValueError(f"frames must be (n, H, W), got {frames.shape}")
+        out = np.empty((frames.shape[0], len(CHUNK_KEYS)))
+        _chunk_kernel(frames, *self._head, _f64(u_px), _f64(r_px), _f64(theta_rad),
+                      *self._tail, out)
+        return out
