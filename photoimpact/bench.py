@@ -22,14 +22,15 @@ What one run does
    frames and frames/s of each stage (``run.json`` ``timings_s``) and of the whole,
    and the peak resident memory (the process's own and its workers' largest).
    The sweep is passed ``rounds`` times, every other pass backwards (a machine
-   whose speed drifts through the sweep then favours neither end of it), and beside
-   every setting the default is timed too, in a fresh process of its own, just before
-   it in the first pass and every other one and just after it in the others (a process
-   timed right after another ran 5-8 % faster than it here, whatever the two did; the
-   setting's *default time* is the median over the passes of its time over that
-   default's), and the read-only floor (the setting's *floor time*, the
-   same over the floor), also just after the default; each setting and the floor keep
-   their fastest. The floor is a poor yardstick of the machine's drift: it copies
+   whose speed drifts through the sweep then favours neither end of it). In each pass
+   every setting is also timed against the default in one more fresh process, which
+   runs the two by turns, ``pairs`` pairs of runs after one run of each
+   (:func:`paired_ratios`); the setting's *default time* is the median of all its pairs'
+   ratios. A pair is timed within seconds, at one speed of the machine: the same
+   setting in fresh processes timed side by side spread by 14-22 % over three passes,
+   a pair's ratio by ~7 %. The read-only floor is timed just before each setting (the
+   setting's *floor time*, the same over the floor), and just after the default;
+   each setting and the floor keep their fastest. The floor is a poor yardstick of the machine's drift: it copies
    memory, and on this machine the copy's speed held (31-33 us a frame) while the
    pipeline's halved and came back within minutes (104 against 177-242 us a frame on
    two threads), other tenants taking compute and memory bandwidth by turns (a 64 MB
@@ -64,9 +65,9 @@ What one run does
    so interpolating even lowers the per-frame error), while in a real bed "the force
    is spatio-temporally highly fluctuating due to intermittent emission of acoustic
    energy" along the chains (Clark, Petersen & Behringer, Sec. I). A setting beats
-   another only by more than the run's resolution: default times (the drift moves the
-   default with the setting) within the *timing resolution* (:func:`timing_resolution`:
-   the median spread of each setting's passes, printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
+   another only by more than the run's resolution: default times within the *timing resolution* (:func:`timing_resolution`:
+   two standard errors of a setting's median pair ratio, the median over the settings,
+   printed) and errors within :data:`COMBINED_ERROR_RESOLUTION` of their
    targets count as equal (h0 and lambda+ within the fit's own standard error, when
    larger: :func:`error_resolution`). A machine whose speed drifts by tens of per cent through a sweep
    otherwise puts a setting doing the same work as another on or off the front by
@@ -108,6 +109,14 @@ FIT_STACKS = ((4.5, 11), (5.25, 12), (6.0, 13))
 #: Small stacks of ``quick``: the tests' camera (1 mm/px, 5 px per grain, 10 kHz).
 QUICK_CAMERA = dict(fps=10000.0, m_per_px=1.0e-3, surface_row=60.0)
 QUICK_SIZE_PX = (288, 128)
+#: Pairs of runs (the default's and a setting's, by turns in one process) a pass times
+#: each setting with against the default (:func:`paired_ratios`): with a pair's ratio
+#: scattered by ~7 % here, three passes' 12 pairs put the median within ~5 % (2 standard
+#: errors), against the 14-22 % spread of fresh processes timed side by side.
+DEFAULT_PAIRS = 4
+#: The timing resolution is this many standard errors of each setting's median ratio to
+#: the default (:func:`timing_resolution`).
+TIMING_RESOLUTION_SIGMAS = 2.0
 #: Frames a positional read of the floor takes at a time: a buffer that stays in the
 #: caches (16 frames of 584 x 256 uint16 read ~35 % faster than 128 on this machine).
 FLOOR_READ_FRAMES = 16
@@ -376,25 +385,40 @@ def pareto_front(times, errors, time_tol: float = 0.0, error_tol=0.0, memory=Non
 
 
 def timing_resolution(rows) -> float:
-    """Relative resolution of the table's times: the median over the settings timed in
-    more than one pass of the spread of their passes, ``(slowest - fastest) /
-    fastest`` (0 when no setting was timed twice: the plain front), of the times the
-    front compares (:func:`front_times`): over the default timed beside each
-    (:meth:`Row.default_time`; the default itself, 1 by definition, left out), else over
-    the read-only floor timed just before each (:meth:`Row.floor_time`), else the wall
-    times.
+    """Relative resolution of the times the front compares (:func:`front_times`).
 
-    The same setting timed in two passes of a sweep differs by the machine's drift
-    and the other load on it; a setting that is faster than another by less than
-    that is not measurably faster. The drift moves the floor with it: on this
-    machine four passes of the default took 0.163-0.216 s per 1,000 frames (33 %
-    apart) but 3.09-3.23 floors (4.5 %), and `probes 240` 0.181-0.242 s but
-    3.32-3.68 floors, 9 % above the default's.
+    Against the default (:meth:`Row.default_time`, the ratios of pairs of runs timed by
+    turns in one process, :func:`paired_ratios`): the median over the settings of
+    :data:`TIMING_RESOLUTION_SIGMAS` standard errors of each one's median ratio, from
+    the ratios' scatter (``1.2533 * 1.4826 * MAD / sqrt(n)``, relative to the median;
+    the default itself, 1 by definition, left out). Against the read-only floor timed
+    just before each setting (:meth:`Row.floor_time`) or by wall time, one time a pass:
+    the median over the settings timed in more than one pass of the spread of their
+    passes, ``(slowest - fastest) / fastest``. 0 when nothing was timed twice (the
+    plain front).
+
+    The same setting timed twice differs by the machine's drift and the other load on
+    it; a setting that is faster than another by less than that is not measurably
+    faster. The drift moves the floor with it: on this machine four passes of the
+    default took 0.163-0.216 s per 1,000 frames (33 % apart) but 3.09-3.23 floors
+    (4.5 %), and `probes 240` 0.181-0.242 s but 3.32-3.68 floors, 9 % above the
+    default's; fresh processes timed side by side, each against the default in the
+    other, spread by 14-22 % over three passes, pairs in one process by ~7 % a pair.
     """
     how = _time_basis(rows)
-    times = [r.default_ratios if how == "default" else r.floor_ratios if how == "floor"
-             else r.walls for r in rows if not r.error
-             and not (how == "default" and r.name == "default")]
+    if how == "default":
+        out = []
+        for r in rows:
+            x = np.asarray([v for v in r.default_ratios if np.isfinite(v)], float)
+            if r.error or r.name == "default" or len(x) < 2:
+                continue
+            med = float(np.median(x))
+            mad = float(np.median(np.abs(x - med)))
+            if med > 0:
+                out.append(TIMING_RESOLUTION_SIGMAS * 1.2533 * 1.4826 * mad
+                           / math.sqrt(len(x)) / med)
+        return float(np.median(out)) if out else 0.0
+    times = [r.floor_ratios if how == "floor" else r.walls for r in rows if not r.error]
     spreads = [(max(w) - min(w)) / min(w) for w in times if len(w) > 1 and min(w) > 0]
     return float(np.median(spreads)) if spreads else 0.0
 
@@ -518,21 +542,56 @@ def probe_spacing_px(scene, n_probes: int) -> float:
     return perimeter / float(n_probes)
 
 
+def _settings_for(overrides: dict, scene):
+    """The :class:`~photoimpact.process.ProcessSettings` of a sweep setting on a scene
+    (``n_probes`` becomes the pose tracker's point spacing)."""
+    from .process import ProcessSettings
+    kw = dict(overrides)
+    n_probes = kw.pop("n_probes", None)
+    if n_probes:
+        kw["pose"] = {**kw.get("pose", {}), "point_spacing_px": probe_spacing_px(scene, n_probes)}
+    return ProcessSettings(progress=False, **kw)
+
+
+def _child_paired(job: dict) -> dict:
+    """The default and a setting by turns in one process (:func:`paired_ratios`)."""
+    from .commands.process import load_scene_with_calibration
+    from .process import process_stack
+    items = job["stacks"]
+    scenes = [load_scene_with_calibration(it["scene"], it["calibration"]) for it in items]
+
+    def run(overrides: dict, out_key: str) -> float:
+        t = time.perf_counter()
+        for it, scene in zip(items, scenes):
+            process_stack(it["frames"], scene, it[out_key],
+                          settings=_settings_for(overrides, scene))
+        return time.perf_counter() - t
+
+    setting = dict(job["settings"])
+    run({}, "default_out")                 # kernels loaded, buffers made, for both
+    run(setting, "out")
+    ratios = []
+    for k in range(int(job["pairs"])):
+        if k % 2 == 0:
+            d = run({}, "default_out")
+            s = run(setting, "out")
+        else:
+            s = run(setting, "out")
+            d = run({}, "default_out")
+        ratios.append(s / d)
+    return {"ratios": ratios}
+
+
 def _child_process(job: dict) -> dict:
     t0 = time.perf_counter()
     from .commands.process import load_scene_with_calibration
-    from .process import ProcessSettings, process_stack
+    from .process import process_stack
     t_import = time.perf_counter() - t0
     overrides = dict(job["settings"])
     runs = []
     for item in job["stacks"]:
         scene = load_scene_with_calibration(item["scene"], item["calibration"])
-        kw = dict(overrides)
-        n_probes = kw.pop("n_probes", None)
-        if n_probes:
-            kw["pose"] = {**kw.get("pose", {}),
-                          "point_spacing_px": probe_spacing_px(scene, n_probes)}
-        settings = ProcessSettings(progress=False, **kw)
+        settings = _settings_for(overrides, scene)
         timed = []
         for _ in range(max(1, job.get("repeats", 2))):
             ta, ca = time.perf_counter(), _cpu_s()
@@ -635,7 +694,8 @@ def load_pepe_gsquared():
 def _child_main(argv: list[str]) -> int:
     jpath, rpath = Path(argv[0]), Path(argv[1])
     job = json.loads(jpath.read_text())
-    result = _child_floor(job) if job["kind"] == "floor" else _child_process(job)
+    result = {"floor": _child_floor, "paired": _child_paired}.get(job["kind"],
+                                                                   _child_process)(job)
     rpath.write_text(json.dumps(result))
     return 0
 
@@ -765,14 +825,26 @@ class Floor:
         return 1000.0 * self.pepe_s / self.pepe_frames if self.pepe_frames else float("nan")
 
 
-def default_yardstick(stacks: list[Stack], work: Path, repeats: int) -> float:
-    """The default's seconds per 1,000 frames, timed now in a fresh process: the
-    yardstick of the setting timed next (:meth:`Row.default_time`; NaN if it fails)."""
-    try:
-        return run_setting("default", {}, stacks, work / "_yardstick", repeats=repeats,
-                           timing_only=True).s_per_kframe()
-    except (RuntimeError, OSError, ValueError):
-        return float("nan")
+def paired_ratios(name: str, overrides: dict, stacks: list[Stack], work: Path,
+                  pairs: int) -> list[float]:
+    """A setting's time over the default's, pair by pair, timed by turns in one fresh
+    process: the default and the setting once each (kernels loaded, buffers made), then
+    ``pairs`` pairs, the default first in every other one (the second of two runs went
+    faster here whatever the two did). A pair is timed within seconds, at one speed of
+    the machine; fresh processes a minute apart differed by tens of per cent.
+
+    Returns
+    -------
+    list of float
+        Each pair's wall time of the setting over the default's (both summed over the
+        stacks).
+    """
+    slug = "".join(c if c.isalnum() else "_" for c in name)
+    items = [{"frames": str(s.frames), "scene": str(s.scene), "calibration": str(s.calibration),
+              "out": str(work / slug / s.path.name),
+              "default_out": str(work / "_paired_default" / s.path.name)} for s in stacks]
+    res = _child({"kind": "paired", "settings": overrides, "stacks": items, "pairs": pairs})
+    return [float(r) for r in res["ratios"]]
 
 
 def _faster_floor(a: Floor, b: Floor) -> Floor:
@@ -944,8 +1016,8 @@ def format_table(rows: list[Row], floor: Floor | None) -> str:
     lines.append("s/kfr: wall seconds per 1,000 frames (warm, best of the repeats; stages "
                  "from run.json, overlapping ones each counted); x fl: the time over the "
                  "read-only floor timed just before it (median of the passes); x def: the "
-                 "time over the default timed beside it (just before or just after, by turns; "
-                 "median of the passes; the front compares these, and the memory); cpu: CPU "
+                 "time over the default's, runs of the two timed by turns in one process "
+                 "(median of the pairs; the front compares these, and the memory); cpu: CPU "
                  "seconds per 1,000 "
                  "frames; RSS: peak MB (the process; forked workers' peak in the CSV); "
                  "comb: RMS of error / target; P: Pareto front (*) of the settings that "
@@ -1005,7 +1077,8 @@ def format_floor(floor: Floor, default: Row | None, pairs=()) -> str:
 def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = None,
               quick: bool = False, with_fit: bool = False, only: list[str] | None = None,
               scene_path: str | os.PathLike | None = None, repeats: int = 3,
-              rounds: int = 2, long_frames: int | None = None, say=print) -> list[Row]:
+              rounds: int = 2, pairs: int = DEFAULT_PAIRS, long_frames: int | None = None,
+              say=print) -> list[Row]:
     """The whole benchmark (module docstring); writes ``bench.csv`` and ``bench.png``.
 
     Parameters
@@ -1029,6 +1102,9 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         Passes over the whole sweep; each setting keeps the timings of its fastest
         pass, so that a slow spell of a shared machine does not fall on one setting
         only (the errors are the same in every pass: the runs are deterministic).
+    pairs : int
+        Pairs of runs, the default's and the setting's by turns in one process, that
+        time each setting against the default in each pass (:func:`paired_ratios`).
     long_frames : int, optional
         Also time the default on a stack this long (rest after the stop) for the
         memory's flatness.
@@ -1070,24 +1146,24 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     work = out / "runs"
     rows = []
     settings = dict(SWEEP)
-    pairs = []                 # per pass: default s/kframe, floor just before and after it
+    floor_pairs = []           # per pass: default s/kframe, floor just before and after it
     for name in chosen:
         say(f"  {name} ...")
         # (the first setting's yardstick is the floor just timed above)
         yardstick = floor if not rows else measure_floor(stacks[0], read_only=True)
-        ref = default_yardstick(stacks, work, repeats) if name != "default" else None
         try:
             rows.append(run_setting(name, settings[name], stacks, work, fit_stacks=fit_stacks,
                                     repeats=repeats))
             rows[-1].floor_ratios = [rows[-1].s_per_kframe() / yardstick.read_s_per_kframe]
-            if ref is not None:
-                rows[-1].default_ratios = [rows[-1].s_per_kframe() / ref]
+            if name != "default":
+                rows[-1].default_ratios = paired_ratios(name, settings[name], stacks, work,
+                                                        pairs)
         except (RuntimeError, OSError, ValueError) as exc:   # one setting, not the sweep
             say(f"    failed: {exc}")
             rows.append(Row(name, settings[name], error=str(exc)))
         if name == "default":
             after = measure_floor(stacks[0])
-            pairs.append((rows[-1].s_per_kframe(), floor.read_s_per_kframe,
+            floor_pairs.append((rows[-1].s_per_kframe(), floor.read_s_per_kframe,
                           after.read_s_per_kframe))
             floor = _faster_floor(floor, after)
     for k in range(1, max(1, int(rounds))):
@@ -1102,30 +1178,23 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
             if rows[i].error:
                 continue
             before = measure_floor(stacks[0], read_only=name != "default")
-            # the default yardstick just before the setting in the first pass and every
-            # other one, just after it in the others: a process timed right after
-            # another ran 5-8 % faster than it here, whatever the two did
-            ref = None
-            if name != "default" and not k % 2:
-                ref = default_yardstick(stacks, work, repeats)
             try:
                 again = run_setting(name, settings[name], stacks, work, repeats=repeats)
+                if name != "default":
+                    rows[i].default_ratios += paired_ratios(name, settings[name], stacks,
+                                                            work, pairs)
             except (RuntimeError, OSError, ValueError) as exc:
                 say(f"    {name} failed: {exc}")
                 continue
-            if name != "default" and k % 2:
-                ref = default_yardstick(stacks, work, repeats)
             rows[i].walls.append(again.wall_s)
             rows[i].floor_ratios.append(again.s_per_kframe() / before.read_s_per_kframe)
-            if ref is not None:
-                rows[i].default_ratios.append(again.s_per_kframe() / ref)
             if again.wall_s < rows[i].wall_s:
                 for attr in ("wall_s", "cpu_s", "cold_wall_s", "seconds", "import_s",
                              "load"):
                     setattr(rows[i], attr, getattr(again, attr))
             if name == "default":
                 after = measure_floor(stacks[0])
-                pairs.append((again.s_per_kframe(), before.read_s_per_kframe,
+                floor_pairs.append((again.s_per_kframe(), before.read_s_per_kframe,
                               after.read_s_per_kframe))
                 floor = _faster_floor(_faster_floor(floor, before), after)
     tol = timing_resolution(rows)
@@ -1136,14 +1205,17 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
     say("")
     say(format_table(rows, floor))
     say("")
-    say(format_floor(floor, default, pairs))
+    say(format_floor(floor, default, floor_pairs))
     every = [r for r in rows if not r.subsampled]
     fit_res = [f"{k.removesuffix('_err_pct')} {res:.2f}" for k, res in
                zip(_front_keys(every), error_resolution(every))
                if k in FIT_SIGMA_KEYS and res > COMBINED_ERROR_RESOLUTION]
-    say(f"timing resolution of this run: {100 * tol:.0f} % (median spread of each setting's "
-        f"{max(1, int(rounds))} passes, each timed against the default beside it, in "
-        "a fresh process of its own); the front counts times within it, memories within "
+    n_pairs = [len(r.default_ratios) for r in rows if r.name != "default" and not r.error]
+    say(f"timing resolution of this run: {100 * tol:.0f} % ({TIMING_RESOLUTION_SIGMAS:g} "
+        "standard errors of each setting's median time over the default's, from "
+        f"{min(n_pairs, default=0)}-{max(n_pairs, default=0)} pairs of runs timed by turns "
+        "in one process; the median over the settings); the front counts times within it, "
+        "memories within "
         f"{100 * MEMORY_RESOLUTION:.0f} %, and errors within "
         f"{COMBINED_ERROR_RESOLUTION:g} of their targets"
         + (f" ({', '.join(fit_res)} for the fit's columns: its median standard error)"

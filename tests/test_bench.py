@@ -3,6 +3,8 @@ it renders realistic stacks and takes minutes)."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from photoimpact.cli import main
@@ -140,9 +142,9 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
     """The floor copies memory and can hold its speed while the pipeline's drifts: a
     setting doing the default's work (a fixed cutoff, its kinematics are 3 % of the
     time) timed 2.77 and 2.90 floors against the default's 3.58 and 3.62 in the same
-    sweep would beat it by floor time; timed against the default just before it (0.99
-    and 1.03 of its time) it does not, and `probes 240`, 1.08-1.10 of the default's
-    time (more pose work, better x), is on the front beside it."""
+    sweep would beat it by floor time; timed against the default by turns (0.99 and
+    1.03 of its time) it does not, and `probes 240`, 1.08-1.10 of the default's time
+    (more pose work, better x), is on the front beside it."""
     from photoimpact.bench import (TARGETS, Row, combined_error, front_times, mark_front,
                                    timing_resolution)
 
@@ -160,7 +162,10 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
             row("probes 240", [3.70, 3.95], [1.08, 1.10], dict(base, x_rms_px=0.03))]
     assert front_times(rows) == pytest.approx([1.0, 1.01, 1.09])
     tol = timing_resolution(rows)             # the default's own ratio, 1, is left out
-    assert tol == pytest.approx(0.5 * (0.04 / 0.99 + 0.02 / 1.08))
+    # two standard errors of each median (1.2533 * 1.4826 * MAD / sqrt(n), relative)
+    se = [1.2533 * 1.4826 * mad / math.sqrt(2) / med for med, mad in ((1.01, 0.02),
+                                                                        (1.09, 0.01))]
+    assert tol == pytest.approx(2.0 * 0.5 * sum(se))
     mark_front(rows, tol)
     assert [r.pareto for r in rows] == [True, True, True]
     assert rows[0].beaten_by == []
@@ -171,45 +176,75 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
     assert rows[0].beaten_by == ["cutoff 100 Hz"]
 
 
-def test_default_yardstick_is_timed_before_and_after_by_turns(tmp_path, monkeypatch):
-    """Each setting's default yardstick runs just before it in the first pass and just
-    after it in the second (the machine ran a process timed right after another 5-8 %
-    faster); the default itself needs none, and the front reads the ratios."""
+def test_settings_are_timed_against_the_default_by_turns_in_one_process(tmp_path,
+                                                                          monkeypatch):
+    """The paired child runs the default and the setting once each, then by turns, the
+    default first in every other pair, and reports each pair's setting time over the
+    default's; every pass adds its pairs to the setting's ratios, which the front reads."""
+    import photoimpact.commands.process as cmd_process
+    import photoimpact.process as process
     from photoimpact import bench
 
+    clock = {"t": 0.0}
+    order = []
+
+    def fake_process_stack(frames, scene, out, *, settings):
+        kind = "setting" if settings.cutoff_hz else "default"
+        order.append(kind)
+        clock["t"] += 0.9 if kind == "setting" else 1.0
+        return {}
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter():
+            return clock["t"]
+
+    monkeypatch.setattr(process, "process_stack", fake_process_stack)
+    monkeypatch.setattr(cmd_process, "load_scene_with_calibration", lambda *a: None)
+    monkeypatch.setattr(bench, "time", FakeTime)
+    items = [{"frames": "f", "scene": "s", "calibration": "c", "out": "o", "default_out": "d"}]
+    res = bench._child_paired({"settings": {"cutoff_hz": 100.0}, "stacks": items, "pairs": 3})
+    assert order == ["default", "setting",                    # kernels loaded, buffers made
+                     "default", "setting", "setting", "default", "default", "setting"]
+    assert res["ratios"] == pytest.approx([0.9, 0.9, 0.9])
+
+    # the sweep: one paired child per setting and pass, its ratios added up
+    monkeypatch.undo()
     calls = []
-    speed = {"default": 1.0, "probes 60": 0.9}
 
     def fake_setting(name, overrides, stacks, work, *, fit_stacks=None, repeats=3,
                      timing_only=False):
-        calls.append((name, timing_only))
-        r = bench.Row(name, overrides, frames=1000, wall_s=0.1 * speed[name],
-                      rss_mb=400.0, workers_rss_mb=0.0)
+        calls.append(name)
+        r = bench.Row(name, overrides, frames=1000, wall_s=0.1, rss_mb=400.0,
+                      workers_rss_mb=0.0)
         r.errors = {k: 0.5 * v for k, v in bench.TARGETS.items()}
         r.combined = bench.combined_error(r.errors)
         return r
 
+    paired = iter([[0.9, 0.95], [0.85, 0.9]])
+
+    def fake_paired(name, overrides, stacks, work, pairs):
+        calls.append(("paired", name, pairs))
+        return next(paired)
+
     def fake_floor(stack, pepe_frames=None, *, read_only=False):
-        calls.append(("floor", "floor"))
         return bench.Floor(frames=1000, read_s=0.03, pepe="fake", pepe_s=0.12,
                            pepe_frames=1000)
 
     monkeypatch.setattr(bench, "render_stacks", lambda *a, **k: [bench.Stack(tmp_path)])
     monkeypatch.setattr(bench, "warm_page_cache", lambda path: None)
     monkeypatch.setattr(bench, "run_setting", fake_setting)
+    monkeypatch.setattr(bench, "paired_ratios", fake_paired)
     monkeypatch.setattr(bench, "measure_floor", fake_floor)
     monkeypatch.setattr(bench, "plot", lambda *a, **k: None)
     (tmp_path / "frames.tif").write_bytes(b"")
     (tmp_path / "world.json").write_text('{"frame": {"n_frames": 1000}}')
     rows = bench.run_bench(tmp_path / "out", cache=tmp_path, only=["probes 60"], rounds=2,
-                           say=lambda *a: None)
-    runs = [c for c in calls if c[1] != "floor"]
-    assert runs == [("default", False),                              # pass 1
-                    ("default", True), ("probes 60", False),         # yardstick before
-                    ("probes 60", False), ("default", True),         # pass 2: after
-                    ("default", False)]
+                           pairs=2, say=lambda *a: None)
+    assert calls == ["default", "probes 60", ("paired", "probes 60", 2),       # pass 1
+                     "probes 60", ("paired", "probes 60", 2), "default"]      # pass 2
     probes = next(r for r in rows if r.name == "probes 60")
-    assert len(probes.default_ratios) == 2
+    assert probes.default_ratios == [0.9, 0.95, 0.85, 0.9]
     assert probes.default_time() == pytest.approx(0.9)
     assert (tmp_path / "out" / "bench.csv").is_file()
 

@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="passes over the whole sweep, each setting keeping its fastest "
                              "(a slow spell of a shared machine then hits every setting "
                              "alike; default 2)")
+    parser.add_argument("--pairs", type=int, default=4, metavar="N",
+                        help="pairs of runs, the default's and a setting's by turns in one "
+                             "process, that time each setting against the default in each "
+                             "pass (default 4)")
     parser.add_argument("--long-frames", type=int, metavar="N",
                         help="also time the default on an N-frame stack (memory flatness)")
 
@@ -51,11 +55,13 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--repeats: must be >= 1, got {args.repeats}")
     if args.rounds < 1:
         raise InputError(f"--rounds: must be >= 1, got {args.rounds}")
+    if args.pairs < 1:
+        raise InputError(f"--pairs: must be >= 1, got {args.pairs}")
     if args.long_frames is not None and args.long_frames < 1000:
         raise InputError(f"--long-frames: must be >= 1000, got {args.long_frames}")
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     run_bench(args.out, cache=args.cache, quick=args.quick, with_fit=args.with_fit, only=only,
               scene_path=args.scene, repeats=args.repeats, rounds=args.rounds,
-              long_frames=args.long_frames,
+              pairs=args.pairs, long_frames=args.long_frames,
               say=lambda line: print(line, flush=True))
     return 0
