@@ -77,7 +77,7 @@ Example
 -------
 ::
 
-    photoimpact bench --out bench_out            # realistic stacks, ~5 minutes
+    photoimpact bench --out bench_out            # realistic stacks, ~10 minutes
     photoimpact bench --quick --out bench_out    # small stacks, ~1 minute
 """
 
