@@ -78,7 +78,7 @@ Example
 ::
 
     photoimpact bench --out bench_out            # realistic stacks, ~10 minutes
-    photoimpact bench --quick --out bench_out    # small stacks, ~1 minute
+    photoimpact bench --quick --out bench_out    # small stacks, ~2.5 minutes
 """
 
 from __future__ import annotations
