@@ -373,7 +373,7 @@ class ZoneCounts:
 
     The zones' template, the integer bright levels and the clip box are made ready at
     construction (with :class:`photoimpact.stages.g2.ChunkForces`, preparing them for each
-    16-frame chunk of a run took ~110 us of Python a chunk).
+    16-frame chunk of a run cost ~60 us of Python more a chunk).
 
     Parameters
     ----------

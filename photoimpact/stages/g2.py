@@ -1543,8 +1543,9 @@ class ChunkForces:
     Everything but the frames and their poses (the force band's template, the curve's
     knots, the floor and dark maps, the clip box) is made ready at construction, so
     that a chunk costs the compiled pass and a few argument conversions: the driver
-    measures a run in chunks of 16 frames, and preparing the same inputs for each took
-    ~110 us of Python a chunk (with :func:`photoimpact.stages.clusters.ZoneCounts`).
+    measures a run in chunks of 16 frames, and preparing the same inputs for each chunk
+    cost ~60 us of Python more a chunk, with :func:`photoimpact.stages.clusters.ZoneCounts`
+    (median of 12 interleaved passes over 40 chunks of a bench stack).
 
     Parameters
     ----------
