@@ -9,6 +9,7 @@ which is printed as one line on stderr with exit status 2 and no traceback.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import sys
 
@@ -76,5 +77,20 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console_main() -> int:
+    """The ``photoimpact`` console script: :func:`main`, then a quick exit.
+
+    Once a command has written its outputs, the interpreter's shutdown would spend
+    ~0.6 s collecting the ~150,000 objects that numba, scipy and the pipeline leave
+    alive (measured after one ``process`` run of a bench stack); frozen
+    (:func:`gc.freeze`) they are left to the process's end, which then takes ~0.1 s.
+    Exit handlers still run. :func:`main` itself freezes nothing, so that callers in
+    one long process (the tests) keep collecting.
+    """
+    status = main()
+    gc.freeze()
+    return status
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console_main())

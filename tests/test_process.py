@@ -420,3 +420,28 @@ def test_help_states_the_default_chunk():
     add_arguments(parser)
     text = next(a.help for a in parser._actions if "--chunk-frames" in a.option_strings)
     assert f"(default {DEFAULT_CHUNK_FRAMES})" in text
+
+
+def test_console_script_writes_what_main_writes_and_exits_with_its_status(stacks, tmp_path):
+    """The console script (``cli.console_main``: ``main``, then the objects left alive
+    frozen for a quick exit) writes the same report as ``main`` and passes its exit
+    status on: 0 for a run, 2 with one line for bad input."""
+    import subprocess
+    import sys
+
+    stack = stacks["circle"]
+    args = [str(stack / "frames.tif"), "--scene", str(stack / "scene.toml"), "--calibration",
+            str(stack / "calibration.toml"), "--quiet"]
+    assert main(["process", *args, "--out", str(tmp_path / "main")]) == 0
+    script = [sys.executable, "-c", "import sys; from photoimpact.cli import console_main; "
+              "sys.exit(console_main())", "process"]
+    done = subprocess.run(script + args + ["--out", str(tmp_path / "script")],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert ((tmp_path / "script" / "trajectory.csv").read_bytes()
+            == (tmp_path / "main" / "trajectory.csv").read_bytes())
+    bad = subprocess.run(script + [str(tmp_path / "missing.tif"), "--scene",
+                                   str(stack / "scene.toml"), "--out", str(tmp_path / "bad")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2
+    assert len(bad.stderr.strip().splitlines()) == 1 and "missing.tif" in bad.stderr
