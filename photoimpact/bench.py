@@ -1251,7 +1251,12 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
 
 if __name__ == "__main__":   # the fresh processes of the sweep
     if len(sys.argv) >= 4 and sys.argv[1] == "--child":
-        sys.exit(_child_main(sys.argv[2:]))
+        status = _child_main(sys.argv[2:])
+        # its result is written: exit without collecting what is left alive (~0.6 s a
+        # child, as for the console script: photoimpact.cli.console_main)
+        import gc
+        gc.freeze()
+        sys.exit(status)
     print("usage: photoimpact bench (this module's own entry point is internal)",
           file=sys.stderr)
     sys.exit(2)
