@@ -917,14 +917,18 @@ def write_csv(path: Path, rows: list[Row]) -> None:
     os.replace(tmp, path)
 
 
-def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
+def plot(path: Path, rows: list[Row], floor: Floor | None, time_tol: float = 0.0) -> None:
     """Combined error against seconds per 1,000 frames, the front marked (PNG); below, the
-    settings near the default's error, zoomed in (most of the sweep lies there)."""
+    settings near the default's error, zoomed in (most of the sweep lies there), against
+    the times the front compares (:func:`front_times`: over the default's, with
+    ``time_tol``, the run's timing resolution, shaded around the default's)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = np.array([r.s_per_kframe() for r in rows])
+    rel = np.array(front_times(rows), float)
+    basis = _time_basis(rows)
     e = np.array([r.combined for r in rows])
     front = np.array([r.pareto for r in rows])
     sub = np.array([r.subsampled for r in rows])
@@ -932,46 +936,60 @@ def plot(path: Path, rows: list[Row], floor: Floor | None) -> None:
     e_def = next((r.combined for r in rows if r.name == "default"), np.nanmin(e))
     near = np.isfinite(e) & (e <= e_def * (1.0 + PLOT_ZOOM_FRACTION))
     for k, ax in enumerate(axes):
-        show = np.ones(len(rows), bool) if k == 0 else near
-        ax.scatter(t[show & ~front & ~sub], e[show & ~front & ~sub], color="0.55",
+        show = np.ones(len(rows), bool) if k == 0 else near & np.isfinite(rel)
+        x = t if k == 0 else rel
+        ax.scatter(x[show & ~front & ~sub], e[show & ~front & ~sub], color="0.55",
                    label="setting")
         if (show & sub).any():
-            ax.scatter(t[show & sub], e[show & sub], color="0.55", marker="x",
+            ax.scatter(x[show & sub], e[show & sub], color="0.55", marker="x",
                        label="forces on every n-th frame (off the front)")
         # (not joined: the front is over every error column, of which the axis shows
         # the RMS)
-        ax.scatter(t[show & front], e[show & front], color="C3",
+        ax.scatter(x[show & front], e[show & front], color="C3",
                    label="Pareto front: no setting as fast and as accurate in every error")
         # labels staggered in height, in order of time, so that neighbours do not overlap
-        for n, i in enumerate(np.flatnonzero(show)[np.argsort(t[show])]):
+        for n, i in enumerate(np.flatnonzero(show)[np.argsort(x[show])]):
             r = rows[i]
             dy = 3 + (n % 4) * 8 if k == 1 else 3
-            ax.annotate(r.name, (t[i], e[i]), fontsize=7, xytext=(3, dy),
+            ax.annotate(r.name, (x[i], e[i]), fontsize=7, xytext=(3, dy),
                         textcoords="offset points",
                         color="k" if r.name != "default" else "C0",
                         fontweight="bold" if r.name == "default" else "normal",
                         arrowprops=dict(arrowstyle="-", lw=0.4, color="0.6") if dy > 3
                         else None)
-        if floor is not None:
-            ax.axvline(floor.read_s_per_kframe, color="C2", ls="--", lw=1,
-                       label=f"read-only floor ({floor.read_s_per_kframe:.3g} s)")
-            ax.axvline(3 * floor.read_s_per_kframe, color="C2", ls=":", lw=1,
-                       label="3x the floor")
-            if np.isfinite(floor.pepe_s_per_kframe):
-                ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
-                           label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
-        ax.set_xlim(left=0.0)
-        ax.set_xlabel("seconds per 1,000 frames (whole process, warm)")
         ax.grid(alpha=0.3)
-    axes[0].set_yscale("log")
-    axes[0].axhline(1.0, color="0.3", ls=":", lw=1)
-    axes[0].set_ylabel("combined error (RMS of error / target; 1: on target)")
-    axes[0].set_title("photoimpact process: run time against error")
-    axes[0].legend(fontsize=7, loc="best")
-    axes[1].margins(y=0.12)         # room for the staggered labels of the top points
-    axes[1].set_ylabel("combined error")
-    axes[1].set_title(f"the settings within {100 * PLOT_ZOOM_FRACTION:.0f} % of the default's "
-                      "combined error", fontsize=9)
+    ax = axes[0]
+    if floor is not None:
+        ax.axvline(floor.read_s_per_kframe, color="C2", ls="--", lw=1,
+                   label=f"read-only floor ({floor.read_s_per_kframe:.3g} s)")
+        ax.axvline(3 * floor.read_s_per_kframe, color="C2", ls=":", lw=1,
+                   label="3x the floor")
+        if np.isfinite(floor.pepe_s_per_kframe):
+            ax.axvline(floor.pepe_s_per_kframe, color="C1", ls="--", lw=1,
+                       label=f"pepe-granular G2 alone ({floor.pepe_s_per_kframe:.3g} s)")
+    ax.set_xlim(left=0.0)
+    ax.set_xlabel("seconds per 1,000 frames (whole process, warm; fastest pass)")
+    ax.set_yscale("log")
+    ax.axhline(1.0, color="0.3", ls=":", lw=1)
+    ax.set_ylabel("combined error (RMS of error / target; 1: on target)")
+    ax.set_title("photoimpact process: run time against error")
+    ax.legend(fontsize=7, loc="best")
+    ax = axes[1]
+    ref = 1.0 if basis == "default" else next(
+        (rel[i] for i, r in enumerate(rows) if r.name == "default"), np.nan)
+    if time_tol > 0 and np.isfinite(ref):
+        ax.axvspan(ref * (1.0 - time_tol), ref * (1.0 + time_tol), color="C0", alpha=0.08,
+                   label=f"the default's time, within the timing resolution "
+                         f"({100 * time_tol:.0f} %)")
+        ax.legend(fontsize=7, loc="best")
+    ax.set_xlabel({"default": "time over the default's (median of pairs of runs timed by "
+                              "turns in one process)",
+                   "floor": "time over the read-only floor timed just before it (median "
+                            "of the passes)"}.get(basis, "seconds per 1,000 frames"))
+    ax.margins(y=0.12)              # room for the staggered labels of the top points
+    ax.set_ylabel("combined error")
+    ax.set_title(f"the settings within {100 * PLOT_ZOOM_FRACTION:.0f} % of the default's "
+                 "combined error, against the times the front compares", fontsize=9)
     fig.tight_layout()
     fd, tmp = tempfile.mkstemp(prefix=".bench.png.", suffix=".png", dir=path.parent)
     os.close(fd)
@@ -1244,7 +1262,7 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
         rows.append(lr)
     write_csv(out / "bench.csv", rows)
     plot(out / "bench.png", [r for r in rows if r.name != "default, long stack" and not r.error],
-         floor)
+         floor, tol)
     say(f"wrote {out / 'bench.csv'} and {out / 'bench.png'}")
     return rows
 
