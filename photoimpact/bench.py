@@ -117,6 +117,9 @@ DEFAULT_PAIRS = 4
 #: The timing resolution is this many standard errors of each setting's median ratio to
 #: the default (:func:`timing_resolution`).
 TIMING_RESOLUTION_SIGMAS = 2.0
+#: Standard error of the median of n normal values, times sqrt(n), in units of their
+#: standard deviation: sqrt(pi / 2) (asymptotic).
+MEDIAN_SE_FACTOR = math.sqrt(math.pi / 2.0)
 #: Frames a positional read of the floor takes at a time: a buffer that stays in the
 #: caches (16 frames of 584 x 256 uint16 read ~35 % faster than 128 on this machine).
 FLOOR_READ_FRAMES = 16
@@ -390,7 +393,7 @@ def timing_resolution(rows) -> float:
     Against the default (:meth:`Row.default_time`, the ratios of pairs of runs timed by
     turns in one process, :func:`paired_ratios`): the median over the settings of
     :data:`TIMING_RESOLUTION_SIGMAS` standard errors of each one's median ratio, from
-    the ratios' scatter (``1.2533 * 1.4826 * MAD / sqrt(n)``, relative to the median;
+    the ratios' scatter (``sqrt(pi / 2) * 1.4826 * MAD / sqrt(n)``, relative to the median;
     the default itself, 1 by definition, left out). Against the read-only floor timed
     just before each setting (:meth:`Row.floor_time`) or by wall time, one time a pass:
     the median over the settings timed in more than one pass of the spread of their
@@ -407,6 +410,7 @@ def timing_resolution(rows) -> float:
     """
     how = _time_basis(rows)
     if how == "default":
+        from .kinematics import MAD_TO_SIGMA
         out = []
         for r in rows:
             x = np.asarray([v for v in r.default_ratios if np.isfinite(v)], float)
@@ -415,7 +419,7 @@ def timing_resolution(rows) -> float:
             med = float(np.median(x))
             mad = float(np.median(np.abs(x - med)))
             if med > 0:
-                out.append(TIMING_RESOLUTION_SIGMAS * 1.2533 * 1.4826 * mad
+                out.append(TIMING_RESOLUTION_SIGMAS * MEDIAN_SE_FACTOR * MAD_TO_SIGMA * mad
                            / math.sqrt(len(x)) / med)
         return float(np.median(out)) if out else 0.0
     times = [r.floor_ratios if how == "floor" else r.walls for r in rows if not r.error]
@@ -425,7 +429,7 @@ def timing_resolution(rows) -> float:
 
 def _time_basis(rows) -> str:
     """What the front's times are (:func:`front_times`): ``"default"`` when every row
-    that ran was timed against the default beside it (:meth:`Row.default_time`),
+    that ran was timed against the default by turns (:meth:`Row.default_time`),
     else ``"floor"`` when every one was against the read-only floor
     (:meth:`Row.floor_time`), else ``"wall"``."""
     ok = [r for r in rows if not r.error]
@@ -724,7 +728,8 @@ class Row:
     walls: list = field(default_factory=list)       # wall s of each timing pass
     #: each pass's s per 1,000 frames over the read-only floor timed just before it
     floor_ratios: list = field(default_factory=list)
-    #: each pass's s per 1,000 frames over the default's, timed just before or after it
+    #: each pair's time over the default's, the two run by turns in one process
+    #: (:func:`paired_ratios`), all passes' pairs
     default_ratios: list = field(default_factory=list)
     beaten_by: list = field(default_factory=list)   # names of the rows that beat it
 
@@ -747,7 +752,7 @@ class Row:
         return self.rss_mb + extra
 
     def default_time(self) -> float:
-        """Median over the passes of the time over the default's timed beside it (1 for
+        """Median of the pairs' times over the default's (:attr:`default_ratios`; 1 for
         the default itself; NaN when not timed so)."""
         if self.name == "default" and not self.error:
             return 1.0
@@ -764,14 +769,17 @@ def _mean_errors(per_stack: list[dict]) -> dict:
     return {k: float(np.nanmean([e.get(k, np.nan) for e in per_stack])) for k in keys}
 
 
+def _slug(name: str) -> str:
+    """A setting's name as a folder name (its runs' reports go there)."""
+    return "".join(c if c.isalnum() else "_" for c in name)
+
+
 def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
-                fit_stacks: list[Stack] | None = None, repeats: int = 3,
-                timing_only: bool = False) -> Row:
-    """Measure one setting in a fresh process (module docstring, steps 3-4); with
-    ``timing_only`` its times alone (no errors)."""
+                fit_stacks: list[Stack] | None = None, repeats: int = 3) -> Row:
+    """Measure one setting in a fresh process (module docstring, steps 3-4)."""
     row = Row(name, overrides)
     row.load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    slug = "".join(c if c.isalnum() else "_" for c in name)
+    slug = _slug(name)
     items = [{"frames": str(s.frames), "scene": str(s.scene), "calibration": str(s.calibration),
               "out": str(work / slug / s.path.name)} for s in stacks]
     res = _child({"kind": "process", "settings": overrides, "stacks": items,
@@ -786,8 +794,6 @@ def run_setting(name: str, overrides: dict, stacks: list[Stack], work: Path, *,
             row.seconds[k] = row.seconds.get(k, 0.0) + v
     row.import_s = res["import_s"]
     row.rss_mb, row.workers_rss_mb = res["rss_mb"], res["workers_rss_mb"]
-    if timing_only:
-        return row
     row.errors = _mean_errors([errors_against_truth(Path(it["out"]), s)
                                for it, s in zip(items, stacks)])
     if fit_stacks:
@@ -839,7 +845,7 @@ def paired_ratios(name: str, overrides: dict, stacks: list[Stack], work: Path,
         Each pair's wall time of the setting over the default's (both summed over the
         stacks).
     """
-    slug = "".join(c if c.isalnum() else "_" for c in name)
+    slug = _slug(name)
     items = [{"frames": str(s.frames), "scene": str(s.scene), "calibration": str(s.calibration),
               "out": str(work / slug / s.path.name),
               "default_out": str(work / "_paired_default" / s.path.name)} for s in stacks]
@@ -1270,10 +1276,8 @@ def run_bench(out_dir: str | os.PathLike, *, cache: str | os.PathLike | None = N
 if __name__ == "__main__":   # the fresh processes of the sweep
     if len(sys.argv) >= 4 and sys.argv[1] == "--child":
         status = _child_main(sys.argv[2:])
-        # its result is written: exit without collecting what is left alive (~0.6 s a
-        # child, as for the console script: photoimpact.cli.console_main)
-        import gc
-        gc.freeze()
+        from .cli import leave_alive_at_exit
+        leave_alive_at_exit()           # its result is written
         sys.exit(status)
     print("usage: photoimpact bench (this module's own entry point is internal)",
           file=sys.stderr)

@@ -77,18 +77,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def console_main() -> int:
-    """The ``photoimpact`` console script: :func:`main`, then a quick exit.
+def leave_alive_at_exit() -> None:
+    """Let a process that is about to exit skip collecting what is left alive.
 
-    Once a command has written its outputs, the interpreter's shutdown would spend
-    ~0.6 s collecting the ~150,000 objects that numba, scipy and the pipeline leave
-    alive (measured after one ``process`` run of a bench stack); frozen
-    (:func:`gc.freeze`) they are left to the process's end, which then takes ~0.1 s.
-    Exit handlers still run. :func:`main` itself freezes nothing, so that callers in
-    one long process (the tests) keep collecting.
+    The interpreter's shutdown would spend ~0.6 s collecting the ~150,000 objects that
+    numba, scipy and the pipeline leave alive (measured after one ``process`` run of a
+    bench stack); frozen (:func:`gc.freeze`) they are left to the process's end, which
+    then takes ~0.1 s. Exit handlers still run. For processes that end right after
+    (the console script, the bench's child processes), never for a long-lived caller.
+    """
+    gc.freeze()
+
+
+def console_main() -> int:
+    """The ``photoimpact`` console script: :func:`main`, then a quick exit
+    (:func:`leave_alive_at_exit`). :func:`main` itself freezes nothing, so that callers
+    in one long process (the tests) keep collecting.
     """
     status = main()
-    gc.freeze()
+    leave_alive_at_exit()
     return status
 
 

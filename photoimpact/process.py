@@ -233,8 +233,8 @@ class ProcessSettings:
         default: the compiled kernels release the GIL, and a thread costs nothing to
         start), processes forked for each pass (slower: their buffers are faulted in
         again each time), or processes forked once and kept from pass to pass and
-        run to run (``pool``: no GIL to share, 0.84-0.89 of the threads' time on the
-        bench from a process's second run on, at the price of the workers' memory, ~520
+        run to run (``pool``: no GIL to share, 0.84-0.90 of the threads' time on the
+        bench from a process's second run on, at the price of the workers' memory, ~480
         MB of proportional set size for the three processes against ~375 for one; a
         process's first run goes on threads, which load the kernels, and the workers are
         forked at the start of its second, sharing them, so a process that runs one stack
@@ -1023,7 +1023,7 @@ class _RegionMeasure:
     """
 
     def __init__(self, scene: Scene, geom: IntruderGeometry, plan: Plan, background, floor,
-                 settings: ProcessSettings, dtype=np.uint16):
+                 settings: ProcessSettings):
         from .regions import default_force_margin_px, default_margin_px, region_template
         from .stages import clusters as cluster_stage
         from .stages import g2 as g2_stage
@@ -1053,12 +1053,9 @@ class _RegionMeasure:
         self.min_edge = cluster_stage.min_edge_px(self.grain_m, self.m_per_px)
         self.thr = scene.photoelastic.bright_threshold
         self.fused = settings.g2_precision == "float32"
-        self._passes: dict = {}             # (shape, dtype) -> the compiled passes, prepared
-        # the zones' integer bright levels, once for the run (integer frames only)
-        self.levels = (cluster_stage.bright_levels(background, self.thr)
-                       if self.clusters and self.fused and np.dtype(dtype).kind in "iu"
-                       and np.dtype(dtype).itemsize <= cluster_stage.LEVEL_MAX_ITEMSIZE
-                       else None)
+        # (shape, dtype) -> the compiled passes, prepared once a process (the zones'
+        # integer bright levels among their inputs)
+        self._passes: dict = {}
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -1088,9 +1085,10 @@ class _RegionMeasure:
             forces, zones = self._compiled(frames.shape[1:], frames.dtype)
             if forces is not None:
                 m = forces(frames, u, r, th)
-                out[:4] = m[:, :4].T              # F_left, F_right, F_tip, F_z
-                oor = np.nan_to_num(m[:, self.g2.CHUNK_KEYS.index("out_of_range")]
-                                    ).astype(np.int64)
+                col = self.g2.CHUNK_KEYS.index
+                out[:4] = m[:, [col(k) for k in ("F_left_N", "F_right_N", "F_tip_N",
+                                                 "F_z_N")]].T
+                oor = np.nan_to_num(m[:, col("out_of_range")]).astype(np.int64)
                 t1 = time.perf_counter()
                 busy["forces"] += t1 - t0
                 t0 = t1
@@ -1133,7 +1131,7 @@ class _RegionMeasure:
                       if self.forces and self.conv is not None else None)
             zones = (self.cl.ZoneCounts(shape, dtype, grain_diameter_m=self.grain_m,
                                         bright_threshold=self.thr, min_edge_px=self.min_edge,
-                                        levels=self.levels, margin_px=self.margin, **kw)
+                                        margin_px=self.margin, **kw)
                      if self.clusters else None)
             got = self._passes[key] = (forces, zones)
         return got
@@ -1274,7 +1272,7 @@ def _region_pass(stack: FrameStack, track, scene: Scene, geom: IntruderGeometry,
     background, floor = _pre_impact_background(stack, scene, background, impact_frame,
                                                 settings, warn, ahead)
     t0 = timer.add("background", t0)
-    meas = _RegionMeasure(scene, geom, plan, background, floor, settings, stack.dtype)
+    meas = _RegionMeasure(scene, geom, plan, background, floor, settings)
     n = len(stack)
     keys = ("F_left_N", "F_right_N", "F_tip_N", "F_z_N", "cluster_size")
     todo = np.zeros(n, bool)

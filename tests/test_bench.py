@@ -162,9 +162,9 @@ def test_front_times_are_taken_against_the_default_timed_before_each_setting():
             row("probes 240", [3.70, 3.95], [1.08, 1.10], dict(base, x_rms_px=0.03))]
     assert front_times(rows) == pytest.approx([1.0, 1.01, 1.09])
     tol = timing_resolution(rows)             # the default's own ratio, 1, is left out
-    # two standard errors of each median (1.2533 * 1.4826 * MAD / sqrt(n), relative)
-    se = [1.2533 * 1.4826 * mad / math.sqrt(2) / med for med, mad in ((1.01, 0.02),
-                                                                        (1.09, 0.01))]
+    # two standard errors of each median (sqrt(pi / 2) * 1.4826 * MAD / sqrt(n), relative)
+    se = [math.sqrt(math.pi / 2) * 1.482602218505602 * mad / math.sqrt(2) / med
+          for med, mad in ((1.01, 0.02), (1.09, 0.01))]
     assert tol == pytest.approx(2.0 * 0.5 * sum(se))
     mark_front(rows, tol)
     assert [r.pareto for r in rows] == [True, True, True]
@@ -212,8 +212,7 @@ def test_settings_are_timed_against_the_default_by_turns_in_one_process(tmp_path
     monkeypatch.undo()
     calls = []
 
-    def fake_setting(name, overrides, stacks, work, *, fit_stacks=None, repeats=3,
-                     timing_only=False):
+    def fake_setting(name, overrides, stacks, work, *, fit_stacks=None, repeats=3):
         calls.append(name)
         r = bench.Row(name, overrides, frames=1000, wall_s=0.1, rss_mb=400.0,
                       workers_rss_mb=0.0)
