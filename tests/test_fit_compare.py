@@ -89,6 +89,12 @@ def test_lambda_plus_and_model_prediction(study):
             "gamma_per_m2"]
         assert res.lambda_model_per_m == pytest.approx(
             lambda_roots(res.force_law.h0_kg_m, it.mass_kg, gamma)[0], rel=1e-12)
+        # without the tip: the model's own no-tip prediction (sides' drag B0 I and the
+        # no-tip Gamma), as `photoimpact model --no-tip` and the figures give it
+        no_tip = predict(res.group.geometry, ModelParameters(result.b0.value, None))
+        assert res.lambda_model_no_tip_per_m == pytest.approx(no_tip["lambda_plus_per_m"],
+                                                              rel=1e-12), res.name
+        assert res.lambda_model_no_tip_per_m < res.lambda_model_per_m, res.name
 
 
 def test_tip_law_with_few_groups_fixes_b():
