@@ -57,6 +57,8 @@ on z and used for x, z and theta alike: ``cutoff_hz`` is its cutoff where the
 deceleration peaks, lower where the deceleration is smaller, see
 :func:`photoimpact.kinematics.local_cutoffs`),
 ``partly_out_frames`` (frames showing the intruder partly out of the frame),
+``no_pose_frames`` (the ``[first, stop)`` runs of frames without a pose: the intruder
+not found in them, or too little of it in view; their columns are empty),
 ``force_out_of_range_frames`` (per force section, ``left``, ``right`` and
 ``tip``: the ``[first, stop)`` runs of frames on which a grain patch of that
 section lay above the calibrated G2 range, so that its force is only
@@ -64,7 +66,8 @@ extrapolated; present when the forces ran), ``theta_held_frames`` and
 ``r_held_frames`` (frames whose tilt, or depth, the
 tracker held at its prediction instead of measuring it: a circular arc alone in
 view, a flat bottom on the bed surface line; the track's ``theta_held`` and
-``r_held`` flags), ``depth_outlier_frames`` (the ``[first, stop)`` runs of frames
+``r_held`` flags; a held tilt's frames are left out of the derivatives of the tilt and
+of the horizontal position, whose columns are empty there), ``depth_outlier_frames`` (the ``[first, stop)`` runs of frames
 whose tracked depth lay farther from its low-passed series than a pose can be off,
 :data:`DEPTH_OUTLIER_PX` or :data:`DEPTH_OUTLIER_SIGMAS` of its standard error: their
 ``z_m`` is as tracked, and the derivatives are taken without them), ``background`` (how
@@ -671,10 +674,18 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                                         local_cutoff=True, return_info=True,
                                         outlier_bound=bound_m,
                                         first_break_accel=bed.gravity_m_s2)
-        _, vx, _ = differentiate(t_s, x_m, fps, info["local_cutoff_hz"], breaks=breaks,
-                                 first_break_accel=0.0)
-        _, omega, _ = differentiate(t_s, track.theta_rad, fps, info["local_cutoff_hz"],
-                                    breaks=breaks, first_break_accel=0.0)
+        # a tilt held instead of measured (a circular arc alone in view, before the tail
+        # enters the frame) is no motion, nor is the horizontal position that follows it
+        # (the centre of mass lies off the arc's centre): those frames are left out of the
+        # tilt's and the position's derivatives, whose columns stay empty there, instead
+        # of turning the step to the first measured tilt into a spin (a circle's
+        # first frames read up to 45 rad/s and 0.77 m/s for none)
+        held = track.theta_held & track.visible
+        _, vx, _ = differentiate(t_s, np.where(held, np.nan, x_m), fps, info["local_cutoff_hz"],
+                                 breaks=breaks, first_break_accel=0.0)
+        _, omega, _ = differentiate(t_s, np.where(held, np.nan, track.theta_rad), fps,
+                                    info["local_cutoff_hz"], breaks=breaks,
+                                    first_break_accel=0.0)
         z_stop = (_interp_at(stop_frame, z_m) if stop_frame is not None
                   and np.isfinite(stop_frame) else float("nan"))
         cols = {"frame": np.arange(n), "t_s": t_s, "x_m": x_m, "z_m": z_m,
@@ -725,6 +736,16 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
     if partly_out:
         warn.append(f"{partly_out} frames show the intruder partly out of the frame "
                     "(pose from the visible outline)")
+    no_pose = ~track.visible
+    if no_pose.any():
+        warn.append(f"{int(np.count_nonzero(no_pose))} frames without a pose (the intruder not "
+                    "found, or too little of it in view): their pose and derivative columns "
+                    "are empty (run.json: no_pose_frames)")
+    n_theta_held = int(np.count_nonzero(track.theta_held & track.visible))
+    if n_theta_held:
+        warn.append(f"{n_theta_held} frames' tilt held, not measured (the outline in view does "
+                    "not fix it): their vx_m_s and omega_rad_s are empty (run.json: "
+                    "theta_held_frames)")
     run = {
         "frames": int(n),
         "impact_frame": float(impact_frame),
@@ -742,7 +763,8 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "cutoff_hz": kin_info.get("cutoff_hz"),
         "pose_noise_m": kin_info.get("noise"),
         "partly_out_frames": partly_out,
-        "theta_held_frames": int(np.count_nonzero(track.theta_held & track.visible)),
+        "no_pose_frames": frame_ranges(no_pose),
+        "theta_held_frames": n_theta_held,
         "r_held_frames": int(np.count_nonzero(track.r_held & track.visible)),
         "depth_outlier_frames": frame_ranges(kin_info["outliers"]),
         "background": background.method,

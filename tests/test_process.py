@@ -72,6 +72,29 @@ def test_reports_follow_spec(triangle_run):
     assert (traj.frame.values == np.arange(len(traj))).all()
     # a pointed nose fixes its tilt and depth in every frame: none held
     assert run["theta_held_frames"] == 0 and run["r_held_frames"] == 0
+    assert run["no_pose_frames"] == [] and traj.z_m.notna().all()
+
+
+def test_frames_without_a_pose_are_listed(stacks, tmp_path):
+    """Frames in which no intruder shows (here three blanked ones) have empty columns,
+    and run.json lists them (``no_pose_frames``) with a warning that counts them."""
+    src = stacks["triangle"]
+    frames = tifffile.imread(src / "frames.tif")
+    blank = [5, 6, 7]
+    frames[blank] = np.median(frames[0])
+    stack = tmp_path / "blanked"
+    stack.mkdir()
+    tifffile.imwrite(stack / "frames.tif", frames)
+    for name in ("scene.toml", "calibration.toml"):
+        shutil.copy(src / name, stack / name)
+    out = tmp_path / "out"
+    assert _process(stack, out) == 0
+    traj = pd.read_csv(out / "trajectory.csv")
+    run = json.loads((out / "run.json").read_text())
+    assert run["no_pose_frames"] == [[5, 8]]
+    assert traj.loc[blank, ["x_m", "z_m", "theta_rad", "vz_m_s"]].isna().all().all()
+    assert traj.drop(index=blank).z_m.notna().all()
+    assert any(w.startswith("3 frames without a pose") for w in run["warnings"])
 
 
 def test_out_of_range_frames_are_listed(triangle_run):
@@ -221,6 +244,22 @@ def test_round_nose_has_no_tip_region(stacks, tmp_path):
     assert any("no tip region" in n for n in run["notes"])
     # where only the round nose's arc is in view, nothing fixes the tilt: it is held
     assert 0 < run["theta_held_frames"] <= np.isfinite(traj.theta_rad).sum()
+    # ... and a held tilt is no motion: those frames are left out of the tilt's and the
+    # horizontal position's derivatives (empty there), so that the step to the first
+    # measured tilt does not read as a spin. Measured on this stack, against the truth:
+    # before the impact |omega| 6.43 -> 2.45 rad/s and |vx| 0.106 -> 0.028 m/s at most,
+    # over the first 5 ms after it 5.13 -> 0.16 rad/s and 0.085 -> 0.002 m/s
+    tracked = np.isfinite(traj.theta_rad)
+    # (a measured frame stranded between held ones is too short a piece to differentiate)
+    for col in ("omega_rad_s", "vx_m_s"):
+        blank = int((tracked & traj[col].isna()).sum())
+        assert run["theta_held_frames"] <= blank <= run["theta_held_frames"] + 2, col
+    assert any("tilt held" in w for w in run["warnings"])
+    truth = pd.read_csv(stacks["circle"] / "truth.csv")
+    for window, omega_max, vx_max in (((-1.0, 0.0), 4.0, 0.05), ((0.0, 0.005), 1.0, 0.01)):
+        m = (traj.t_s >= window[0]) & (traj.t_s < window[1]) & traj.omega_rad_s.notna()
+        assert np.abs(traj.omega_rad_s[m] - truth.omega_rad_s[m]).max() < omega_max, window
+        assert np.abs(traj.vx_m_s[m] - truth.vx_m_s[m]).max() < vx_max, window
 
 
 def test_only_kinematics_skips_the_image_stages(stacks, tmp_path):
