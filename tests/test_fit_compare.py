@@ -89,12 +89,15 @@ def test_lambda_plus_and_model_prediction(study):
             "gamma_per_m2"]
         assert res.lambda_model_per_m == pytest.approx(
             lambda_roots(res.force_law.h0_kg_m, it.mass_kg, gamma)[0], rel=1e-12)
-        # without the tip: the model's own no-tip prediction (sides' drag B0 I and the
-        # no-tip Gamma), as `photoimpact model --no-tip` and the figures give it
+        # without the tip: the tip's drag (the measured law's) and its torque both left out
         no_tip = predict(res.group.geometry, ModelParameters(result.b0.value, None))
-        assert res.lambda_model_no_tip_per_m == pytest.approx(no_tip["lambda_plus_per_m"],
-                                                              rel=1e-12), res.name
+        h_sides = res.force_law.h0_kg_m - result.tip.law.h_tip_kg_m(it.slope)
+        assert res.lambda_model_no_tip_per_m == pytest.approx(
+            lambda_roots(h_sides, it.mass_kg, no_tip["gamma_per_m2"])[0], rel=1e-12), res.name
         assert res.lambda_model_no_tip_per_m < res.lambda_model_per_m, res.name
+    # a nose without a tip: the same model either way
+    smooth = [r for r in result.groups if not r.group.intruder.has_tip]
+    assert smooth and all(r.lambda_model_no_tip_per_m == r.lambda_model_per_m for r in smooth)
 
 
 def test_tip_law_with_few_groups_fixes_b():

@@ -170,8 +170,9 @@ class GroupResult:
         was not measured).
     lambda_model_per_m, lambda_model_no_tip_per_m : float
         lambda+ from the measured h0 (the model's h0 if not measured) and the model's
-        Gamma; and without the tip's collisions, from the sides' drag B0 I and the
-        model's Gamma without tip (``photoimpact model --no-tip`` with the measured B0).
+        Gamma; and without the tip's collisions, from that h0 less the model's tip drag
+        (the measured tip law's) and the model's Gamma without tip (for a nose without a
+        tip the two are the same).
     gamma_for_rotation : float or None
         Gamma [1/m^2] of the rotation fits' error estimate (the model's with the
         measured constants; None: implied by each trajectory's first fit).
@@ -695,9 +696,11 @@ def fit_runs(runs: list[Run], params: FitParams = FitParams()) -> FitResult:
             gamma = res.model["gamma_per_m2"]
             h_for_lambda = h0_meas if math.isfinite(h0_meas) else res.model["h0_model_kg_m"]
             res.lambda_model_per_m = lambda_roots(h_for_lambda, g.mass_kg, gamma)[0]
-            # without the tip's collisions the drag loses the tip's part too: the sides'
-            # B0 I, as `photoimpact model --no-tip` and the figures' no-tip curves take it
-            res.lambda_model_no_tip_per_m = lambda_roots(b0.value * res.model["I_m"], g.mass_kg,
+            # without the tip's collisions the drag loses the tip's part too (the model's
+            # tip drag, h0 model - B0 I: none for a nose without a tip), as in the figures'
+            # no-tip curves and `photoimpact model --no-tip`
+            h_tip_model = res.model["h0_model_kg_m"] - b0.value * res.model["I_m"]
+            res.lambda_model_no_tip_per_m = lambda_roots(h_for_lambda - h_tip_model, g.mass_kg,
                                                          res.model["gamma_no_tip_per_m2"])[0]
         res.gamma_for_rotation = gamma
         for run in g.runs:
