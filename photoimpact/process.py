@@ -50,7 +50,11 @@ whole frames (``tests/test_process.py::test_windows_of_rows_change_nothing``).
 ``run.json``
 ------------
 The keys SPEC.md requires (``frames``, ``impact_frame``, ``v0_m_s``, ``t_stop_s``,
-``z_stop_m``, ``stages``, ``timings_s``, ``scene``, ``version``) and, for the
+``z_stop_m``, ``stages``, ``timings_s``, ``scene``, ``version``; ``timings_s`` times the
+work as it is done, which is not one stage each: ``read`` the stack's opening,
+``background`` the static scene and illumination, which the pose needs whether or not
+the ``flatten`` stage runs, then ``pose``, ``kinematics``, ``forces`` and ``clusters``,
+the seconds of stages run side by side each counted) and, for the
 record: ``frames_path``, ``fps``, ``m_per_px``, ``regions`` (the G2 regions
 placed), ``cutoff_hz`` and ``pose_noise_m`` (the derivatives' low-pass, chosen
 on z and used for x, z and theta alike: ``cutoff_hz`` is its cutoff where the
