@@ -670,6 +670,13 @@ def _tiff_stack(path: Path, tif, log: _TiffLog) -> FrameStack:
     native = dtype.itemsize == 1 or tif.byteorder == ("<" if sys.byteorder == "little" else ">")
     frame_bytes = frame_shape[0] * frame_shape[1] * dtype.itemsize
     offset = series.dataoffset
+    page_list = None
+    if n_frames == 1 and _one_series_per_page(tif, series):
+        # frames written one page at a time (tifffile's TiffWriter.write in a loop, or
+        # imwrite(..., append=True)): each page is a series of its own, and the pages
+        # together are the stack
+        page_list = tif.pages
+        n_frames, offset = len(page_list), None
     if offset is not None and native and page0.is_final:
         # uncompressed contiguous series (tifffile, ImageJ): map it whole
         if offset + n_frames * frame_bytes > size:
@@ -691,7 +698,7 @@ def _tiff_stack(path: Path, tif, log: _TiffLog) -> FrameStack:
         stack._set_full_scale(_tiff_bits(page0))
         return stack
     try:
-        pages = list(series.pages)
+        pages = list(series.pages if page_list is None else page_list)
     except Exception as exc:
         raise InputError(f"{path}: corrupt TIFF ({_short(exc)})") from None
     if log.messages:
@@ -719,6 +726,18 @@ def _tiff_stack(path: Path, tif, log: _TiffLog) -> FrameStack:
         stack = _TiffPageStack(path, tif, pages, frame_shape, dtype)
     stack._set_full_scale(_tiff_bits(page0))
     return stack
+
+
+def _one_series_per_page(tif, first) -> bool:
+    """True when a TIFF's pages are each a series of one 2-D frame, all alike in shape
+    and type (a stack written page by page), rather than one series of frames."""
+    try:
+        if len(tif.pages) < 2:
+            return False
+        return all(len(s.pages) == 1 and s.shape == first.shape and s.dtype == first.dtype
+                   for s in tif.series) and len(tif.series) == len(tif.pages)
+    except Exception:       # a corrupt directory: left to the checks that name it
+        return False
 
 
 def _tiff_bits(page) -> int | None:

@@ -80,6 +80,27 @@ def test_tiff_written_page_by_page_maps_each_page(tmp_path):
         assert maps_file(stack[4])
 
 
+@pytest.mark.parametrize("how", ["writer loop", "append"])
+def test_tiff_with_one_series_per_page_is_one_stack(tmp_path, how):
+    """Frames written one at a time with tifffile's defaults (each page its own shaped
+    series, as a lab's acquisition loop writes them) are one stack of all the pages."""
+    data = make_frames(np.uint16)
+    path = tmp_path / "loop.tif"
+    if how == "writer loop":
+        with tifffile.TiffWriter(path) as tw:
+            for f in data:
+                tw.write(f)
+    else:
+        for f in data:
+            tifffile.imwrite(path, f, append=True)
+    with tifffile.TiffFile(path) as tif:
+        assert len(tif.series) == len(data)         # what makes it a case of its own
+    with open_frames(path) as stack:
+        assert len(stack) == len(data)
+        np.testing.assert_array_equal(stack[:], data)
+        np.testing.assert_array_equal(stack[[5, 0, 5]], data[[5, 0, 5]])
+
+
 def test_imagej_tiff_is_memory_mapped(tmp_path):
     data = make_frames(np.uint16)
     path = tmp_path / "ij.tif"
