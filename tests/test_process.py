@@ -75,6 +75,28 @@ def test_reports_follow_spec(triangle_run):
     assert run["no_pose_frames"] == [] and traj.z_m.notna().all()
 
 
+def test_float_frames_at_unit_full_scale_give_the_same_run(stacks, triangle_run, tmp_path):
+    """float32 frames scaled to a full scale of 1.0 (SPEC.md) are the same recording: the
+    pose fit's least noise follows the frames' type (its floor in counts, 0.29, once kept
+    every edge of 0-1 frames below its contrast threshold: no intruder found)."""
+    src = stacks["triangle"]
+    frames = tifffile.imread(src / "frames.tif")
+    stack = tmp_path / "float"
+    stack.mkdir()
+    tifffile.imwrite(stack / "frames.tif", (frames / 4095.0).astype(np.float32))
+    for name in ("scene.toml", "calibration.toml"):
+        shutil.copy(src / name, stack / name)
+    out = tmp_path / "out"
+    assert _process(stack, out) == 0
+    traj = pd.read_csv(out / "trajectory.csv")
+    ref, ref_run, _ = triangle_run
+    run = json.loads((out / "run.json").read_text())
+    assert run["v0_m_s"] == pytest.approx(ref_run["v0_m_s"], rel=1e-3)
+    for col, tol in (("z_m", 0.02 * M_PER_PX), ("theta_rad", 2e-4), ("F_z_N", 0.05)):
+        d = (traj[col] - ref[col]).to_numpy()
+        assert np.sqrt(np.nanmean(d ** 2)) < tol, col
+
+
 def test_frames_without_a_pose_are_listed(stacks, tmp_path):
     """Frames in which no intruder shows (here three blanked ones) have empty columns,
     and run.json lists them (``no_pose_frames``) with a warning that counts them."""

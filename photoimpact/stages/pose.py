@@ -173,6 +173,17 @@ EDGE_TEMPLATE_INFO = 0.41
 #: saturated frame) the measured noise is 0, and the weights divided by it would not be
 #: finite.
 QUANTIZATION_NOISE_DN = 1.0 / math.sqrt(12.0)
+#: The same for float frames, which SPEC.md scales to a full scale of 1.0: the rounding
+#: error of a 16-bit camera's counts at that scale (frames in counts carry noise far
+#: above it, so it is the floor only of noiseless frames).
+QUANTIZATION_NOISE_FLOAT = QUANTIZATION_NOISE_DN / 65535.0
+
+
+def quantization_noise(dtype) -> float:
+    """Least image noise the pose fit weighs a profile with, for frames of ``dtype``
+    (:data:`QUANTIZATION_NOISE_DN` for integer counts, :data:`QUANTIZATION_NOISE_FLOAT`
+    for float frames)."""
+    return QUANTIZATION_NOISE_DN if np.dtype(dtype).kind in "ui" else QUANTIZATION_NOISE_FLOAT
 #: The static scene is trusted outside a probe's edge when it matches the frame there
 #: within this fraction of the edge contrast plus ``STATIC_MATCH_SIGMAS`` noise.
 STATIC_MATCH_FRACTION = 0.15
@@ -770,7 +781,7 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
                  lever, half_width, area, polarity, surface_row, has_surface, black_level,
                  tmpl, dtmpl, min_contrast_sigmas, min_probes, min_inlier_fraction,
                  out_delta, out_sigma, out_free, out_sens, out_rms, out_nin, out_nvis, out_ok,
-                 out_probe, carry, out_carry):
+                 out_probe, carry, out_carry, quant_noise):
     """One sampling of each frame at its trial pose and the robust solve; see
     :meth:`_Fitter.step` for the method. Entry ``b`` is frame ``frames[frame_idx[b]]``
     at ``pose[b]``; the parameters flagged in ``hold[b]`` (``HOLD_THETA``,
@@ -862,8 +873,9 @@ def _step_kernel(frames, frame_idx, static, has_static, pose, prior, has_prior, 
         noise = 1.4826 / math.sqrt(2.0) * _median_of(scratch, m)
         if not np.isfinite(noise):
             noise = np.inf
-        # (at least the quantisation's: identical integer samples are no noiseless image)
-        noise = max(noise, QUANTIZATION_NOISE_DN)
+        # (at least the quantisation's: identical integer samples are no noiseless image;
+        # quantization_noise(dtype))
+        noise = max(noise, quant_noise)
         # --- edge offsets
         m = 0
         for i in range(n):
@@ -1439,7 +1451,7 @@ class _Fitter:
                      float(self.p["min_inlier_fraction"]),
                      delta, sigma, free, sens, rms, n_in, n_vis, ok,
                      np.zeros((0, 0, 3)) if probe_out is None else probe_out,
-                     bool(carry), out_carry)
+                     bool(carry), out_carry, quantization_noise(frames.dtype))
         return _Step(delta=delta + out_carry, sigma=sigma, rms=rms, n_inliers=n_in,
                      n_inframe=n_vis, ok=ok, free_sigma=free, sens=sens, held=hold.copy(),
                      carry=out_carry)
