@@ -98,6 +98,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .outputs import write_atomic
 
 #: Scene of the benchmark stacks: the paper's s = 1.5 triangle on its camera.
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "pipelines" / "triangle_s1.5.toml"
@@ -913,14 +914,16 @@ def row_record(row: Row) -> dict:
 
 def write_csv(path: Path, rows: list[Row]) -> None:
     """The table as CSV (temporary file, then rename)."""
-    fd, tmp = tempfile.mkstemp(prefix=".bench.csv.", dir=path.parent)
-    with os.fdopen(fd, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
-        w.writeheader()
-        for r in rows:
-            rec = row_record(r)
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rec.items()})
-    os.replace(tmp, path)
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
+            w.writeheader()
+            for r in rows:
+                rec = row_record(r)
+                w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v)
+                            for k, v in rec.items()})
+
+    write_atomic(path, write)
 
 
 def plot(path: Path, rows: list[Row], floor: Floor | None, time_tol: float = 0.0) -> None:
@@ -997,11 +1000,10 @@ def plot(path: Path, rows: list[Row], floor: Floor | None, time_tol: float = 0.0
     ax.set_title(f"the settings within {100 * PLOT_ZOOM_FRACTION:.0f} % of the default's "
                  "combined error, against the times the front compares", fontsize=9)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=".bench.png.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=120))
+    finally:
+        plt.close(fig)
 
 
 def format_table(rows: list[Row], floor: Floor | None) -> str:

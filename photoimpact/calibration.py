@@ -47,8 +47,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +55,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import InputError
+from .outputs import write_atomic
 from .scene import Photoelastic, dumps_tables, load_calibration, load_scene
 from .stages.g2 import CLIP_NEGATIVE, fit_noise_model, g2_floor_map, g2_image
 
@@ -712,22 +711,12 @@ def write_calibration(out: Path, photo, report, scene) -> None:
     header += ["# " + line.strip() for line in report.summary().splitlines()]
     text = "\n".join(header) + "\n\n" + dumps_tables({"photoelastic": table})
     out = Path(out)
-    folder = out.parent if str(out.parent) else Path(".")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=folder)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+
+    def write(tmp: Path) -> None:
+        tmp.write_text(text)
         load_calibration(tmp, scene)           # reads back as process will
-        os.replace(tmp, out)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+    write_atomic(out, write)
 
 
 def calibrate_files(frames_path, forces_csv, scene_path, out_path, *, log=print):

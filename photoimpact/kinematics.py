@@ -332,6 +332,20 @@ def default_cutoff_hz(fps, noise, accel_scale, *,
     return float(min(max(fc, lo), hi))
 
 
+def cutoff_problem(cutoff_hz: float, fps: float) -> str | None:
+    """Why ``cutoff_hz`` cannot be a low-pass cutoff at ``fps`` frames/s (None if it can).
+
+    A cutoff must lie below half the frame rate (Nyquist) and at or above
+    :data:`MIN_CUTOFF_FRACTION` of it, where the filter's design is still well
+    conditioned.
+    """
+    lo, hi = MIN_CUTOFF_FRACTION * fps, 0.5 * fps
+    if not (math.isfinite(cutoff_hz) and lo <= cutoff_hz < hi):
+        return (f"must be at least {lo:g} Hz and below half the frame rate, {hi:g} Hz, at "
+                f"{fps:g} frames/s; got {cutoff_hz:g}")
+    return None
+
+
 def _end_fit(y: np.ndarray, a: int, b: int, n_fit: int, at_start: bool):
     """Local polynomial at one free end of the piece ``y[a:b]``.
 

@@ -86,7 +86,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import threading
 import time
 import warnings
@@ -101,6 +100,7 @@ from .errors import InputError
 from .frames import FrameStack, open_frames
 from .geometry import IntruderGeometry
 from .kinematics import differentiate
+from .outputs import AtomicWriter
 from .parallel import (LOCAL_BACKENDS, blas_threads, default_workers, map_local, pool_running,
                        start_pool)
 from .plan import KINEMATICS_COLUMNS, POSE_COLUMNS, Plan, make_plan
@@ -1445,34 +1445,25 @@ def csv_text(table: dict) -> str:
 
 
 def _write_outputs(out_dir: Path, table: dict, run: dict) -> None:
-    """Write both reports into ``out_dir`` atomically (temporary files, then rename)."""
+    """Write both reports into ``out_dir`` together (:class:`photoimpact.outputs.AtomicWriter`:
+    temporary files, then both renamed, or neither; a folder it had to create is removed
+    again when they cannot be written)."""
     created = not out_dir.exists()
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{out_dir}: cannot create the output folder ({exc.strerror})") from None
-    tmp = []
-    try:
-        for name in ("trajectory.csv", "run.json"):
-            fd, path = tempfile.mkstemp(prefix=f".{name}.", dir=out_dir)
-            os.close(fd)
-            tmp.append((path, out_dir / name))
-        with open(tmp[0][0], "w") as fh:
-            fh.writelines(csv_blocks(table))
-        with open(tmp[1][0], "w") as fh:
-            json.dump(_finite_or_null(run), fh, indent=2, allow_nan=False)
-            fh.write("\n")
-        for src, dst in tmp:
-            os.replace(src, dst)
-    except OSError as exc:
-        for src, _ in tmp:
-            if os.path.exists(src):
-                os.unlink(src)
+        with AtomicWriter(out_dir) as writer:
+            with open(writer.path_for("trajectory.csv"), "w") as fh:
+                fh.writelines(csv_blocks(table))
+            with open(writer.path_for("run.json"), "w") as fh:
+                json.dump(_finite_or_null(run), fh, indent=2, allow_nan=False)
+                fh.write("\n")
+    except (OSError, InputError) as exc:
         if created:
             try:
                 out_dir.rmdir()
             except OSError:
                 pass
+        if isinstance(exc, InputError):
+            raise
         raise InputError(f"{out_dir}: cannot write the reports ({exc.strerror or exc})") from None
 
 

@@ -19,12 +19,12 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
+from .outputs import write_atomic
 from .parallel import JobResult, report_failures, run_jobs
 from .recipe import Recipe, Trajectory, load_recipe
 from .scene import dumps_scene
@@ -369,12 +369,7 @@ def write_report(out: Path, recipe: Recipe, fit_dir: Path, report, elapsed_s: fl
     if report.problems:
         lines += ["", "## Runs left out", ""] + [f"- {p}" for p in report.problems]
     text = "\n".join(lines) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=".report.md.", dir=out)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    path = out / "report.md"
-    os.replace(tmp, path)
-    return path
+    return write_atomic(out / "report.md", lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 @dataclass

@@ -115,6 +115,10 @@ def test_calibrate_command_writes_a_readable_calibration(calibration_set, tmp_pa
     assert pe.newton_per_g2 > 0 and len(pe.curve_g2) >= 6 and pe.patch_px == pytest.approx(10.4)
     assert pe.g2_range == (pe.curve_g2[0], pe.curve_g2[-1])
     assert [p.name for p in tmp_path.iterdir()] == ["cal.toml"]       # no temporary left
+    import os
+    import stat
+    from photoimpact.outputs import UMASK
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o666 & ~UMASK       # lab-mates read it
     # the same through the library call the study uses, silently
     photo, rep = calibrate_files(d / "calibration.tif", d / "calibration.csv",
                                  d / "scene.toml", tmp_path / "again.toml", log=None)

@@ -191,6 +191,23 @@ def test_command_line(tmp_path, capsys):
     assert not (tmp_path / "none" / "summary.csv").exists()
     code = main(["fit", str(dirs[0]), "--out", str(tmp_path / "o2"), "--min-n", "1"])
     assert code == 2 and "--min-n" in capsys.readouterr().err
+    code = main(["fit", str(dirs[0]), "--out", str(tmp_path / "o2"), "--lowpass-hz", "1e-6"])
+    assert code == 2 and "--lowpass-hz" in capsys.readouterr().err
+    # an output folder that is a file, or a report whose place a folder holds: one line,
+    # and no report of the set replaced (they used to end in a traceback, the second
+    # after two of the five files were renamed)
+    (tmp_path / "afile").write_text("x")
+    code = main(["fit", *map(str, dirs), "--out", str(tmp_path / "afile"), "--no-figures"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "afile" in err[0]
+    (tmp_path / "out" / "summary.csv").unlink()
+    (tmp_path / "out" / "summary.csv").mkdir()
+    before = (tmp_path / "out" / "forcelaw.csv").stat().st_mtime_ns
+    code = main(["fit", *map(str, dirs), "--out", str(tmp_path / "out"), "--no-figures"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "summary.csv" in err[0]
+    assert (tmp_path / "out" / "forcelaw.csv").stat().st_mtime_ns == before
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]
 
 
 def test_kinematic_cross_check(study):

@@ -330,6 +330,36 @@ def test_truncated_tiff(stacks, tmp_path, capsys):
          where="truncated.tif")
 
 
+def test_reports_are_readable_by_others_and_never_half_a_pair(triangle_run, stacks, tmp_path,
+                                                              capsys):
+    """trajectory.csv and run.json get the user's usual mode (they were 0600), and when one
+    of them cannot be written (a folder in its place) neither is replaced."""
+    import stat
+    from photoimpact.outputs import UMASK
+    s = stacks["triangle"]
+    out = tmp_path / "o"
+    assert _process(s, out, "--only", "kinematics") == 0
+    for name in ("trajectory.csv", "run.json"):
+        assert stat.S_IMODE(os.stat(out / name).st_mode) == 0o666 & ~UMASK
+    before = (out / "trajectory.csv").read_bytes()
+    (out / "run.json").unlink()
+    (out / "run.json").mkdir()
+    code = main(_args(s / "frames.tif", s / "scene.toml", out) + ["--only", "pose"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "run.json" in err[0] and "folder" in err[0]
+    assert (out / "trajectory.csv").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == ["run.json", "trajectory.csv"]
+
+
+@pytest.mark.parametrize("cutoff", ["2e9", "1e-9", "inf"])
+def test_cutoff_outside_what_the_frame_rate_allows(stacks, tmp_path, capsys, cutoff):
+    """At or above half the frame rate, or too low for a well-conditioned design: one
+    line naming the option and the scene (it used to end in a traceback)."""
+    s = stacks["triangle"]
+    _bad(capsys, _args(s / "frames.tif", s / "scene.toml", tmp_path / "o") +
+         ["--cutoff-hz", cutoff], tmp_path / "o", where="--cutoff-hz")
+
+
 def test_folder_of_frames_of_different_sizes(stacks, tmp_path, capsys):
     folder = tmp_path / "frames"
     folder.mkdir()

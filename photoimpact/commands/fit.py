@@ -92,8 +92,9 @@ def _check(args) -> None:
         raise InputError(f"--bin-width-m: must be > 0, got {args.bin_width_m:g}")
     if args.min_n < 2:
         raise InputError(f"--min-n: must be >= 2, got {args.min_n}")
-    if not args.lowpass_hz > 0:
-        raise InputError(f"--lowpass-hz: must be > 0, got {args.lowpass_hz:g}")
+    if not args.lowpass_hz >= pd_.MIN_FORCE_LOWPASS_HZ:
+        raise InputError(f"--lowpass-hz: must be at least {pd_.MIN_FORCE_LOWPASS_HZ:g} Hz, got "
+                         f"{args.lowpass_hz:g}")
     if args.min_points < 3:
         raise InputError(f"--min-points: must be >= 3, got {args.min_points}")
     if not args.rotation_start_grains >= 0:

@@ -177,7 +177,12 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise InputError(f"--{name}: must be >= 1, got {value}")
     # validate scene and calibration once, before any work
-    load_scene_with_calibration(args.scene, args.calibration)
+    scene = load_scene_with_calibration(args.scene, args.calibration)
+    if args.cutoff_hz is not None:
+        from ..kinematics import cutoff_problem
+        problem = cutoff_problem(args.cutoff_hz, scene.camera.fps)
+        if problem:
+            raise InputError(f"--cutoff-hz: {problem} ({args.scene})")
     common = dict(scene_path=args.scene, calibration=args.calibration,
                   only=frozenset(only) if only else None, cutoff_hz=args.cutoff_hz,
                   chunk_frames=args.chunk_frames, segments=args.segments)

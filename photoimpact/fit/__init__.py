@@ -36,7 +36,8 @@ from .compare import (FORCELAW_COLUMNS, ROTATION_COLUMNS, SUMMARY_COLUMNS, B0Fit
                       FitResult, GroupResult, TipFit, fit_b0, fit_h0_decomposition, fit_runs,
                       fit_tip_law, forcelaw_rows, model_fit_json, rotation_rows, summary_rows)
 from .forcelaw import ForceLaw, TrajectorySamples, fit_force_law, linear_fit
-from .io import AtomicWriter, Group, Run, group_runs, load_runs, read_run
+from ..outputs import AtomicWriter
+from .io import Group, Run, group_runs, load_runs, read_run
 from .photodrag import PhotoDragRun, photo_drag_group, photo_drag_run
 from .rotation import RotationFit, RotationParams, fit_rotation, lambda_error
 

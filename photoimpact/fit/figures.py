@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from ..geometry import IntruderGeometry  # noqa: E402
 from ..model import ModelParameters, lambda_roots, predict  # noqa: E402
 from ..scene import Intruder  # noqa: E402
-from .io import AtomicWriter  # noqa: E402
+from ..outputs import AtomicWriter  # noqa: E402
 
 #: Points of the model curves against s.
 MODEL_CURVE_POINTS = 25

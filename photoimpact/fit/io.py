@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -330,59 +328,3 @@ def group_runs(runs: list[Run]) -> list[Group]:
                             geometry=IntruderGeometry(intruder), runs=members))
     return groups
 
-
-# ---------------------------------------------------------------------------
-# atomic writing
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _current_umask()
-
-
-class AtomicWriter:
-    """Write several output files so that none is left half-written.
-
-    Every file is first written to a temporary file in the output folder;
-    :meth:`commit` renames them all into place (``os.replace``). On error,
-    :meth:`abort` removes the temporary files.
-    """
-
-    def __init__(self, out_dir: str | Path):
-        self.out_dir = Path(out_dir)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self._pending: list[tuple[Path, Path]] = []
-
-    def path_for(self, name: str) -> Path:
-        """A fresh temporary path in the output folder for the final file ``name``."""
-        suffix = Path(name).suffix
-        fd, tmp = tempfile.mkstemp(prefix=f".{Path(name).stem}.", suffix=f".tmp{suffix}",
-                                   dir=self.out_dir)
-        os.close(fd)
-        tmp = Path(tmp)
-        os.chmod(tmp, 0o666 & ~_UMASK)      # mkstemp makes 0600; outputs get the usual mode
-        self._pending.append((tmp, self.out_dir / name))
-        return tmp
-
-    def write_text(self, name: str, text: str) -> None:
-        tmp = self.path_for(name)
-        tmp.write_text(text, encoding="utf-8")
-
-    def commit(self) -> list[Path]:
-        done = []
-        for tmp, final in self._pending:
-            os.replace(tmp, final)
-            done.append(final)
-        self._pending = []
-        return done
-
-    def abort(self) -> None:
-        for tmp, _ in self._pending:
-            try:
-                tmp.unlink()
-            except FileNotFoundError:
-                pass
-        self._pending = []

@@ -45,6 +45,10 @@ PAPER_PHOTO_MIN_SPEED_M_S = 2.5
 #: with v^2 (a trajectory lasts 30-100 ms) and removes the grain-scale fluctuations
 #: (collision times d / v ~ 1-2 ms and faster); a zero-phase filter has no lag.
 DEFAULT_FORCE_LOWPASS_HZ = 500.0
+#: Lowest cut-off accepted [Hz]: below it a trajectory of 30-100 ms holds less than a
+#: tenth of a period (no fit window of two periods fits in it), and at 1e-6 Hz the
+#: filter's design is singular.
+MIN_FORCE_LOWPASS_HZ = 1.0
 #: Butterworth order of the low-pass filter.
 FORCE_LOWPASS_ORDER = 4
 #: Fewest samples in a trajectory's fit window.

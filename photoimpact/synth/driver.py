@@ -36,6 +36,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
+from ..outputs import usual_mode
 from ..geometry import IntruderGeometry, rotation_matrix
 from ..model import ModelParameters, predict, shape_factor_exact
 from ..scene import Bed, Camera, Scene, dumps_scene
@@ -274,11 +275,9 @@ def _move_into_place(tmp: Path, out_dir: Path) -> None:
     Temporary files are private (mode 0600/0700); the results get the usual
     permissions of new files under the user's umask.
     """
-    umask = os.umask(0)
-    os.umask(umask)
     for item in tmp.iterdir():
-        os.chmod(item, 0o666 & ~umask)
-    os.chmod(tmp, 0o777 & ~umask)
+        usual_mode(item)
+    usual_mode(tmp, folder=True)
     if not out_dir.exists():
         os.replace(tmp, out_dir)
         return
