@@ -639,8 +639,11 @@ def read_forces_csv(path: str | Path, n_frames: int) -> np.ndarray:
     """
     path = Path(path)
     try:
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+        # utf-8-sig: a spreadsheet's "CSV UTF-8" starts with a byte-order mark, which would
+        # otherwise be part of the first column's name; spaces after the commas are allowed
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.DictReader(fh, skipinitialspace=True))
+            rows = [{(k or "").strip(): v for k, v in row.items()} for row in rows]
             fields = rows[0].keys() if rows else []
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None

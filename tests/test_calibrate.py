@@ -125,6 +125,18 @@ def test_calibrate_command_writes_a_readable_calibration(calibration_set, tmp_pa
     assert capsys.readouterr().out == "" and photo.curve_g2 == pe.curve_g2
 
 
+def test_loads_csv_as_a_spreadsheet_saves_it(calibration_set, tmp_path):
+    """A byte-order mark ("CSV UTF-8") and spaces after the commas read as the plain file
+    (they were refused: "missing column 'frame'")."""
+    from photoimpact.calibration import read_forces_csv
+    d = calibration_set["dir"]
+    plain = (d / "calibration.csv").read_text()
+    n = len(plain.strip().splitlines()) - 1
+    sheet = tmp_path / "sheet.csv"
+    sheet.write_bytes(b"\xef\xbb\xbf" + plain.replace(",", ", ").encode())
+    np.testing.assert_array_equal(read_forces_csv(sheet, n), read_forces_csv(d / "calibration.csv", n))
+
+
 def _run(args, capsys):
     rc = main(args)
     err = capsys.readouterr().err.strip()

@@ -132,6 +132,16 @@ def test_compressed_tiff_is_decoded_page_by_page(tmp_path, dtype, monkeypatch):
         assert stack[0].dtype == np.dtype(dtype)
 
 
+@pytest.mark.parametrize("compression", ["lzw", "zstd"])
+def test_tiffs_compressed_as_other_programs_write_them(tmp_path, compression):
+    """LZW (PIL, GIMP, Photoshop) and zstd need the imagecodecs package, a dependency."""
+    data = make_frames(np.uint16)
+    path = tmp_path / f"{compression}.tif"
+    tifffile.imwrite(path, data, compression=compression)
+    with open_frames(path) as stack:
+        np.testing.assert_array_equal(stack[:], data)
+
+
 def test_big_endian_tiff_reads_in_native_byte_order(tmp_path):
     data = make_frames(np.uint16)
     path = tmp_path / "be.tif"
