@@ -101,6 +101,13 @@ def _check_keys(src: str, where: str, table: dict, allowed: set) -> None:
             raise InputError(f"{src}: {where}.{key}: unknown key")
 
 
+def _path(src: str, base: Path, key: str, value) -> Path:
+    """A path of the recipe, relative to its folder (one-line error if not a string)."""
+    if not isinstance(value, str) or not value:
+        raise InputError(f"{src}: {key}: must be a path in quotes, got {value!r}")
+    return base / value
+
+
 def _num(src: str, key: str, value, positive: bool = True) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InputError(f"{src}: {key}: must be a finite number, got {value!r}")
@@ -175,7 +182,7 @@ def load_recipe(path: str | Path) -> Recipe:
         _check_keys(src, where, entry, _INTRUDER_KEYS)
         if "scene" not in entry or "v0_m_s" not in entry:
             raise InputError(f"{src}: {where}: needs scene and v0_m_s")
-        scene = load_scene(base / entry["scene"])
+        scene = load_scene(_path(src, base, f"{where}.scene", entry["scene"]))
         if camera_over or "surface_row" in study:
             d = scene.to_dict()
             d["camera"].update(camera_over)
@@ -200,13 +207,14 @@ def load_recipe(path: str | Path) -> Recipe:
         _check_keys(src, where, entry, _STACK_KEYS)
         if "frames" not in entry or "scene" not in entry:
             raise InputError(f"{src}: {where}: needs frames and scene")
-        frames = base / entry["frames"]
+        frames = _path(src, base, f"{where}.frames", entry["frames"])
         if not frames.exists():
             raise InputError(f"{src}: {where}.frames: {frames} does not exist")
-        cal = base / entry["calibration"] if "calibration" in entry else None
+        cal = (_path(src, base, f"{where}.calibration", entry["calibration"])
+               if "calibration" in entry else None)
         if cal is not None and not cal.exists():
             raise InputError(f"{src}: {where}.calibration: {cal} does not exist")
-        scene = load_scene(base / entry["scene"])
+        scene = load_scene(_path(src, base, f"{where}.scene", entry["scene"]))
         trajectories.append(Trajectory(name=f"stack{i}_{frames.parent.name}_{frames.stem}",
                                        scene=scene, frames=frames, calibration=cal))
     if not trajectories:

@@ -30,6 +30,13 @@ STANDARD_GRAVITY_M_S2 = 9.81
 DEFAULT_BRIGHT_THRESHOLD = 0.10
 
 SHAPES = ("triangle", "ellipse")
+#: Longest tail accepted, in intruder widths: the paper's intruders have tails of about
+#: one width; an area given in mm^2 instead of m^2 (10^6 too large) would make one of
+#: kilometres, whose outline alone does not fit in memory.
+MAX_TAIL_WIDTHS = 100.0
+#: Fewest points of a calibration curve with G2 > 0 (the curve is interpolated through
+#: those, :class:`photoimpact.stages.g2.G2ToForce`: it needs two).
+MIN_CURVE_POINTS = 2
 APPEARANCES = ("dark", "bright")
 
 
@@ -311,6 +318,9 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
     if tail <= 0:
         raise SceneError(f"{src}: intruder.area_m2: {area:g} m^2 is too small for the nose "
                          f"(the tail would have length {tail:.4g} m)")
+    if tail > MAX_TAIL_WIDTHS * width:
+        raise SceneError(f"{src}: intruder.area_m2: {area:g} m^2 makes a tail {tail:.4g} m long, "
+                         f"over {MAX_TAIL_WIDTHS:g} widths (an area in mm^2? it is in m^2)")
 
     pe = tables["photoelastic"]
     kwargs: dict[str, Any] = {}
@@ -329,6 +339,10 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
     if len(curve_g2) != len(curve_f):
         raise SceneError(f"{src}: photoelastic.curve_g2: has {len(curve_g2)} values but "
                          f"curve_force_N has {len(curve_f)}")
+    if curve_g2 and sum(g > 0 for g in curve_g2) < MIN_CURVE_POINTS:
+        raise SceneError(f"{src}: photoelastic.curve_g2: a curve needs at least "
+                         f"{MIN_CURVE_POINTS} points with G2 > 0, got "
+                         f"{sum(g > 0 for g in curve_g2)}")
     if curve_g2 and (any(b <= a for a, b in zip(curve_g2, curve_g2[1:]))
                      or any(b <= a for a, b in zip(curve_f, curve_f[1:]))):
         raise SceneError(f"{src}: photoelastic.curve_g2: curve must increase strictly in "

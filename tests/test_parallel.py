@@ -266,3 +266,16 @@ def test_run_json_records_the_workers_and_settings(stacks, tmp_path):
     assert saved["settings"]["segments"] == proc.DEFAULT_SEGMENTS
     assert set(saved["timings_s"]) >= {"background", "pose", "kinematics", "forces",
                                        "clusters"}
+
+
+def test_a_report_that_is_not_ours_is_not_up_to_date(stacks, tmp_path):
+    """A run.json holding something else than a report (a list) makes its stack stale,
+    not the command fail (it ended in an AttributeError traceback)."""
+    from photoimpact.commands.process import StackJob, up_to_date
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "trajectory.csv").write_text("frame\n")
+    (out / "run.json").write_text("[]")
+    job = StackJob(frames=str(stacks[0] / "frames.tif"), out_dir=str(out),
+                   scene_path=str(stacks[0] / "scene.toml"), calibration=None)
+    assert up_to_date(job) is False

@@ -100,6 +100,8 @@ BAD = [
     ("negative surface row", TRIANGLE, "bed", "surface_row", -1.0, "bed.surface_row"),
     ("curve lengths differ", TRIANGLE, "photoelastic", "curve_force_N", [0.0, 1.0],
      "photoelastic.curve_g2"),
+    # an area in mm^2: a tail of 111 km, whose outline exhausted the memory
+    ("area in mm2", TRIANGLE, "intruder", "area_m2", 10700.0, "intruder.area_m2"),
 ]
 
 
@@ -210,3 +212,16 @@ def test_pipeline_scenes_load(repo_root):
         if s.intruder.shape == "triangle":
             assert s.intruder.tip_radius_m == 0.0015, name
             assert name == f"triangle_s{s.intruder.slope:g}.toml"
+
+
+@pytest.mark.parametrize("g2, force", [([5.0], [1.0]), ([0.0, 10.0], [0.0, 1.0]),
+                                       ([-2.0, -1.0], [1.0, 2.0])])
+def test_a_curve_needs_two_points_above_zero(tmp_path, g2, force):
+    """Under two points with G2 > 0 there is no curve to interpolate (such a calibration
+    file used to pass here and end in a traceback in ``process``)."""
+    tables = copy.deepcopy(TRIANGLE)
+    tables["photoelastic"].update(curve_g2=g2, curve_force_N=force)
+    path = _write(tmp_path, tables)
+    with pytest.raises(SceneError) as err:
+        load_scene(path)
+    _check_one_line(err.value, path, "photoelastic.curve_g2")

@@ -121,6 +121,9 @@ def test_rerun_reuses_everything(tiny_study, capsys):
     ("[[intruder]]\nscene = 'missing.toml'\nv0_m_s = [3.0]\n", "missing.toml"),
     ("[[intruder]]\nscene = '{pipes}/circle.toml'\nv0_m_s = [-1.0]\n", "v0_m_s"),
     ("[[stack]]\nframes = 'none.tif'\nscene = '{pipes}/circle.toml'\n", "none.tif"),
+    # paths of the wrong type (they ended in a TypeError traceback)
+    ("[[intruder]]\nscene = ['{pipes}/circle.toml']\nv0_m_s = [3.0]\n", "intruder[0].scene"),
+    ("[[stack]]\nframes = 5\nscene = '{pipes}/circle.toml'\n", "stack[0].frames"),
 ])
 def test_bad_recipes_exit_2_with_one_line(tmp_path, capsys, repo_root, text, where):
     recipe = tmp_path / "bad.toml"

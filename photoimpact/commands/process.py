@@ -135,8 +135,8 @@ def up_to_date(job: StackJob) -> bool:
         run = json.loads(run_json.read_text())
     except (OSError, ValueError):
         return False
-    if run.get("frames_path") != str(Path(job.frames)):
-        return False
+    if not isinstance(run, dict) or run.get("frames_path") != str(Path(job.frames)):
+        return False                # (not a report of ours: redone)
     newest_input = 0.0
     for p in (job.frames, job.scene_path, job.calibration):
         if p:
