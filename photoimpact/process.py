@@ -684,7 +684,8 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         # tilt's and the position's derivatives, whose columns stay empty there, instead
         # of turning the step to the first measured tilt into a spin (a circle's
         # first frames read up to 45 rad/s and 0.77 m/s for none)
-        held = track.theta_held & track.visible
+        held = _unmeasured_tilt(track, fps, info.get("cutoff_hz"))
+        info["tilt_left_out"] = held
         _, vx, _ = differentiate(t_s, np.where(held, np.nan, x_m), fps, info["local_cutoff_hz"],
                                  breaks=breaks, first_break_accel=0.0)
         _, omega, _ = differentiate(t_s, np.where(held, np.nan, track.theta_rad), fps,
@@ -747,9 +748,11 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                     "are empty (run.json: no_pose_frames)")
     n_theta_held = int(np.count_nonzero(track.theta_held & track.visible))
     if n_theta_held:
+        n_out = int(np.count_nonzero(kin_info.get("tilt_left_out", track.theta_held)))
         warn.append(f"{n_theta_held} frames' tilt held, not measured (the outline in view does "
-                    "not fix it): their vx_m_s and omega_rad_s are empty (run.json: "
-                    "theta_held_frames)")
+                    f"not fix it): vx_m_s and omega_rad_s are empty on {n_out} frames, those "
+                    "and the measured stretches between them shorter than the low-pass's "
+                    "period (run.json: theta_held_frames)")
     run = {
         "frames": int(n),
         "impact_frame": float(impact_frame),
@@ -782,6 +785,31 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
         "warnings": warn,
     }
     return df, run
+
+
+def _unmeasured_tilt(track, fps: float, cutoff_hz) -> np.ndarray:
+    """Frames whose tilt is left out of the tilt's and horizontal position's derivatives.
+
+    The frames whose tilt the tracker held, and the measured stretches between held
+    frames (or gaps without a pose) shorter than one period of the low-pass: where a
+    tilt is held on and off (a circle's tail entering the frame) the frames between
+    are at the edge of measurable, and a stretch shorter than the filter's period has
+    no derivative of its own (a 3-frame stretch of a paper-scale circle read 18.7 rad/s
+    for none).
+    """
+    held = track.theta_held & track.visible
+    if not held.any():
+        return held
+    period = fps / cutoff_hz if cutoff_hz and np.isfinite(cutoff_hz) and cutoff_hz > 0 else 0.0
+    out = held.copy()
+    unusable = held | ~track.visible
+    n = len(held)
+    for a, b in frame_ranges(~unusable):
+        next_to_hold = (a > 0 and held[a - 1]) or (b < n and held[b])
+        bounded = (a == 0 or unusable[a - 1]) and (b == n or unusable[b])
+        if next_to_hold and bounded and b < n and b - a < period:
+            out[a:b] = True
+    return out
 
 
 def _background(stack: FrameStack, scene: Scene, frames_idx: np.ndarray, warn: list):

@@ -271,12 +271,16 @@ def test_round_nose_has_no_tip_region(stacks, tmp_path):
     # measured tilt does not read as a spin. Measured on this stack, against the truth:
     # before the impact |omega| 6.43 -> 2.45 rad/s and |vx| 0.106 -> 0.028 m/s at most,
     # over the first 5 ms after it 5.13 -> 0.16 rad/s and 0.085 -> 0.002 m/s
+    # (and so are the measured stretches between held frames shorter than the low-pass's
+    # period, which have no derivative of their own); the warning counts them
+    import re
+    said = [w for w in run["warnings"] if "tilt held" in w]
+    assert len(said) == 1 and said[0].startswith(f"{run['theta_held_frames']} frames")
+    n_out = int(re.search(r"empty on (\d+) frames", said[0]).group(1))
+    assert run["theta_held_frames"] <= n_out < 0.2 * len(traj)
     tracked = np.isfinite(traj.theta_rad)
-    # (a measured frame stranded between held ones is too short a piece to differentiate)
     for col in ("omega_rad_s", "vx_m_s"):
-        blank = int((tracked & traj[col].isna()).sum())
-        assert run["theta_held_frames"] <= blank <= run["theta_held_frames"] + 2, col
-    assert any("tilt held" in w for w in run["warnings"])
+        assert int((tracked & traj[col].isna()).sum()) == n_out, col
     truth = pd.read_csv(stacks["circle"] / "truth.csv")
     for window, omega_max, vx_max in (((-1.0, 0.0), 4.0, 0.05), ((0.0, 0.005), 1.0, 0.01)):
         m = (traj.t_s >= window[0]) & (traj.t_s < window[1]) & traj.omega_rad_s.notna()
