@@ -187,8 +187,10 @@ def load_recipe(path: str | Path) -> Recipe:
             d = scene.to_dict()
             d["camera"].update(camera_over)
             if "surface_row" in study:
-                d["bed"]["surface_row"] = _num(src, "study.surface_row", study["surface_row"],
-                                               positive=False)
+                row = _num(src, "study.surface_row", study["surface_row"], positive=False)
+                if row < 0:
+                    raise InputError(f"{src}: study.surface_row: must be >= 0, got {row:g}")
+                d["bed"]["surface_row"] = row
             scene = scene_from_dict(d, source=scene.source)
         speeds = entry["v0_m_s"]
         speeds = speeds if isinstance(speeds, list) else [speeds]

@@ -21,10 +21,11 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 from pathlib import Path
 
 from .errors import InputError
-from .outputs import write_atomic
+from .outputs import make_folder, write_atomic
 from .parallel import JobResult, report_failures, run_jobs
 from .recipe import Recipe, Trajectory, load_recipe
 from .scene import dumps_scene
@@ -159,9 +160,16 @@ def _stage_progress(say, what: str, total: int):
     return progress
 
 
+class StudyOutcome(NamedTuple):
+    """What :func:`run_study` wrote: the report, and how many trajectories failed."""
+
+    report: Path
+    n_failed: int
+
+
 def run_study(recipe_path: str | os.PathLike, out_dir: str | os.PathLike, *,
               workers: int | None = None, scheduler: str | None = None,
-              quiet: bool = False) -> Path:
+              quiet: bool = False) -> StudyOutcome:
     """Run a study recipe end to end and write ``OUT/report.md``.
 
     Parameters
@@ -179,16 +187,13 @@ def run_study(recipe_path: str | os.PathLike, out_dir: str | os.PathLike, *,
 
     Returns
     -------
-    Path
-        The report.
+    StudyOutcome
+        The report, and the number of trajectories that failed (each reported, the
+        others fitted).
     """
     say = _say(quiet)
     recipe = load_recipe(recipe_path)
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"{out}: cannot create the study folder ({exc.strerror})") from None
+    out = make_folder(out_dir, "the study folder")
     workers = workers if workers is not None else recipe.workers
     t_start = time.perf_counter()
 
@@ -247,10 +252,11 @@ def run_study(recipe_path: str | os.PathLike, out_dir: str | os.PathLike, *,
     for p in report.problems:
         print(f"warning: fit: {p}", file=sys.stderr)
     # 4. report
+    n_failed = len(recipe.trajectories) - len(run_dirs)
     path = write_report(out, recipe, fit_dir, report, time.perf_counter() - t_start,
-                        n_failed=len(recipe.trajectories) - len(run_dirs))
+                        n_failed=n_failed)
     say(f"wrote {path}")
-    return path
+    return StudyOutcome(path, n_failed)
 
 
 def _read_csv(path: Path) -> list[dict]:

@@ -124,6 +124,9 @@ def test_rerun_reuses_everything(tiny_study, capsys):
     # paths of the wrong type (they ended in a TypeError traceback)
     ("[[intruder]]\nscene = ['{pipes}/circle.toml']\nv0_m_s = [3.0]\n", "intruder[0].scene"),
     ("[[stack]]\nframes = 5\nscene = '{pipes}/circle.toml'\n", "stack[0].frames"),
+    # named in the recipe, not in the scene it was applied to
+    ("[study]\nsurface_row = -5.0\n[[intruder]]\nscene = '{pipes}/circle.toml'\nv0_m_s = [3.0]\n",
+     "bad.toml: study.surface_row"),
 ])
 def test_bad_recipes_exit_2_with_one_line(tmp_path, capsys, repo_root, text, where):
     recipe = tmp_path / "bad.toml"
@@ -242,3 +245,21 @@ def test_a_stack_that_fails_to_render_is_reported_and_not_processed(monkeypatch,
     assert processed == []
     (res,) = run_jobs(study.stack_job, [study.StackJob(None, proc)], workers=1)
     assert res.ok and processed == [proc]                  # nothing to render: processed
+
+
+def test_a_failing_stack_among_good_ones_exits_2_with_the_report(tmp_path, capsys, repo_root):
+    """As ``process`` of many stacks: the others are processed and fitted, the report
+    written, the failing stack named, and the status says that one failed (it was 0)."""
+    sample = repo_root / "sample_data"
+    broken = tmp_path / "broken.tif"
+    broken.write_bytes(b"II*\x00 not really a tiff")
+    recipe = tmp_path / "mixed.toml"
+    recipe.write_text(
+        f"[[stack]]\nframes = '{(sample / 'frames.tif').as_posix()}'\n"
+        f"scene = '{(sample / 'scene.toml').as_posix()}'\n"
+        f"[[stack]]\nframes = '{broken.as_posix()}'\nscene = '{(sample / 'scene.toml').as_posix()}'\n")
+    assert main(["study", str(recipe), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "broken.tif" in err
+    report = (tmp_path / "o" / "report.md").read_text()
+    assert "2 trajectories (1 failed)" in report

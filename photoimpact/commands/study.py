@@ -31,8 +31,9 @@ def run(args: argparse.Namespace) -> int:
     from ..study import run_study
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers: must be >= 1, got {args.workers}")
-    path = run_study(args.recipe, args.out, workers=args.workers, scheduler=args.scheduler,
-                     quiet=args.quiet)
+    outcome = run_study(args.recipe, args.out, workers=args.workers, scheduler=args.scheduler,
+                        quiet=args.quiet)
     if not args.quiet:
-        print(path.read_text())
-    return 0
+        print(outcome.report.read_text())
+    # as `process` of many stacks: the report holds the others, the status says some failed
+    return 2 if outcome.n_failed else 0
