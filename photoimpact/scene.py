@@ -34,6 +34,9 @@ SHAPES = ("triangle", "ellipse")
 #: one width; an area given in mm^2 instead of m^2 (10^6 too large) would make one of
 #: kilometres, whose outline alone does not fit in memory.
 MAX_TAIL_WIDTHS = 100.0
+#: Highest frame rate accepted [frames/s]: the fastest cameras record ~10^7 frames/s; far
+#: above (10^300) the kinematics' time steps underflow.
+MAX_FPS = 1.0e8
 #: Fewest points of a calibration curve with G2 > 0 (the curve is interpolated through
 #: those, :class:`photoimpact.stages.g2.G2ToForce`: it needs two).
 MIN_CURVE_POINTS = 2
@@ -259,6 +262,8 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
             raise SceneError(f"{src}: camera.{key}: missing key")
     camera = Camera(fps=_positive(src, "camera.fps", cam["fps"]),
                     m_per_px=_positive(src, "camera.m_per_px", cam["m_per_px"]))
+    if camera.fps > MAX_FPS:
+        raise SceneError(f"{src}: camera.fps: at most {MAX_FPS:g} frames/s, got {camera.fps:g}")
 
     bd = tables["bed"]
     for key in ("surface_row", "grain_diameter_m"):

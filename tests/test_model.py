@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+from pathlib import Path
 from decimal import Decimal, localcontext
 
 import numpy as np
@@ -376,6 +377,11 @@ def test_model_command_summary_and_parameters(repo_root, capsys):
         assert cli.main(args[:3] + bad) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and bad[0] in err
+    # a B0 whose prediction overflows (a round nose's Gamma): one line, not a traceback
+    circle = str(Path(__file__).parents[1] / "pipelines" / "circle.toml")
+    assert cli.main(["model", "--scene", circle, "--b0", "1e308"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--b0" in err
 
 
 @pytest.mark.parametrize("slope", [0.5, 3.0])

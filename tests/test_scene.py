@@ -100,6 +100,7 @@ BAD = [
     ("negative surface row", TRIANGLE, "bed", "surface_row", -1.0, "bed.surface_row"),
     ("curve lengths differ", TRIANGLE, "photoelastic", "curve_force_N", [0.0, 1.0],
      "photoelastic.curve_g2"),
+    ("frame rate beyond any camera", TRIANGLE, "camera", "fps", 1e300, "camera.fps"),
     # an area in mm^2: a tail of 111 km, whose outline exhausted the memory
     ("area in mm2", TRIANGLE, "intruder", "area_m2", 10700.0, "intruder.area_m2"),
 ]

@@ -431,6 +431,7 @@ def test_synth_until_rest_writes_the_truth_of_the_world(tmp_path, repo_root):
 @pytest.mark.parametrize("change,needle", [
     ({"--v0": "0"}, "--v0"),
     ({"--v0": "-2"}, "--v0"),
+    ({"--v0": "1e6"}, "--v0"),
     ({"--scene": "missing.toml"}, "missing.toml"),
     ({"--surface-row": "400"}, "surface_row"),
     ({"--width": "64"}, "wider than the frame"),

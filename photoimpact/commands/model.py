@@ -122,7 +122,11 @@ def run(args: argparse.Namespace) -> int:
         except GeometryError as exc:  # load_scene checks this; keep the one-line contract
             raise InputError(f"{path}: intruder: {exc}") from None
         names.append(scene.intruder.label())
-        rows.append(predict(geom, params))
+        try:
+            rows.append(predict(geom, params))
+        except ValueError as exc:     # e.g. --b0 1e308: h0 and Gamma overflow
+            raise InputError(f"{path}: no finite prediction with --b0 {params.b0_kg_m2:g} "
+                             f"({exc})") from None
     if args.csv:
         sys.stdout.write(format_csv(rows))
     else:

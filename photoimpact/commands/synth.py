@@ -17,6 +17,10 @@ from ..errors import InputError
 from ..scene import load_scene
 
 
+#: Fastest impact the synthetic world renders [m/s]: the paper's impacts are 1-7 m/s,
+#: and far above them (10^6 m/s) the world's integration of the impact has no frames.
+MAX_V0_M_S = 100.0
+
 def _float(text: str) -> float:
     try:
         return float(text)
@@ -65,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--surface-row: must be finite, got {args.surface_row:g}")
     if args.seed < 0:
         raise InputError(f"--seed: must be >= 0, got {args.seed}")
-    if not (math.isfinite(args.v0) and args.v0 > 0):
-        raise InputError(f"--v0: must be a finite speed > 0 m/s, got {args.v0:g}")
+    if not (math.isfinite(args.v0) and 0 < args.v0 <= MAX_V0_M_S):
+        raise InputError(f"--v0: must be a speed > 0 and at most {MAX_V0_M_S:g} m/s, got "
+                         f"{args.v0:g}")
     overrides = {}
     for item in args.world:
         name, sep, value = item.partition("=")
