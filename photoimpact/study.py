@@ -754,7 +754,7 @@ def truth_table(checks: list[TruthCheck]) -> str:
                      f"{pct(c.lambda_measured_per_m, c.lambda_realised_per_m)} | "
                      f"{num(c.lambda_model_per_m, '.2f')} | "
                      f"{num(c.lambda_model_world_per_m, '.2f')} |")
-    lines += ["", f"| group | f(z) bins (n ≥ {F_CHECK_MIN_TRAJECTORIES}, f > {F_CHECK_MIN_N:g} N) | "
+    lines += ["", f"| group | f(z) bins (n ≥ {F_CHECK_MIN_TRAJECTORIES}, true f > {F_CHECK_MIN_N:g} N) | "
               f"within {100 * F_CHECK_REL:g} % | within it or {F_CHECK_SIGMA:g} σ | "
               "error, median | error, largest | same fit on the true kinematics: within "
               f"{100 * F_CHECK_REL:g} % |", "|---|---|---|---|---|---|---|"]
