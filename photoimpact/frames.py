@@ -456,7 +456,11 @@ class _FileStack(FrameStack):
         try:
             if f.suffix.lower() in PNG_SUFFIXES:
                 import cv2
-                data = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+                raw = f.read_bytes()
+                # libpng reports a damaged file on stderr itself, beside our one line: the
+                # chunks' checksums are verified first (read once, decoded from memory)
+                _check_png_chunks(f, raw)
+                data = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
                 if data is None:
                     raise InputError(f"{f}: cannot decode PNG")
             else:
@@ -752,6 +756,24 @@ def _tiff_bits(page) -> int | None:
     if 8 < bps < 16:
         return int(bps)
     return None
+
+
+def _check_png_chunks(f: Path, raw: bytes) -> None:
+    """InputError naming the first chunk of a PNG whose checksum does not match."""
+    if raw[:8] != _PNG_MAGIC:
+        raise InputError(f"{f}: not a PNG file")
+    i = 8
+    while i + 8 <= len(raw):
+        length, ctype = struct.unpack(">I4s", raw[i:i + 8])
+        end = i + 12 + length
+        if end > len(raw):
+            raise InputError(f"{f}: truncated PNG")
+        if zlib.crc32(raw[i + 4:i + 8 + length]) != struct.unpack(">I", raw[end - 4:end])[0]:
+            raise InputError(f"{f}: corrupt PNG ({ctype.decode(errors='replace')} chunk)")
+        if ctype == b"IEND":
+            return
+        i = end
+    raise InputError(f"{f}: truncated PNG")
 
 
 def _png_header(f: Path) -> tuple[tuple[int, int], np.dtype, int | None]:

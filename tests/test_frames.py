@@ -509,3 +509,20 @@ def test_bad_photron_recordings(tmp_path):
     with pytest.raises(InputError) as e:
         open_frames(cih)
     assert "colour" in one_line_error(cih, e)
+
+
+def test_damaged_png_frame_is_one_line_and_libpng_stays_quiet(tmp_path, capfd):
+    """A PNG whose data were damaged (a checksum that does not match) is named in one
+    InputError; libpng, which used to print its own line on stderr, is never reached."""
+    data = make_frames(np.uint16)[:3]
+    for k, f in enumerate(data):
+        cv2.imwrite(str(tmp_path / f"f{k:03d}.png"), f)
+    raw = bytearray((tmp_path / "f002.png").read_bytes())
+    at = raw.index(b"IDAT") + 40
+    raw[at] ^= 0xFF
+    (tmp_path / "f002.png").write_bytes(bytes(raw))
+    with open_frames(tmp_path) as stack:
+        np.testing.assert_array_equal(stack[0], data[0])
+        with pytest.raises(InputError, match=r"f002\.png: corrupt PNG \(IDAT chunk\)"):
+            stack[2]
+    assert capfd.readouterr().err == ""
