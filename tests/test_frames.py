@@ -521,8 +521,7 @@ def test_damaged_png_frame_is_one_line_and_libpng_stays_quiet(tmp_path, capfd):
     at = raw.index(b"IDAT") + 40
     raw[at] ^= 0xFF
     (tmp_path / "f002.png").write_bytes(bytes(raw))
-    with open_frames(tmp_path) as stack:
-        np.testing.assert_array_equal(stack[0], data[0])
-        with pytest.raises(InputError, match=r"f002\.png: corrupt PNG \(IDAT chunk\)"):
+    with pytest.raises(InputError, match=r"f002\.png: corrupt PNG \(IDAT chunk\)"):
+        with open_frames(tmp_path) as stack:      # (opening reads the last frame's data)
             stack[2]
     assert capfd.readouterr().err == ""
