@@ -67,6 +67,7 @@ colour frames, an empty folder, an unsupported dtype.
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import mmap
@@ -459,7 +460,8 @@ class _FileStack(FrameStack):
                 raw = f.read_bytes()
                 # libpng reports a damaged file on stderr itself, beside our one line: the
                 # chunks' checksums are verified first (read once, decoded from memory)
-                _check_png_chunks(f, raw)
+                for _ in _png_chunks(io.BytesIO(raw), f):
+                    pass
                 data = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
                 if data is None:
                     raise InputError(f"{f}: cannot decode PNG")
@@ -758,49 +760,42 @@ def _tiff_bits(page) -> int | None:
     return None
 
 
-def _check_png_chunks(f: Path, raw: bytes) -> None:
-    """InputError naming the first chunk of a PNG whose checksum does not match."""
-    if raw[:8] != _PNG_MAGIC:
+def _png_chunks(fh, f: Path, stop=(b"IEND",)):
+    """The chunks of the PNG open in ``fh`` as ``(type, data)``, checksums verified, up to
+    the first of type in ``stop`` (yielded with its data unread, ``None``).
+
+    InputError for a file that is not a PNG, is truncated, or has a chunk whose checksum
+    does not match (named by its type).
+    """
+    if fh.read(8) != _PNG_MAGIC:
         raise InputError(f"{f}: not a PNG file")
-    i = 8
-    while i + 8 <= len(raw):
-        length, ctype = struct.unpack(">I4s", raw[i:i + 8])
-        end = i + 12 + length
-        if end > len(raw):
+    while True:
+        hdr = fh.read(8)
+        if len(hdr) < 8:
             raise InputError(f"{f}: truncated PNG")
-        if zlib.crc32(raw[i + 4:i + 8 + length]) != struct.unpack(">I", raw[end - 4:end])[0]:
-            raise InputError(f"{f}: corrupt PNG ({ctype.decode(errors='replace')} chunk)")
-        if ctype == b"IEND":
+        length, ctype = struct.unpack(">I4s", hdr)
+        if ctype in stop:
+            yield ctype, None
             return
-        i = end
-    raise InputError(f"{f}: truncated PNG")
+        data = fh.read(length)
+        crc = fh.read(4)
+        if len(data) < length or len(crc) < 4 or \
+                zlib.crc32(ctype + data) != struct.unpack(">I", crc)[0]:
+            raise InputError(f"{f}: corrupt PNG ({ctype.decode(errors='replace')} chunk)")
+        yield ctype, data
 
 
 def _png_header(f: Path) -> tuple[tuple[int, int], np.dtype, int | None]:
     """Shape, dtype and significant bits (sBIT) of a grayscale PNG, from its chunks.
 
     Read by hand because cv2 cannot read a PNG's header without decoding the
-    whole image, and checking every file of a large folder must be cheap.
+    whole image, and checking every file of a large folder must be cheap (the chunks
+    before the image data only).
     """
+    shape = dtype = sbit = None
     try:
         with open(f, "rb") as fh:
-            head = fh.read(8)
-            if head != _PNG_MAGIC:
-                raise InputError(f"{f}: not a PNG file")
-            shape = dtype = None
-            sbit = None
-            while True:
-                hdr = fh.read(8)
-                if len(hdr) < 8:
-                    raise InputError(f"{f}: truncated PNG")
-                length, ctype = struct.unpack(">I4s", hdr)
-                if ctype in (b"IDAT", b"IEND"):
-                    break
-                data = fh.read(length)
-                crc = fh.read(4)
-                if len(data) < length or len(crc) < 4 or \
-                        zlib.crc32(ctype + data) != struct.unpack(">I", crc)[0]:
-                    raise InputError(f"{f}: corrupt PNG ({ctype.decode(errors='replace')} chunk)")
+            for ctype, data in _png_chunks(fh, f, stop=(b"IDAT", b"IEND")):
                 if ctype == b"IHDR":
                     w, h, depth, colour = struct.unpack(">IIBB", data[:10])
                     if colour != 0:
@@ -810,7 +805,7 @@ def _png_header(f: Path) -> tuple[tuple[int, int], np.dtype, int | None]:
                         raise InputError(f"{f}: unsupported pixel type ({depth}-bit PNG; "
                                          "expected 8 or 16 bits)")
                     shape, dtype = (h, w), np.dtype(np.uint8 if depth == 8 else np.uint16)
-                elif ctype == b"sBIT" and length >= 1:
+                elif ctype == b"sBIT" and data:
                     sbit = data[0]
     except OSError as exc:
         raise InputError(f"{f}: cannot read ({exc.strerror})") from None
