@@ -748,7 +748,7 @@ def _passes(stack: FrameStack, scene: Scene, geom: IntruderGeometry, plan: Plan,
                     "are empty (run.json: no_pose_frames)")
     n_theta_held = int(np.count_nonzero(track.theta_held & track.visible))
     if n_theta_held:
-        n_out = int(np.count_nonzero(kin_info.get("tilt_left_out", track.theta_held)))
+        n_out = int(np.count_nonzero(kin_info["tilt_left_out"]))
         warn.append(f"{n_theta_held} frames' tilt held, not measured (the outline in view does "
                     f"not fix it): vx_m_s and omega_rad_s are empty on {n_out} frames, those "
                     "and the measured stretches between them shorter than the low-pass's "
@@ -802,12 +802,12 @@ def _unmeasured_tilt(track, fps: float, cutoff_hz) -> np.ndarray:
         return held
     period = fps / cutoff_hz if cutoff_hz and np.isfinite(cutoff_hz) and cutoff_hz > 0 else 0.0
     out = held.copy()
-    unusable = held | ~track.visible
     n = len(held)
-    for a, b in frame_ranges(~unusable):
+    # each stretch of measured frames ends at a held frame, a gap or the stack's ends;
+    # the last one (reaching the end of the stack) is the motion itself and stays
+    for a, b in frame_ranges(~held & track.visible):
         next_to_hold = (a > 0 and held[a - 1]) or (b < n and held[b])
-        bounded = (a == 0 or unusable[a - 1]) and (b == n or unusable[b])
-        if next_to_hold and bounded and b < n and b - a < period:
+        if b < n and next_to_hold and b - a < period:
             out[a:b] = True
     return out
 
