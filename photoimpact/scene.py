@@ -344,10 +344,10 @@ def scene_from_dict(data: dict, source: str = "<scene>") -> Scene:
     if len(curve_g2) != len(curve_f):
         raise SceneError(f"{src}: photoelastic.curve_g2: has {len(curve_g2)} values but "
                          f"curve_force_N has {len(curve_f)}")
-    if curve_g2 and sum(g > 0 for g in curve_g2) < MIN_CURVE_POINTS:
+    n_above_zero = sum(g > 0 for g in curve_g2)
+    if curve_g2 and n_above_zero < MIN_CURVE_POINTS:
         raise SceneError(f"{src}: photoelastic.curve_g2: a curve needs at least "
-                         f"{MIN_CURVE_POINTS} points with G2 > 0, got "
-                         f"{sum(g > 0 for g in curve_g2)}")
+                         f"{MIN_CURVE_POINTS} points with G2 > 0, got {n_above_zero}")
     if curve_g2 and (any(b <= a for a, b in zip(curve_g2, curve_g2[1:]))
                      or any(b <= a for a, b in zip(curve_f, curve_f[1:]))):
         raise SceneError(f"{src}: photoelastic.curve_g2: curve must increase strictly in "

@@ -21,8 +21,8 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import NamedTuple
 from pathlib import Path
+from typing import NamedTuple
 
 from .errors import InputError
 from .outputs import make_folder, write_atomic

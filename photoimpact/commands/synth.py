@@ -21,6 +21,7 @@ from ..scene import load_scene
 #: and far above them (10^6 m/s) the world's integration of the impact has no frames.
 MAX_V0_M_S = 100.0
 
+
 def _float(text: str) -> float:
     try:
         return float(text)

@@ -184,6 +184,8 @@ def quantization_noise(dtype) -> float:
     (:data:`QUANTIZATION_NOISE_DN` for integer counts, :data:`QUANTIZATION_NOISE_FLOAT`
     for float frames)."""
     return QUANTIZATION_NOISE_DN if np.dtype(dtype).kind in "ui" else QUANTIZATION_NOISE_FLOAT
+
+
 #: The static scene is trusted outside a probe's edge when it matches the frame there
 #: within this fraction of the edge contrast plus ``STATIC_MATCH_SIGMAS`` noise.
 STATIC_MATCH_FRACTION = 0.15
